@@ -1,0 +1,44 @@
+# Quick start: `make demo` (set up and run the whole job on a simulated
+# capture) and `make test` (set up and pass the tests). Both create .venv.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip --disable-pip-version-check -q
+PKG_DIRS := src engine kernels server client tests
+
+.PHONY: install demo test lint typecheck unit bench clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --upgrade pip
+
+# Dependencies, refreshed when pyproject.toml changes.
+$(VENV)/.deps: pyproject.toml | $(PY)
+	$(PIP) install '.[test,all]'
+	touch $@
+
+# The package itself, installed as a wheel (not editable) so that tests and
+# mypy see exactly what users get, kernels included.
+install: $(VENV)/.deps
+	$(PIP) install --no-deps --force-reinstall .
+
+demo: install
+	$(VENV)/bin/periscope demo
+
+lint: $(VENV)/.deps
+	$(VENV)/bin/ruff check $(PKG_DIRS)
+	$(VENV)/bin/ruff format --check $(PKG_DIRS)
+
+typecheck: install
+	cd tests && ../$(VENV)/bin/mypy -p periscope
+
+unit: install
+	$(VENV)/bin/pytest -q
+
+test: lint typecheck unit
+
+bench: install
+	$(VENV)/bin/periscope bench transport
+
+clean:
+	rm -rf $(VENV) build *.egg-info periscope-demo

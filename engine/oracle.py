@@ -1,0 +1,91 @@
+"""A plain-NumPy reference for A(p_o): the test and benchmark oracle.
+
+Independent of the OpenCL kernel on purpose: it casts every ray in 3-D and
+intersects it with each occluder triangle by the Möller–Trumbore test in
+float64, where the kernel projects triangles onto the scene plane and uses
+edge functions. It evaluates the same integral (see
+:mod:`periscope.engine.transport`) with the same sample points, vectorized
+over wall pixels and samples, one scene patch at a time. Clear, not fast.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+from periscope.engine.setup import Setup
+
+
+def segments_hit_triangle(
+    origins: NDArray[np.float64],
+    directions: NDArray[np.float64],
+    triangle: NDArray[np.float64],
+) -> NDArray[np.bool_]:
+    """Möller–Trumbore test of segments ``origin + t·direction``, 0 < t < 1.
+
+    Parameters
+    ----------
+    origins, directions : ndarray, shape (..., 3)
+    triangle : ndarray, shape (3, 3)
+        Vertices (x, y, z).
+
+    Returns
+    -------
+    ndarray of bool, shape (...)
+        True where the segment meets the closed triangle.
+    """
+    v0, v1, v2 = triangle
+    e1 = v1 - v0
+    e2 = v2 - v0
+    pvec = np.cross(directions, e2)
+    det = pvec @ e1
+    ok = det != 0.0
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tvec = origins - v0
+    u = np.einsum("...k,...k->...", tvec, pvec) * inv
+    qvec = np.cross(tvec, e1)
+    v = np.einsum("...k,...k->...", directions, qvec) * inv
+    t = (qvec @ e2) * inv
+    return ok & (u >= 0.0) & (v >= 0.0) & (u + v <= 1.0) & (t > 0.0) & (t < 1.0)
+
+
+def oracle_transport(setup: Setup, position: Sequence[float] | NDArray) -> NDArray[np.float64]:
+    """A(p_o) in float64 by explicit ray casting, shape (M, N).
+
+    Parameters
+    ----------
+    setup : Setup
+    position : (x, y, z)
+        Occluder anchor position, metres.
+    """
+    d = setup.wall.distance
+    scene, wall = setup.scene, setup.wall
+    wx, wz = np.meshgrid(wall.column_x(), wall.row_z())  # (rows, cols)
+    wall_pts = np.stack([wx.ravel(), np.full(wx.size, d), wz.ravel()], axis=-1)  # (M, 3)
+    ox, oz = scene.subsample_offsets()
+    sx, sz = np.meshgrid(ox, oz)  # sample (iz, ix)
+    offsets = np.stack([sx.ravel(), np.zeros(sx.size), sz.ravel()], axis=-1)  # (L, 3)
+    triangles = setup.occluder.triangles(np.asarray(position, dtype=np.float64))
+    mu_exp_h = setup.emitter.falloff_horizontal
+    mu_exp_v = setup.emitter.falloff_vertical
+    wz_mu = wall_pts[:, 2]
+    if setup.emitter.matlab_vertical_axis:
+        wz_mu = wall.z_range[0] + wall.z_range[1] - wz_mu
+    weight = d**2 * scene.patch_width * scene.patch_height / offsets.shape[0]
+    out = np.empty((wall.size, scene.size))
+    cols_x, rows_z = scene.column_x(), scene.row_z()
+    for n in range(scene.size):
+        centre = np.array([cols_x[n % scene.shape[1]], 0.0, rows_z[n // scene.shape[1]]])
+        samples = centre + offsets  # (L, 3)
+        direction = wall_pts[:, None, :] - samples[None, :, :]  # (M, L, 3)
+        origin = np.broadcast_to(samples[None], direction.shape)
+        visible = np.ones(direction.shape[:2], dtype=bool)
+        for tri in triangles:
+            visible &= ~segments_hit_triangle(origin, direction, tri)
+        r2 = np.einsum("mlk,mlk->ml", direction, direction)
+        dx = samples[None, :, 0] - wall_pts[:, None, 0]
+        dz = samples[None, :, 2] - wz_mu[:, None]
+        mu = (1 + (dx / d) ** 2) ** (-0.5 * mu_exp_h) * (1 + (dz / d) ** 2) ** (-0.5 * mu_exp_v)
+        out[:, n] = weight * np.sum(visible * mu / r2**2, axis=1)
+    return out

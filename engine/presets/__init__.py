@@ -1,0 +1,1 @@
+"""Built-in setups (TOML), listed by ``periscope presets``."""

@@ -1,0 +1,98 @@
+"""Reading a hidden-scene image for the simulator (PNG, JPEG, NPY).
+
+8-bit images are taken as sRGB-encoded and decoded to linear radiance;
+``.npy`` arrays are taken as linear already. The result is resized to the
+setup's scene shape by area averaging.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from periscope.engine.errors import InputError
+from periscope.engine.scenes import BUILTIN_SCENES, builtin_scene
+
+#: Largest image (pixels) decoded; larger files are refused before decoding.
+MAX_SCENE_PIXELS = 50_000_000
+
+
+def srgb_to_linear(v: NDArray) -> NDArray:
+    """The sRGB decoding curve (IEC 61966-2-1), values in [0, 1]."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+
+
+def resize_area(image: NDArray, shape: tuple[int, int]) -> NDArray[np.float64]:
+    """Resize an (h, w, c) image to ``shape`` by exact area averaging."""
+    h, w = image.shape[:2]
+
+    def weights(n_in: int, n_out: int) -> NDArray[np.float64]:
+        edges_in = np.arange(n_in + 1) / n_in
+        edges_out = np.arange(n_out + 1) / n_out
+        lo = np.maximum(edges_out[:-1, None], edges_in[None, :-1])
+        hi = np.minimum(edges_out[1:, None], edges_in[None, 1:])
+        wts = np.clip(hi - lo, 0.0, None)
+        return wts / wts.sum(axis=1, keepdims=True)
+
+    wr, wc = weights(h, shape[0]), weights(w, shape[1])
+    return np.einsum("ih,hwc,jw->ijc", wr, image.astype(np.float64), wc)
+
+
+def load_scene(source: str, shape: tuple[int, int]) -> NDArray[np.float64]:
+    """A scene image at ``shape``: a built-in name or a PNG/JPEG/NPY file.
+
+    Returns
+    -------
+    ndarray, shape (rows, cols, 3), float64, linear radiance, non-negative
+    """
+    if source in BUILTIN_SCENES and not Path(source).exists():
+        return builtin_scene(source, shape)
+    path = Path(source)
+    if not path.is_file():
+        raise InputError(
+            f"scene {source}: no such file or built-in scene ({', '.join(BUILTIN_SCENES)})"
+        )
+    if path.suffix.lower() == ".npy":
+        img = _load_npy(path)
+    else:
+        img = _load_picture(path)
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] not in (3, 4) or min(img.shape[:2]) < 1:
+        raise InputError(f"scene {path.name}: expected an (h, w, 3) image, got shape {img.shape}")
+    img = img[:, :, :3]
+    if not np.all(np.isfinite(img)) or img.min() < 0:
+        raise InputError(f"scene {path.name}: values must be finite and non-negative")
+    return resize_area(img, shape)
+
+
+def _load_npy(path: Path) -> NDArray[np.float64]:
+    try:
+        with path.open("rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            shape, _, dtype = np.lib.format._read_array_header(fh, version)  # type: ignore[attr-defined]
+    except (ValueError, OSError) as exc:
+        raise InputError(f"scene {path.name}: not a valid .npy file ({exc})") from None
+    if dtype.hasobject or dtype.kind not in "uif":
+        raise InputError(f"scene {path.name}: expected a numeric array, got dtype {dtype}")
+    if int(np.prod(shape)) > 4 * MAX_SCENE_PIXELS:
+        raise InputError(f"scene {path.name}: array of shape {shape} is too large")
+    return np.load(path, allow_pickle=False).astype(np.float64)
+
+
+def _load_picture(path: Path) -> NDArray[np.float64]:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            if im.width * im.height > MAX_SCENE_PIXELS:
+                raise InputError(f"scene {path.name}: {im.width}x{im.height} pixels is too large")
+            bits16 = im.mode in ("I;16", "I;16B", "I", "I;16L")
+            arr = np.asarray(im.convert("I") if bits16 else im.convert("RGB"))
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as exc:
+        raise InputError(f"scene {path.name}: cannot decode image ({exc})") from None
+    if bits16:
+        return arr.astype(np.float64) / 65535.0
+    return srgb_to_linear(arr.astype(np.float64) / 255.0)

@@ -1,0 +1,4 @@
+"""The periscope HTTP service (FastAPI + uvicorn).
+
+Arrives with the service issue; nothing is importable from here yet.
+"""

@@ -1,0 +1,5 @@
+"""Allow ``python -m periscope``."""
+
+from periscope.cli import main
+
+raise SystemExit(main())
