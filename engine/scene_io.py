@@ -72,7 +72,12 @@ def _load_npy(path: Path) -> NDArray[np.float64]:
     try:
         with path.open("rb") as fh:
             version = np.lib.format.read_magic(fh)
-            shape, _, dtype = np.lib.format._read_array_header(fh, version)  # type: ignore[attr-defined]
+            # public header readers (numpy's private _read_array_header is gone in numpy 2.x);
+            # format 3.0 only differs for structured dtypes, which are refused below anyway
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+            else:
+                shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
     except (ValueError, OSError) as exc:
         raise InputError(f"scene {path.name}: not a valid .npy file ({exc})") from None
     if dtype.hasobject or dtype.kind not in "uif":
