@@ -10,7 +10,7 @@ over wall pixels and samples, one scene patch at a time. Clear, not fast.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,7 +50,12 @@ def segments_hit_triangle(
     return ok & (u >= 0.0) & (v >= 0.0) & (u + v <= 1.0) & (t > 0.0) & (t < 1.0)
 
 
-def oracle_transport(setup: Setup, position: Sequence[float] | NDArray) -> NDArray[np.float64]:
+def oracle_transport(
+    setup: Setup,
+    position: Sequence[float] | NDArray,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+) -> NDArray[np.float64]:
     """A(p_o) in float64 by explicit ray casting, shape (M, N).
 
     Parameters
@@ -58,6 +63,9 @@ def oracle_transport(setup: Setup, position: Sequence[float] | NDArray) -> NDArr
     setup : Setup
     position : (x, y, z)
         Occluder anchor position, metres.
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each scene patch (column of
+        A); it only observes, the result does not depend on it.
     """
     d = setup.wall.distance
     scene, wall = setup.scene, setup.wall
@@ -88,4 +96,6 @@ def oracle_transport(setup: Setup, position: Sequence[float] | NDArray) -> NDArr
         dz = samples[None, :, 2] - wz_mu[:, None]
         mu = (1 + (dx / d) ** 2) ** (-0.5 * mu_exp_h) * (1 + (dz / d) ** 2) ** (-0.5 * mu_exp_v)
         out[:, n] = weight * np.sum(visible * mu / r2**2, axis=1)
+        if progress is not None:
+            progress(n + 1, scene.size)
     return out
