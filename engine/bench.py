@@ -1,0 +1,234 @@
+"""Benchmarks: the OpenCL engine against its plain-NumPy baseline, same process.
+
+Functions here measure and return dataclasses; they never print. The command
+line (``periscope bench ...``) formats the results and writes them as JSON.
+
+Timings use :func:`time.perf_counter`. Speed is never asserted by the tests:
+these numbers are reported (README, ``--json``), not checked.
+"""
+
+from __future__ import annotations
+
+import resource
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from periscope.engine.opencl import get_state
+from periscope.engine.oracle import oracle_transport
+from periscope.engine.setup import Setup, check_occluder_position
+from periscope.engine.transport import TransportModel
+
+
+def peak_rss_bytes() -> int:
+    """Peak resident memory of this process so far (``getrusage`` ru_maxrss), bytes.
+
+    Linux reports ru_maxrss in KiB, macOS in bytes.
+    """
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak) if sys.platform == "darwin" else int(peak) * 1024
+
+
+@dataclass
+class Comparison:
+    """How far the kernel's A lies from the oracle's.
+
+    Attributes
+    ----------
+    max_rel_diff : float
+        max |A_k − A_o| / max |A_o| (the engine's 1e-4 contract).
+    worst_entry : (int, int)
+        (m, n) of the largest |A_k − A_o|.
+    worst_kernel, worst_oracle : float
+        A_k and A_o at ``worst_entry``.
+    entries_over_1e4 : int
+        Entries with |A_k − A_o| > 1e-4 · max |A_o|.
+    """
+
+    max_rel_diff: float
+    worst_entry: tuple[int, int]
+    worst_kernel: float
+    worst_oracle: float
+    entries_over_1e4: int
+
+
+def compare(kernel: NDArray, oracle: NDArray) -> Comparison:
+    """Compare a kernel result with the oracle's (same shape)."""
+    diff = np.abs(kernel.astype(np.float64) - oracle)
+    scale = float(np.max(np.abs(oracle)))
+    if scale == 0.0:
+        scale = 1.0
+    flat = int(np.argmax(diff))
+    m, n = np.unravel_index(flat, diff.shape)
+    return Comparison(
+        max_rel_diff=float(diff.flat[flat]) / scale,
+        worst_entry=(int(m), int(n)),
+        worst_kernel=float(kernel[m, n]),
+        worst_oracle=float(oracle[m, n]),
+        entries_over_1e4=int(np.count_nonzero(diff > 1e-4 * scale)),
+    )
+
+
+@dataclass
+class TransportBench:
+    """Result of :func:`bench_transport`; times in seconds.
+
+    Attributes
+    ----------
+    setup : str
+        Setup name.
+    device : str
+        OpenCL platform / device.
+    wall_shape, scene_shape : (int, int)
+        Grids measured (rows, cols).
+    subsamples : int
+        Samples per patch axis (L = subsamples²).
+    m, n, l_samples : int
+        M wall pixels, N scene pixels, L samples per patch.
+    triangles : int
+        Occluder triangles each ray is tested against.
+    position : (float, float, float)
+        Occluder anchor, metres.
+    build_s : float
+        Creating the model: program build (or load from PoCL's and pyopencl's
+        on-disk caches) and upload of the static geometry.
+    warmup_s : float
+        The first, untimed-for-the-median kernel run.
+    kernel_runs_s : list of float
+        The timed kernel runs after the warm-up.
+    kernel_s : float
+        Median of ``kernel_runs_s``.
+    rays_per_s : float
+        M·N·L / ``kernel_s``.
+    oracle_s, ratio : float or None
+        Oracle time and oracle_s / kernel_s (None when the oracle was skipped).
+    comparison : Comparison or None
+        Kernel against oracle.
+    peak_rss_kernel_bytes : int
+        Peak resident memory after the kernel runs (before the oracle).
+    peak_rss_bytes : int
+        Peak resident memory of the whole benchmark.
+    """
+
+    setup: str
+    device: str
+    wall_shape: tuple[int, int]
+    scene_shape: tuple[int, int]
+    subsamples: int
+    m: int
+    n: int
+    l_samples: int
+    triangles: int
+    position: tuple[float, float, float]
+    build_s: float
+    warmup_s: float
+    kernel_runs_s: list[float] = field(default_factory=list)
+    kernel_s: float = 0.0
+    rays_per_s: float = 0.0
+    oracle_s: float | None = None
+    ratio: float | None = None
+    comparison: Comparison | None = None
+    peak_rss_kernel_bytes: int = 0
+    peak_rss_bytes: int = 0
+
+    @property
+    def rays(self) -> int:
+        """M·N·L, the rays one A costs."""
+        return self.m * self.n * self.l_samples
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly figures (``periscope bench transport --json``)."""
+        out = asdict(self)
+        out["benchmark"] = "transport"
+        out["rays"] = self.rays
+        return out
+
+
+def bench_transport(
+    setup: Setup,
+    position: Sequence[float] | None = None,
+    *,
+    repeats: int = 3,
+    oracle: bool = True,
+    oracle_progress: Callable[[int, int], None] | None = None,
+) -> TransportBench:
+    """Time A(p_o) by the OpenCL kernel and by the NumPy oracle.
+
+    Parameters
+    ----------
+    setup : Setup
+        Grids and occluder (e.g. ``load_setup("nature2019")``, resized with
+        :meth:`Setup.with_wall_shape` and friends).
+    position : (x, y, z), optional
+        Occluder anchor; defaults to the setup's ``[occluder] position``.
+    repeats : int
+        Timed kernel runs after one warm-up run; their median is reported.
+    oracle : bool
+        Also run the oracle (slow at full size: minutes) and compare.
+    oracle_progress : callable, optional
+        Passed to :func:`oracle_transport` as ``progress(done, total)``.
+
+    Returns
+    -------
+    TransportBench
+    """
+    if position is None:
+        if setup.occluder.position is None:
+            from periscope.engine.errors import InputError
+
+            raise InputError("no occluder position: give one or set [occluder] position")
+        position = setup.occluder.position
+    pos = (float(position[0]), float(position[1]), float(position[2]))
+    check_occluder_position(setup, pos)
+    if repeats < 1:
+        raise ValueError(f"repeats must be at least 1, got {repeats}")
+
+    t0 = time.perf_counter()
+    model = TransportModel(setup)
+    build_s = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    a_kernel = model.matrix(pos)
+    warmup_s = time.perf_counter() - t0
+
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a_kernel = model.matrix(pos)
+        runs.append(time.perf_counter() - t0)
+    kernel_s = statistics.median(runs)
+
+    m, n = model.shape
+    l_samples = setup.scene.subsamples**2
+    result = TransportBench(
+        setup=setup.name,
+        device=get_state().describe(),
+        wall_shape=setup.wall.shape,
+        scene_shape=setup.scene.shape,
+        subsamples=setup.scene.subsamples,
+        m=m,
+        n=n,
+        l_samples=l_samples,
+        triangles=setup.occluder.triangle_count,
+        position=pos,
+        build_s=build_s,
+        warmup_s=warmup_s,
+        kernel_runs_s=runs,
+        kernel_s=kernel_s,
+        rays_per_s=m * n * l_samples / kernel_s if kernel_s > 0 else float("inf"),
+        peak_rss_kernel_bytes=peak_rss_bytes(),
+    )
+
+    if oracle:
+        t0 = time.perf_counter()
+        a_oracle = oracle_transport(setup, pos, progress=oracle_progress)
+        result.oracle_s = time.perf_counter() - t0
+        result.ratio = result.oracle_s / kernel_s if kernel_s > 0 else float("inf")
+        result.comparison = compare(a_kernel, a_oracle)
+    result.peak_rss_bytes = peak_rss_bytes()
+    return result

@@ -1,0 +1,100 @@
+"""The transport benchmark at a tiny size: structure and agreement, never speed."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from periscope.engine.bench import TransportBench, bench_transport, compare
+from periscope.engine.oracle import oracle_transport
+from periscope.engine.setup import load_setup
+
+from periscope.cli import main
+
+WALL = (12, 12)
+SCENE = (4, 5)
+SUBSAMPLES = 3
+
+
+@pytest.fixture(scope="module")
+def tiny_setup():
+    base = load_setup("nature2019")
+    return base.with_wall_shape(WALL).with_scene_shape(SCENE).with_subsamples(SUBSAMPLES)
+
+
+def test_bench_transport_structure_and_agreement(tiny_setup):
+    calls: list[tuple[int, int]] = []
+    r = bench_transport(tiny_setup, repeats=2, oracle_progress=lambda d, t: calls.append((d, t)))
+    assert isinstance(r, TransportBench)
+    m, n, l_samples = WALL[0] * WALL[1], SCENE[0] * SCENE[1], SUBSAMPLES**2
+    assert (r.m, r.n, r.l_samples) == (m, n, l_samples)
+    assert r.rays == m * n * l_samples
+    assert r.wall_shape == WALL and r.scene_shape == SCENE and r.subsamples == SUBSAMPLES
+    assert r.triangles == tiny_setup.occluder.triangle_count
+    assert r.position == tiny_setup.occluder.position
+    assert len(r.kernel_runs_s) == 2
+    assert r.kernel_s == pytest.approx(float(np.median(r.kernel_runs_s)))
+    assert r.build_s >= 0 and r.warmup_s > 0 and r.kernel_s > 0
+    assert r.rays_per_s == pytest.approx(r.rays / r.kernel_s)
+    assert r.oracle_s is not None and r.oracle_s > 0
+    assert r.ratio == pytest.approx(r.oracle_s / r.kernel_s)
+    assert r.comparison is not None
+    assert 0.0 <= r.comparison.max_rel_diff <= 1e-4
+    assert r.comparison.entries_over_1e4 == 0
+    assert 0 <= r.comparison.worst_entry[0] < m and 0 <= r.comparison.worst_entry[1] < n
+    assert r.peak_rss_bytes >= r.peak_rss_kernel_bytes > 0
+    assert calls == [(k, n) for k in range(1, n + 1)]
+
+    data = json.loads(json.dumps(r.to_dict()))
+    assert data["benchmark"] == "transport"
+    assert data["rays"] == r.rays
+    assert data["comparison"]["max_rel_diff"] == r.comparison.max_rel_diff
+
+
+def test_bench_transport_without_oracle(tiny_setup):
+    r = bench_transport(tiny_setup, repeats=1, oracle=False)
+    assert r.oracle_s is None and r.ratio is None and r.comparison is None
+    assert len(r.kernel_runs_s) == 1
+
+
+def test_oracle_progress_does_not_change_the_result(tiny_setup):
+    pos = tiny_setup.occluder.position
+    plain = oracle_transport(tiny_setup, pos)
+    seen: list[int] = []
+    observed = oracle_transport(tiny_setup, pos, progress=lambda d, t: seen.append(d))
+    np.testing.assert_array_equal(plain, observed)
+    assert seen[-1] == tiny_setup.scene.size
+
+
+def test_compare_finds_the_worst_entry():
+    oracle = np.array([[1.0, 2.0], [4.0, 0.5]])
+    kernel = oracle.astype(np.float32).copy()
+    kernel[1, 0] += np.float32(0.004)
+    c = compare(kernel, oracle)
+    assert c.worst_entry == (1, 0)
+    assert c.max_rel_diff == pytest.approx(0.001, rel=1e-3)
+    assert c.entries_over_1e4 == 1
+
+
+def test_cli_bench_transport_writes_json(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    argv = ["bench", "transport", "--wall", "8x8", "--scene", "3,4", "--subsamples", "2"]
+    status = main([*argv, "--repeats", "1", "--json", str(out)])
+    assert status == 0
+    text = capsys.readouterr().out
+    for label in ("kernel", "oracle", "ratio", "rays/s", "max rel diff", "peak memory"):
+        assert label in text
+    data = json.loads(out.read_text())
+    assert (data["m"], data["n"], data["l_samples"]) == (64, 12, 4)
+    assert data["comparison"]["max_rel_diff"] <= 1e-4
+    assert data["peak_rss_bytes"] > 0
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [["--wall", "0,8"], ["--scene", "3"], ["--subsamples", "0"], ["--repeats", "0"]],
+)
+def test_cli_bench_transport_rejects_bad_sizes(extra, capsys):
+    assert main(["bench", "transport", *extra]) == 2
+    assert "error" in capsys.readouterr().err
