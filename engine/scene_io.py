@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
+from periscope.engine.npy import read_npy_checked
 from periscope.engine.scenes import BUILTIN_SCENES, builtin_scene
 
 #: Largest image (pixels) decoded; larger files are refused before decoding.
@@ -69,22 +70,12 @@ def load_scene(source: str, shape: tuple[int, int]) -> NDArray[np.float64]:
 
 
 def _load_npy(path: Path) -> NDArray[np.float64]:
+    if path.stat().st_size > 16 * MAX_SCENE_PIXELS * 4:
+        raise InputError(f"scene {path.name}: file is too large")
     try:
-        with path.open("rb") as fh:
-            version = np.lib.format.read_magic(fh)
-            # public header readers (numpy's private _read_array_header is gone in numpy 2.x);
-            # format 3.0 only differs for structured dtypes, which are refused below anyway
-            if version == (1, 0):
-                shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
-            else:
-                shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
-    except (ValueError, OSError) as exc:
-        raise InputError(f"scene {path.name}: not a valid .npy file ({exc})") from None
-    if dtype.hasobject or dtype.kind not in "uif":
-        raise InputError(f"scene {path.name}: expected a numeric array, got dtype {dtype}")
-    if int(np.prod(shape)) > 4 * MAX_SCENE_PIXELS:
-        raise InputError(f"scene {path.name}: array of shape {shape} is too large")
-    return np.load(path, allow_pickle=False).astype(np.float64)
+        return read_npy_checked(path).astype(np.float64)
+    except InputError as exc:
+        raise InputError(f"scene {exc}") from None
 
 
 def _load_picture(path: Path) -> NDArray[np.float64]:

@@ -13,10 +13,10 @@ import sys
 from collections.abc import Sequence
 
 from periscope import __version__
-from periscope.cli import bench, demo, devices, presets, simulate, transport
+from periscope.cli import bench, demo, devices, localize, presets, reconstruct, simulate, transport
 from periscope.engine.errors import InputError
 
-COMMANDS = (presets, devices, simulate, transport, demo, bench)
+COMMANDS = (presets, devices, simulate, transport, localize, reconstruct, demo, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

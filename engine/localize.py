@@ -1,0 +1,410 @@
+"""Occluder localization: the subspace search of equation 2, then a model-fit polish.
+
+Stage 1 — subspace score (the paper's equation 2, the supplement's
+Algorithm 1). For a candidate anchor p, with B(p) = D_v A(p) (the vertical
+difference removes smooth room light, equation 7) and d = D_v y,
+
+.. math::
+
+    S(p) = \\lVert U_K(p)^T d \\rVert^2 / \\lVert d \\rVert^2,
+
+U_K the left singular vectors of B(p) whose singular values exceed κ·σ₁
+(K ≤ ``max_rank``). The top singular triplets come from the eigenvectors of
+BᵀB (N × N, only the top K + 1 computed), never a full SVD:
+U_Kᵀd = Σ_K^{-1} V_Kᵀ Bᵀd. The search follows the published schedule: a
+coarse joint grid over the setup's ``[search]`` box with κ = 0.75, then
+rounds of coordinate-wise refinement (x, then z, then y) over shrinking
+spans with κ falling; each colour channel is searched separately and the
+estimates are combined (mean by default). These stages run on a reduced
+wall grid, scene grid and sampling (``SearchSchedule``).
+
+Stage 2 — polish by the criterion that matters in the end (optional, on by
+default). On real photos the subspace peak is biased by centimetres
+(``shared/real-photos.md``): K ≤ 10 singular vectors see only the coarsest
+shadow structure. Around the stage-1 estimate we minimize the residual of
+the full model fitted to all three channels,
+
+.. math::
+
+    R(p) = \\sum_c \\min_g \\lVert B(p) g - d_c \\rVert^2 + \\mu \\lVert \\nabla g \\rVert^2
+           \\,/\\, \\lVert d_c \\rVert^2,
+
+(regularized least squares on the differenced data, normalized so that
+σ₁(B) = 1 and μ is dimensionless) by coordinate search with parabolic
+interpolation, on the full scene grid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+from periscope.engine.errors import InputError
+from periscope.engine.operators import VerticalDifference, gradient
+from periscope.engine.setup import Setup
+from periscope.engine.transport import TransportModel
+
+ProgressFn = Callable[[str, float], None]
+AXES = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass(frozen=True)
+class SearchSchedule:
+    """Knobs of the search (defaults: the published schedule, made cheaper).
+
+    Attributes
+    ----------
+    coarse_points : (nx, ny, nz)
+        Joint grid over the search box (published: 5 × 5 × 5).
+    coarse_kappa : float
+        κ of the coarse grid (published 0.75).
+    refine_spans, refine_kappas : sequences of float
+        Half-widths (m) and κ of each coordinate-wise round (published
+        ±0.1, ±0.05, ±0.025 m with κ falling from 0.5 to 0.05).
+    refine_points : int
+        Points per axis and round (published 30).
+    axis_order : str
+        Order of the coordinate-wise updates (published "xzy").
+    max_rank : int
+        Cap on K (published 10).
+    wall_shape, scene_shape, subsamples :
+        Grids used by stage 1 (reduced for speed; ``None`` keeps the setup's).
+    combine : {"mean", "median"}
+        How per-channel estimates are combined (published: mean).
+    polish : bool
+        Run stage 2.
+    polish_rounds : sequence of ((span_x, span_y, span_z), points, order)
+        Stage-2 coordinate rounds: half-widths (m), points per axis (odd),
+        axis order. Depth (y) is the weakest axis of the subspace score, so
+        the first round searches it widely and first.
+    polish_wall_shape, polish_subsamples :
+        Grids of stage 2 (the scene grid is the setup's).
+    polish_mu : float
+        μ of the stage-2 smoothness penalty (dimensionless).
+    difference : bool
+        Apply the vertical difference (background cancellation).
+    """
+
+    coarse_points: tuple[int, int, int] = (5, 5, 5)
+    coarse_kappa: float = 0.75
+    refine_spans: tuple[float, ...] = (0.1, 0.05, 0.025)
+    refine_kappas: tuple[float, ...] = (0.5, 0.2, 0.05)
+    refine_points: int = 30
+    axis_order: str = "xzy"
+    max_rank: int = 10
+    wall_shape: tuple[int, int] | None = (63, 63)
+    scene_shape: tuple[int, int] | None = (15, 18)
+    subsamples: int | None = 4
+    combine: str = "mean"
+    polish: bool = True
+    polish_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = (
+        ((0.03, 0.12, 0.03), 13, "yxz"),
+        ((0.01, 0.02, 0.01), 7, "xzy"),
+        ((0.004, 0.006, 0.004), 5, "xzy"),
+    )
+    polish_wall_shape: tuple[int, int] | None = (63, 63)
+    polish_subsamples: int | None = 4
+    polish_mu: float = 1e-3
+    difference: bool = True
+
+
+@dataclass(frozen=True)
+class OccluderEstimate:
+    """Where the occluder's anchor is, and how the search got there.
+
+    Attributes
+    ----------
+    position : (x, y, z)
+        The estimate, metres (stage 2 when run, else the combined stage 1).
+    per_channel : list of (x, y, z)
+        Stage-1 estimates of the R, G, B channels.
+    subspace_position : (x, y, z)
+        The combined stage-1 estimate.
+    landscape : dict
+        ``coarse`` (grid axes and scores per channel), ``rounds`` (the score
+        along each refined axis) and ``polish`` (residual along each axis).
+    """
+
+    position: tuple[float, float, float]
+    per_channel: list[tuple[float, float, float]]
+    subspace_position: tuple[float, float, float]
+    landscape: dict = field(default_factory=dict)
+    evaluations: int = 0
+
+
+def _stage_setup(
+    setup: Setup, wall: tuple[int, int] | None, scene: tuple[int, int] | None, sub: int | None
+) -> Setup:
+    s = setup
+    if wall is not None:
+        s = s.with_wall_shape(wall)
+    if scene is not None:
+        s = s.with_scene_shape(scene)
+    if sub is not None:
+        s = s.with_subsamples(sub)
+    return s
+
+
+def block_resize(y: NDArray, shape: tuple[int, int]) -> NDArray[np.float64]:
+    """Resize a measurement (rows, cols, C) to ``shape`` by area averaging."""
+    from periscope.engine.scene_io import resize_area
+
+    return resize_area(np.asarray(y, dtype=np.float64), shape)
+
+
+def _valid(setup: Setup, p: NDArray) -> bool:
+    tris = setup.occluder.triangles(p)
+    return bool(tris[..., 1].min() > 0.0 and tris[..., 1].max() < setup.wall.distance)
+
+
+class _Scorer:
+    """Evaluates the subspace score of equation 2 for batches of candidates."""
+
+    def __init__(self, setup: Setup, y: NDArray, schedule: SearchSchedule) -> None:
+        self.setup = setup
+        self.model = TransportModel(setup)
+        self.schedule = schedule
+        yr = block_resize(y, setup.wall.shape).reshape(-1, y.shape[2])
+        if schedule.difference:
+            self.dv: VerticalDifference | None = VerticalDifference(setup.wall.shape)
+            self.d = self.dv.apply_rows(yr)
+        else:
+            self.dv, self.d = None, yr
+        self.d_norm2 = np.maximum((self.d**2).sum(axis=0), 1e-300)
+        self.evaluations = 0
+
+    def scores(self, positions: NDArray, kappa: float) -> NDArray[np.float64]:
+        """Scores (C, channels) of anchor positions (C, 3); −inf where invalid."""
+        out = np.full((len(positions), self.d.shape[1]), -np.inf)
+        ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
+        for start in range(0, len(ok), 16):
+            idx = ok[start : start + 16]
+            mats = self.model.matrices(positions[idx])
+            for i, a in zip(idx, mats, strict=True):
+                out[i] = self._score(a.astype(np.float64), kappa)
+        self.evaluations += len(ok)
+        return out
+
+    def _score(self, a: NDArray, kappa: float) -> NDArray:
+        b = self.dv.apply_rows(a) if self.dv is not None else a
+        gram = b.T @ b
+        n = gram.shape[0]
+        k = min(self.schedule.max_rank, n)
+        w, v = scipy.linalg.eigh(gram, subset_by_index=[n - k, n - 1])
+        w, v = w[::-1], v[:, ::-1]
+        sv = np.sqrt(np.maximum(w, 0.0))
+        keep = sv >= kappa * sv[0]
+        proj = v[:, keep].T @ (b.T @ self.d) / sv[keep, None]  # U_Kᵀ d, (K, channels)
+        return (proj**2).sum(axis=0) / self.d_norm2
+
+
+def _axis_candidates(centre: NDArray, axis: int, span: float, n: int, box) -> NDArray:
+    lo, hi = box[axis]
+    values = np.linspace(centre[axis] - span, centre[axis] + span, n)
+    values = np.unique(np.clip(values, lo, hi))
+    cands = np.repeat(centre[None, :], values.size, axis=0)
+    cands[:, axis] = values
+    return cands
+
+
+def localize_occluder(
+    setup: Setup,
+    measurement: NDArray,
+    *,
+    schedule: SearchSchedule | None = None,
+    progress: ProgressFn | None = None,
+) -> OccluderEstimate:
+    """Estimate the occluder's anchor position from a measurement.
+
+    Parameters
+    ----------
+    setup : Setup
+        Geometry; its ``[search]`` box bounds the anchor.
+    measurement : ndarray, (rows, cols, channels)
+        The wall image at the setup's wall grid (or any grid: it is
+        area-resized to each stage's grid).
+    schedule : SearchSchedule, optional
+    progress : callable, optional
+        ``progress(stage, fraction)`` with stage "coarse", "refine", "polish".
+
+    Returns
+    -------
+    OccluderEstimate
+    """
+    schedule = schedule or SearchSchedule()
+    y = np.asarray(measurement, dtype=np.float64)
+    if y.ndim != 3:
+        raise InputError(f"measurement must be (rows, cols, channels), got shape {y.shape}")
+    box = (setup.search.x, setup.search.y, setup.search.z)
+    stage = _stage_setup(setup, schedule.wall_shape, schedule.scene_shape, schedule.subsamples)
+    scorer = _Scorer(stage, y, schedule)
+    nch = y.shape[2]
+    report = progress or (lambda stage_name, fraction: None)
+
+    # coarse joint grid
+    axes = [np.linspace(lo, hi, n) for (lo, hi), n in zip(box, schedule.coarse_points, strict=True)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    report("coarse", 0.0)
+    coarse = scorer.scores(grid, schedule.coarse_kappa)
+    if not np.isfinite(coarse).any():
+        raise InputError("no position in the [search] box keeps the occluder between the planes")
+    report("coarse", 1.0)
+    landscape: dict = {
+        "coarse": {
+            "x": axes[0].tolist(),
+            "y": axes[1].tolist(),
+            "z": axes[2].tolist(),
+            "scores": coarse.T.reshape(nch, *schedule.coarse_points).tolist(),
+        },
+        "rounds": [],
+    }
+
+    # coordinate-wise refinement per channel
+    per_channel = []
+    total = nch * len(schedule.refine_spans) * len(schedule.axis_order)
+    step = 0
+    for c in range(nch):
+        current = grid[int(np.argmax(coarse[:, c]))].copy()
+        for r, (span, kappa) in enumerate(
+            zip(schedule.refine_spans, schedule.refine_kappas, strict=True)
+        ):
+            for axis_name in schedule.axis_order:
+                axis = AXES[axis_name]
+                cands = _axis_candidates(current, axis, span, schedule.refine_points, box)
+                sc = scorer.scores(cands, kappa)[:, c]
+                if np.isfinite(sc).any():
+                    current = cands[int(np.argmax(sc))].copy()
+                landscape["rounds"].append(
+                    {
+                        "channel": c,
+                        "round": r,
+                        "axis": axis_name,
+                        "values": cands[:, axis].tolist(),
+                        "scores": np.where(np.isfinite(sc), sc, np.nan).tolist(),
+                    }
+                )
+                step += 1
+                report("refine", step / total)
+        per_channel.append(current)
+    pc = np.array(per_channel)
+    combined = np.median(pc, axis=0) if schedule.combine == "median" else pc.mean(axis=0)
+    evaluations = scorer.evaluations
+
+    position = combined
+    if schedule.polish:
+        polish_setup = _stage_setup(
+            setup, schedule.polish_wall_shape, None, schedule.polish_subsamples
+        )
+        position, polish_trace, n_eval = polish_position(
+            polish_setup, y, combined, schedule=schedule, progress=report
+        )
+        landscape["polish"] = polish_trace
+        evaluations += n_eval
+    return OccluderEstimate(
+        position=_tuple3(position),
+        per_channel=[_tuple3(p) for p in pc],
+        subspace_position=_tuple3(combined),
+        landscape=landscape,
+        evaluations=evaluations,
+    )
+
+
+def _tuple3(p: NDArray | Sequence[float]) -> tuple[float, float, float]:
+    return (float(p[0]), float(p[1]), float(p[2]))
+
+
+class _ResidualCriterion:
+    """R(p) of stage 2: regularized least-squares misfit, summed over channels."""
+
+    def __init__(self, setup: Setup, y: NDArray, mu: float, difference: bool) -> None:
+        self.setup = setup
+        self.model = TransportModel(setup)
+        yr = block_resize(y, setup.wall.shape).reshape(-1, y.shape[2])
+        self.dv = VerticalDifference(setup.wall.shape) if difference else None
+        self.d = self.dv.apply_rows(yr) if self.dv is not None else yr
+        self.dd = np.maximum((self.d**2).sum(axis=0), 1e-300)
+        rows, cols = setup.scene.shape
+        g = gradient(np.eye(setup.scene.size).reshape(rows, cols, -1)).reshape(-1, rows * cols)
+        self.penalty = mu * (g.T @ g)
+        self.evaluations = 0
+
+    def values(self, positions: NDArray) -> NDArray[np.float64]:
+        out = np.full(len(positions), np.inf)
+        ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
+        for start in range(0, len(ok), 8):
+            idx = ok[start : start + 8]
+            for i, a in zip(idx, self.model.matrices(positions[idx]), strict=True):
+                out[i] = self._value(a.astype(np.float64))
+        self.evaluations += len(ok)
+        return out
+
+    def _value(self, a: NDArray) -> float:
+        b = self.dv.apply_rows(a) if self.dv is not None else a
+        gram = b.T @ b
+        s2 = float(
+            scipy.linalg.eigh(gram, eigvals_only=True, subset_by_index=[gram.shape[0] - 1] * 2)[0]
+        )
+        h = b.T @ self.d / np.sqrt(s2)
+        lhs = gram / s2 + self.penalty
+        sol = scipy.linalg.solve(lhs, h, assume_a="pos")
+        fit = np.einsum("nc,nc->c", h, sol)
+        return float(np.sum((self.dd - fit) / self.dd))
+
+
+def polish_position(
+    setup: Setup,
+    measurement: NDArray,
+    start: NDArray | Sequence[float],
+    *,
+    schedule: SearchSchedule | None = None,
+    progress: ProgressFn | None = None,
+) -> tuple[NDArray, list[dict], int]:
+    """Stage 2: coordinate search of R(p) around ``start`` (see module docstring).
+
+    Returns the position, the trace of residuals along each searched axis and
+    the number of transport evaluations.
+    """
+    schedule = schedule or SearchSchedule()
+    crit = _ResidualCriterion(setup, measurement, schedule.polish_mu, schedule.difference)
+    box = (setup.search.x, setup.search.y, setup.search.z)
+    current = np.asarray(start, dtype=np.float64).copy()
+    trace = []
+    total = sum(len(order) for _, _, order in schedule.polish_rounds)
+    step = 0
+    for r, (spans, points, order) in enumerate(schedule.polish_rounds):
+        for axis_name in order:
+            axis = AXES[axis_name]
+            cands = _axis_candidates(current, axis, spans[axis], points, box)
+            vals = crit.values(cands)
+            if np.isfinite(vals).any():
+                current[axis] = _parabolic_minimum(cands[:, axis], vals)
+            trace.append(
+                {
+                    "round": r,
+                    "axis": axis_name,
+                    "values": cands[:, axis].tolist(),
+                    "residual": np.where(np.isfinite(vals), vals, np.nan).tolist(),
+                }
+            )
+            step += 1
+            if progress is not None:
+                progress("polish", step / total)
+    return current, trace, crit.evaluations
+
+
+def _parabolic_minimum(x: NDArray, f: NDArray) -> float:
+    """Minimizer of a parabola through the best sample and its neighbours."""
+    i = int(np.nanargmin(np.where(np.isfinite(f), f, np.nan)))
+    if i == 0 or i == len(x) - 1 or not np.isfinite(f[i - 1]) or not np.isfinite(f[i + 1]):
+        return float(x[i])
+    x0, x1, x2 = x[i - 1], x[i], x[i + 1]
+    f0, f1, f2 = f[i - 1], f[i], f[i + 1]
+    denom = (x0 - x1) * (x0 - x2) * (x1 - x2)
+    a = (x2 * (f1 - f0) + x1 * (f0 - f2) + x0 * (f2 - f1)) / denom
+    b = (x2**2 * (f0 - f1) + x1**2 * (f2 - f0) + x0**2 * (f1 - f2)) / denom
+    if a <= 0:
+        return float(x1)
+    return float(np.clip(-b / (2 * a), x0, x2))

@@ -1,0 +1,157 @@
+"""One job, end to end: measurement + setup → occluder estimate → hidden scene.
+
+:func:`run_job` is the single way a job runs; the command line, the
+service's workers and any batch backend call it. It does no file I/O: the
+caller ingests the capture (:mod:`periscope.engine.ingest`) and writes the
+result (:mod:`periscope.engine.report`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from periscope.engine.ensemble import reconstruct_ensemble
+from periscope.engine.errors import InputError
+from periscope.engine.localize import OccluderEstimate, SearchSchedule, localize_occluder
+from periscope.engine.measurement import Measurement
+from periscope.engine.reconstruct import NormalSystem, Reconstruction, reconstruct_scene
+from periscope.engine.setup import Setup, check_occluder_position
+from periscope.engine.transport import TransportModel
+
+ProgressFn = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class JobOptions:
+    """What to do with a capture.
+
+    Attributes
+    ----------
+    localize : bool
+        Estimate the occluder position (else use ``occluder``, or the setup's).
+    occluder : (x, y, z) or None
+        A known anchor position, metres.
+    ensemble : bool
+        Use the 49-position ensemble (equation 8).
+    lam : float or None
+        λ for every channel; automatic when None.
+    schedule : SearchSchedule
+        The localization search.
+    """
+
+    localize: bool = True
+    occluder: tuple[float, float, float] | None = None
+    ensemble: bool = False
+    lam: float | None = None
+    schedule: SearchSchedule = field(default_factory=SearchSchedule)
+
+
+@dataclass(frozen=True)
+class JobResult:
+    """Everything a job produced (see :mod:`periscope.engine.report`)."""
+
+    setup: Setup
+    measurement: Measurement
+    position: tuple[float, float, float]
+    estimate: OccluderEstimate | None
+    reconstruction: Reconstruction
+    model_fit: NDArray[np.float64]
+    timings: dict[str, float]
+
+
+def model_fit(a: NDArray, image: NDArray, y: NDArray) -> NDArray[np.float64]:
+    """Â f̂ plus the per-column offset the vertical difference cannot see."""
+    rows, cols = y.shape[:2]
+    fit = (a @ image.reshape(-1, 3)).reshape(rows, cols, 3)
+    offset = (y - fit).mean(axis=0, keepdims=True)
+    return fit + offset
+
+
+def run_job(
+    setup: Setup,
+    measurement: Measurement,
+    options: JobOptions | None = None,
+    *,
+    progress: ProgressFn | None = None,
+) -> JobResult:
+    """Localize (unless the position is known) and reconstruct.
+
+    Parameters
+    ----------
+    setup : Setup
+    measurement : Measurement
+        At the setup's wall grid.
+    options : JobOptions, optional
+    progress : callable, optional
+        ``progress(stage, fraction)``; stages "localize", "reconstruct".
+    """
+    options = options or JobOptions()
+    report = progress or (lambda stage, fraction: None)
+    if measurement.shape != setup.wall.shape:
+        raise InputError(
+            f"measurement grid {measurement.shape} does not match the setup's {setup.wall.shape}"
+        )
+    timings: dict[str, float] = {}
+    estimate: OccluderEstimate | None = None
+    t0 = time.perf_counter()
+    if options.occluder is not None:
+        position = options.occluder
+    elif options.localize:
+        estimate = localize_occluder(
+            setup,
+            measurement.data,
+            schedule=options.schedule,
+            progress=lambda stage, f: report(f"localize:{stage}", f),
+        )
+        position = estimate.position
+        timings["localize"] = time.perf_counter() - t0
+    elif setup.occluder.position is not None:
+        position = setup.occluder.position
+    else:
+        raise InputError("no occluder position: localize, or give one")
+    check_occluder_position(setup, position)
+
+    t1 = time.perf_counter()
+    report("reconstruct", 0.0)
+    a = TransportModel(setup).matrix(position).astype(np.float64)
+    timings["transport"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    if options.ensemble:
+        rec = reconstruct_ensemble(
+            setup,
+            measurement.data,
+            position,
+            lam=options.lam,
+            progress=lambda f: report("reconstruct", f),
+        )
+    else:
+        system = NormalSystem.build(a, setup.wall.shape)
+        rec = reconstruct_scene(
+            system, measurement.data, scene_shape=setup.scene.shape, lam=options.lam
+        )
+    if measurement.channel_gains is not None:
+        gains = np.asarray(measurement.channel_gains, dtype=np.float64)
+        rec = Reconstruction(rec.image * gains, rec.lam, rec.diagnostics)
+    timings["reconstruct"] = time.perf_counter() - t2
+    report("reconstruct", 1.0)
+    fit = model_fit(
+        a,
+        rec.image
+        if measurement.channel_gains is None
+        else rec.image / np.asarray(measurement.channel_gains),
+        measurement.data,
+    )
+    timings["total"] = time.perf_counter() - t0
+    return JobResult(
+        setup=setup,
+        measurement=measurement,
+        position=(float(position[0]), float(position[1]), float(position[2])),
+        estimate=estimate,
+        reconstruction=rec,
+        model_fit=fit,
+        timings=timings,
+    )

@@ -1,0 +1,306 @@
+"""Hidden-scene reconstruction: equations 3–8 of the paper, with λ chosen automatically.
+
+Per colour channel c, with B = D_v Â / σ₁ and d = D_v y_c / (σ₁ s_c),
+
+.. math::
+
+    \\hat g_c = \\arg\\min_{g \\ge 0} \\lVert B g - d \\rVert^2 + \\lambda_c\\,\\mathrm{TV}(g),
+    \\qquad \\hat f_c = s_c \\hat g_c
+
+where D_v is the vertical difference (equation 7; background cancellation,
+optional), σ₁ the largest singular value of D_vÂ and s_c the brightness of a
+uniform scene giving the channel's mean wall irradiance, so that λ is
+dimensionless and comparable across channels and exposures.
+
+λ rule (``choose_lambda``): a discrepancy principle measured from the fit's
+floor. Model mismatch on real photos keeps the residual far above the photon
+noise, so a discrepancy target computed from the photon noise alone is
+unreachable (and picks the smallest λ). Instead the noise variance is
+estimated from the data by the residual of the unregularized least-squares
+fit, σ̂² = R_LS / (M − N) (unbiased under the linear model; it absorbs what
+the model cannot explain), and λ is the largest value of a logarithmic
+sweep whose residual stays within R(λ) ≤ R_floor + α·N·σ̂², R_floor the
+smallest residual the constrained solver reaches on the sweep: the fit may
+give back a fraction α of the N degrees of freedom it used. α = 0.1 was
+calibrated on simulations with a finer model than the inversion's
+(``periscope bench pipeline`` reports the auto-λ PSNR beside the best of a
+sweep).
+
+Colour balance: A is the same for the three channels, so f̂_c are in the
+channel's own radiometric units; a capture's white-balance gains (from raw
+metadata, when present) are applied to the result, and the display image
+(``to_display``) is scaled jointly over channels so that colour ratios are
+kept; no hand-tuned gains.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from periscope.engine.errors import InputError
+from periscope.engine.operators import VerticalDifference
+from periscope.engine.tv import solve_tv_normal
+
+#: λ values of the automatic sweep (dimensionless, see module docstring).
+LAMBDA_GRID = np.logspace(-7, -1, 19)
+
+
+@dataclass(frozen=True)
+class NormalSystem:
+    """The normalized normal equations of Â, shared by the colour channels.
+
+    ``gram`` = BᵀB with B = D_vÂ/σ₁ (or Â/σ₁ without differencing); its
+    eigendecomposition gives the exact least-squares residual.
+    """
+
+    transport: NDArray[np.float64]
+    wall_shape: tuple[int, int]
+    difference: bool
+    gram: NDArray[np.float64]
+    sigma1: float
+    eigvals: NDArray[np.float64]
+    eigvecs: NDArray[np.float64]
+    mean_column_sum: float
+
+    @classmethod
+    def build(
+        cls, a: NDArray, wall_shape: tuple[int, int], *, difference: bool = True
+    ) -> NormalSystem:
+        """Form BᵀB from Â (M, N) measured on ``wall_shape``."""
+        a = np.asarray(a, dtype=np.float64)
+        b = VerticalDifference(wall_shape).apply_rows(a) if difference else a
+        gram = b.T @ b
+        w, v = np.linalg.eigh(gram)
+        sigma1 = float(np.sqrt(max(w[-1], 1e-300)))
+        return cls(
+            a,
+            (int(wall_shape[0]), int(wall_shape[1])),
+            difference,
+            gram / sigma1**2,
+            sigma1,
+            w / sigma1**2,
+            v,
+            float(a.sum(axis=1).mean()),
+        )
+
+    @property
+    def m(self) -> int:
+        """Number of (differenced) measurements."""
+        rows, cols = self.wall_shape
+        return (rows - 1) * cols if self.difference else rows * cols
+
+    @property
+    def n(self) -> int:
+        """Number of scene pixels."""
+        return int(self.gram.shape[0])
+
+    def channel(self, y: NDArray) -> ChannelData:
+        """Normalized right-hand side of one channel's measurement image."""
+        yv = np.asarray(y, dtype=np.float64).ravel()
+        d = VerticalDifference(self.wall_shape).matvec(yv) if self.difference else yv
+        scale = yv.mean() / self.mean_column_sum if self.mean_column_sum > 0 else 1.0
+        scale = float(max(scale, 1e-30))
+        norm = self.sigma1 * scale
+        rhs = (
+            self.transport.T @ VerticalDifference(self.wall_shape).rmatvec(d)
+            if self.difference
+            else self.transport.T @ d
+        ) / (self.sigma1 * norm)
+        return ChannelData(rhs, float(d @ d) / norm**2, scale)
+
+    def residual(self, g: NDArray, data: ChannelData) -> float:
+        """‖B g − d‖² = gᵀGg − 2hᵀg + dᵀd for one channel."""
+        g = g.ravel()
+        return float(max(g @ (self.gram @ g) - 2.0 * data.rhs @ g + data.dd, 0.0))
+
+    def least_squares(self, data: ChannelData, *, rcond: float = 1e-10) -> tuple[NDArray, float]:
+        """The unregularized least-squares solution (pseudo-inverse) and its residual."""
+        keep = self.eigvals > rcond * self.eigvals[-1]
+        coef = self.eigvecs[:, keep].T @ data.rhs
+        g = self.eigvecs[:, keep] @ (coef / self.eigvals[keep])
+        return g, float(max(data.dd - np.sum(coef**2 / self.eigvals[keep]), 0.0))
+
+
+@dataclass(frozen=True)
+class ChannelData:
+    """One channel's normalized data: h = Bᵀd, dᵀd and the brightness scale s_c."""
+
+    rhs: NDArray[np.float64]
+    dd: float
+    scale: float
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """A reconstructed hidden scene.
+
+    Attributes
+    ----------
+    image : ndarray, (rows, cols, 3)
+        Linear radiance, non-negative, scene-image orientation.
+    lam : list of float
+        λ per channel (dimensionless).
+    diagnostics : dict
+        Per channel: relative residual, σ̂, iterations, the λ sweep.
+    """
+
+    image: NDArray[np.float64]
+    lam: list[float]
+    diagnostics: dict = field(default_factory=dict)
+
+
+def choose_lambda(
+    system: NormalSystem,
+    data: Sequence[ChannelData],
+    shape: tuple[int, int],
+    *,
+    grid: Sequence[float] = tuple(LAMBDA_GRID),
+    alpha: float = 0.1,
+    nonneg: bool = True,
+    max_iter: int = 300,
+) -> tuple[list[float], NDArray, list[dict]]:
+    """The automatic λ per channel (see module docstring) and its solutions.
+
+    All (channel, λ) problems of the sweep are solved as one batch.
+
+    Returns
+    -------
+    lams : list of float, one per channel
+    images : ndarray (rows, cols, channels), normalized solutions at those λ
+    info : list of dict per channel: the sweep's λ, residuals, target
+    """
+    grid_arr = np.asarray(sorted(grid), dtype=np.float64)
+    nl, nc = grid_arr.size, len(data)
+    rhs = np.repeat(np.stack([d.rhs for d in data], axis=1), nl, axis=1)  # (N, nc*nl)
+    lam = np.tile(grid_arr, nc)
+    start = np.maximum(rhs.sum(axis=0) / system.gram.sum(), 0.0)
+    x0 = np.broadcast_to(start, rhs.shape)
+    result = solve_tv_normal(
+        system.gram,
+        rhs,
+        lam,
+        shape,
+        lipschitz=2.0,
+        x0=x0,
+        nonneg=nonneg,
+        max_iter=max_iter,
+        tol=1e-4,
+    )
+    images = result.images.reshape(*shape, nc, nl)
+    lams, picks, infos = [], [], []
+    for c, d in enumerate(data):
+        res = np.array([system.residual(images[:, :, c, i], d) for i in range(nl)])
+        _, r_ls = system.least_squares(d)
+        sigma2 = r_ls / max(system.m - system.n, 1)
+        target = float(res.min()) + alpha * system.n * sigma2
+        ok = np.nonzero(res <= target)[0]
+        i = int(ok[-1]) if ok.size else int(np.argmin(res))
+        lams.append(float(grid_arr[i]))
+        picks.append(images[:, :, c, i])
+        infos.append(
+            {
+                "lambda": grid_arr.tolist(),
+                "residual": res.tolist(),
+                "least_squares_residual": r_ls,
+                "target": float(target),
+            }
+        )
+    return lams, np.stack(picks, axis=-1), infos
+
+
+def reconstruct_scene(
+    a: NDArray | NormalSystem,
+    y: NDArray,
+    *,
+    scene_shape: tuple[int, int],
+    lam: float | Sequence[float] | None = None,
+    difference: bool = True,
+    nonneg: bool = True,
+    channel_gains: Sequence[float] | None = None,
+    max_iter: int = 500,
+) -> Reconstruction:
+    """Reconstruct the hidden scene from a measurement (equations 3–7).
+
+    Solves, per channel, min_{f ≥ 0} ‖D_v(Â f − y)‖² + λ TV(f) in the
+    normalized form of the module docstring.
+
+    Parameters
+    ----------
+    a : ndarray (M, N) or NormalSystem
+        Â = A(p̂_o), or its prepared normal system (reused across frames).
+    y : ndarray, (rows, cols, 3)
+        Measurement at the wall grid.
+    scene_shape : (rows, cols)
+    lam : float or three floats, optional
+        λ (dimensionless); chosen automatically when omitted.
+    difference : bool
+        Vertical-difference background cancellation (default, equation 7).
+    nonneg : bool
+        Constrain f ≥ 0.
+    channel_gains : three floats, optional
+        White-balance gains applied to the result (e.g. from raw metadata).
+    """
+    y = np.asarray(y, dtype=np.float64)
+    if y.ndim != 3 or y.shape[2] != 3:
+        raise InputError(f"measurement must be (rows, cols, 3), got {y.shape}")
+    wall_shape = (y.shape[0], y.shape[1])
+    if isinstance(a, NormalSystem):
+        system = a
+    else:
+        if a.shape != (wall_shape[0] * wall_shape[1], scene_shape[0] * scene_shape[1]):
+            raise InputError(f"transport matrix {a.shape} does not match measurement {y.shape}")
+        system = NormalSystem.build(a, wall_shape, difference=difference)
+    data = [system.channel(y[:, :, c]) for c in range(3)]
+    infos: list[dict] = [{}, {}, {}]
+    if lam is None:
+        lams, g0, infos = choose_lambda(system, data, scene_shape, nonneg=nonneg)
+        x0 = g0.reshape(-1, 3)
+    else:
+        lams = [float(lam)] * 3 if np.ndim(lam) == 0 else [float(v) for v in lam]  # type: ignore[arg-type, union-attr]
+        if len(lams) != 3 or any(not np.isfinite(v) or v < 0 for v in lams):
+            raise InputError("lambda must be one or three non-negative numbers")
+        x0 = np.maximum(np.stack([system.least_squares(d)[0] for d in data], axis=1), 0.0)
+    rhs = np.stack([d.rhs for d in data], axis=1)
+    result = solve_tv_normal(
+        system.gram,
+        rhs,
+        np.asarray(lams),
+        scene_shape,
+        lipschitz=2.0,
+        x0=x0,
+        nonneg=nonneg,
+        max_iter=max_iter,
+        tol=1e-6,
+    )
+    image = np.zeros((*scene_shape, 3))
+    channels = []
+    for c, d in enumerate(data):
+        g = result.images[:, :, c]
+        image[:, :, c] = d.scale * g
+        _, r_ls = system.least_squares(d)
+        channels.append(
+            {
+                "lambda": lams[c],
+                "relative_residual": float(np.sqrt(system.residual(g, d) / max(d.dd, 1e-300))),
+                "noise_estimate": float(
+                    d.scale * system.sigma1 * np.sqrt(r_ls / max(system.m - system.n, 1))
+                ),
+                "sweep": infos[c],
+            }
+        )
+    if channel_gains is not None:
+        image *= np.asarray(channel_gains, dtype=np.float64)[None, None, :]
+    diag = {"channels": channels, "iterations": result.iterations, "converged": result.converged}
+    return Reconstruction(np.maximum(image, 0.0), lams, diag)
+
+
+def to_display(image: NDArray, *, percentile: float = 99.5) -> NDArray[np.uint8]:
+    """8-bit sRGB for display: one scale for all channels (colour ratios kept)."""
+    img = np.maximum(np.asarray(image, dtype=np.float64), 0.0)
+    top = np.percentile(img, percentile)
+    img = np.clip(img / top, 0.0, 1.0) if top > 0 else img
+    srgb = np.where(img <= 0.0031308, 12.92 * img, 1.055 * img ** (1 / 2.4) - 0.055)
+    return np.round(255 * srgb).astype(np.uint8)

@@ -1,0 +1,117 @@
+"""``periscope reconstruct`` and ``periscope run``: the hidden scene from a capture."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from periscope.cli._common import (
+    add_device_argument,
+    add_setup_argument,
+    apply_device,
+    parse_xyz,
+    setup_from_args,
+)
+from periscope.cli._job import add_search_arguments, progress_bar
+from periscope.engine.errors import InputError
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("capture", help="capture file (.npy, (rows, cols, 3))")
+    add_setup_argument(p)
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="DIR",
+        help="output folder (result.json, scene.npy, scene.png, report.png)",
+    )
+    p.add_argument(
+        "--ensemble",
+        action="store_true",
+        help="49-position ensemble with trimmed-mean combination (equation 8)",
+    )
+    p.add_argument(
+        "--lambda",
+        dest="lam",
+        type=float,
+        default=None,
+        metavar="L",
+        help="TV weight (dimensionless); chosen automatically when omitted",
+    )
+    add_device_argument(p)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "reconstruct",
+        help="reconstruct the hidden scene for a known occluder position",
+        description="Reconstruct the hidden scene by TV-regularized, non-negative least "
+        "squares on vertically differenced data (FISTA), per colour channel.",
+    )
+    _common(p)
+    p.add_argument(
+        "--occluder",
+        metavar="X,Y,Z",
+        help="anchor position in metres (default: the setup's position)",
+    )
+    p.set_defaults(func=run_reconstruct)
+    r = sub.add_parser(
+        "run",
+        help="localize the occluder, then reconstruct the hidden scene",
+        description="The whole job: localize the occluder, then reconstruct the scene.",
+    )
+    _common(r)
+    add_search_arguments(r)
+    r.set_defaults(func=run_full)
+
+
+def _execute(args: argparse.Namespace, *, localize: bool) -> int:
+    from periscope.engine.ingest import load_capture
+    from periscope.engine.localize import SearchSchedule
+    from periscope.engine.pipeline import JobOptions, run_job
+    from periscope.engine.report import write_result
+
+    setup = setup_from_args(args)
+    measurement = load_capture(args.capture, setup)
+    if args.lam is not None and not args.lam >= 0:
+        raise InputError("--lambda must be a non-negative number")
+    occluder = None
+    if not localize:
+        if getattr(args, "occluder", None):
+            occluder = parse_xyz(args.occluder)
+        elif setup.occluder.position is not None:
+            occluder = setup.occluder.position
+        else:
+            raise InputError("no occluder position: pass --occluder x,y,z or use 'periscope run'")
+    schedule = SearchSchedule(
+        polish=not getattr(args, "no_polish", False), combine=getattr(args, "combine", "mean")
+    )
+    options = JobOptions(
+        localize=localize,
+        occluder=occluder,
+        ensemble=args.ensemble,
+        lam=args.lam,
+        schedule=schedule,
+    )
+    apply_device(args)
+    update, close = progress_bar("run" if localize else "reconstruct")
+    try:
+        result = run_job(setup, measurement, options, progress=update)
+    finally:
+        close()
+    summary = write_result(result, args.out)
+    x, y, z = result.position
+    print(
+        f"occluder at ({x:.4f}, {y:.4f}, {z:.4f}) m; lambda {summary['lambda']}; "
+        f"wrote {args.out}/result.json, scene.npy, scene.png, report.png"
+    )
+    return 0
+
+
+def run_reconstruct(args: argparse.Namespace) -> int:
+    return _execute(args, localize=False)
+
+
+def run_full(args: argparse.Namespace) -> int:
+    return _execute(args, localize=True)
