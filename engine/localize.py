@@ -1,8 +1,9 @@
 """Occluder localization: the subspace search of equation 2, then a model-fit polish.
 
 Stage 1 — subspace score (the paper's equation 2, the supplement's
-Algorithm 1). For a candidate anchor p, with B(p) = D_v A(p) (the vertical
-difference removes smooth room light, equation 7) and d = D_v y,
+Algorithm 1). For a candidate anchor p, with B(p) = P D_v A(p) and d = P D_v y (the vertical
+difference removes room light constant along columns, equation 7; P removes
+the plane it leaves of a light sloping in z),
 
 .. math::
 
@@ -43,7 +44,8 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
-from periscope.engine.operators import VerticalDifference, gradient
+from periscope.engine.operators import gradient
+from periscope.engine.reconstruct import background_model
 from periscope.engine.setup import Setup
 from periscope.engine.transport import TransportModel
 
@@ -168,11 +170,8 @@ class _Scorer:
         self.model = TransportModel(setup)
         self.schedule = schedule
         yr = block_resize(y, setup.wall.shape).reshape(-1, y.shape[2])
-        if schedule.difference:
-            self.dv: VerticalDifference | None = VerticalDifference(setup.wall.shape)
-            self.d = self.dv.apply_rows(yr)
-        else:
-            self.dv, self.d = None, yr
+        self.difference = schedule.difference
+        self.d = background_model(yr, setup.wall.shape, difference=self.difference)
         self.d_norm2 = np.maximum((self.d**2).sum(axis=0), 1e-300)
         self.evaluations = 0
 
@@ -189,7 +188,7 @@ class _Scorer:
         return out
 
     def _score(self, a: NDArray, kappa: float) -> NDArray:
-        b = self.dv.apply_rows(a) if self.dv is not None else a
+        b = background_model(a, self.setup.wall.shape, difference=self.difference)
         gram = b.T @ b
         n = gram.shape[0]
         k = min(self.schedule.max_rank, n)
@@ -323,8 +322,8 @@ class _ResidualCriterion:
         self.setup = setup
         self.model = TransportModel(setup)
         yr = block_resize(y, setup.wall.shape).reshape(-1, y.shape[2])
-        self.dv = VerticalDifference(setup.wall.shape) if difference else None
-        self.d = self.dv.apply_rows(yr) if self.dv is not None else yr
+        self.difference = difference
+        self.d = background_model(yr, setup.wall.shape, difference=difference)
         self.dd = np.maximum((self.d**2).sum(axis=0), 1e-300)
         rows, cols = setup.scene.shape
         g = gradient(np.eye(setup.scene.size).reshape(rows, cols, -1)).reshape(-1, rows * cols)
@@ -342,7 +341,7 @@ class _ResidualCriterion:
         return out
 
     def _value(self, a: NDArray) -> float:
-        b = self.dv.apply_rows(a) if self.dv is not None else a
+        b = background_model(a, self.setup.wall.shape, difference=self.difference)
         gram = b.T @ b
         s2 = float(
             scipy.linalg.eigh(gram, eigvals_only=True, subset_by_index=[gram.shape[0] - 1] * 2)[0]

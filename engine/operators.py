@@ -9,6 +9,8 @@ each of them.
 * :class:`VerticalDifference` — D_v, the paper's background cancellation
   (equation 7): (D_v y)[r, c] = y[r + 1, c] − y[r, c] on the measurement
   image, shape ((rows − 1)·cols) × (rows·cols).
+* :class:`BackgroundProjector` — P = I − QQᵀ, removing a smooth background
+  that survives the vertical difference (a room light sloping in z).
 * :class:`Gradient2D` — forward differences of a scene image with Neumann
   boundaries (the discrete gradient of isotropic TV), shape (2·N) × N.
 """
@@ -65,6 +67,40 @@ class VerticalDifference(LinearOperator):
         rows, cols = self.image_shape
         img = a.reshape(rows, cols, -1)
         return (img[1:] - img[:-1]).reshape((rows - 1) * cols, -1)
+
+
+class BackgroundProjector(LinearOperator):
+    """Orthogonal projector removing a low-order background from differenced data.
+
+    The vertical difference cancels any background that is constant along
+    each column. What it leaves of a smooth room light b(x, z) = b₀(x) +
+    z·(β₀ + β₁x) + β₂z² is, on the differenced grid, a plane c₀ + c₁u + c₂v
+    (u, v the column and row coordinates). This operator is P = I − QQᵀ with
+    Q an orthonormal basis of {1, u, v} on the differenced grid (or on the
+    plain grid when ``differenced`` is False, where it removes a plane).
+
+    Parameters
+    ----------
+    shape : (rows, cols)
+        Grid of the data the projector acts on.
+    """
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        rows, cols = int(shape[0]), int(shape[1])
+        v, u = np.meshgrid(np.linspace(-1, 1, rows), np.linspace(-1, 1, cols), indexing="ij")
+        basis = np.stack([np.ones(rows * cols), u.ravel(), v.ravel()], axis=1)
+        self.basis, _ = np.linalg.qr(basis)
+        super().__init__(dtype=np.float64, shape=(rows * cols, rows * cols))
+
+    def _matvec(self, x: NDArray) -> NDArray:
+        return x - self.basis @ (self.basis.T @ x)
+
+    def _rmatvec(self, y: NDArray) -> NDArray:
+        return self._matvec(y)
+
+    def apply_rows(self, a: NDArray) -> NDArray:
+        """P applied to every column of a matrix: a − Q(Qᵀa)."""
+        return a - self.basis @ (self.basis.T @ a)
 
 
 class Gradient2D(LinearOperator):

@@ -1,6 +1,6 @@
 """Hidden-scene reconstruction: equations 3–8 of the paper, with λ chosen automatically.
 
-Per colour channel c, with B = D_v Â / σ₁ and d = D_v y_c / (σ₁ s_c),
+Per colour channel c, with B = P D_v Â / σ₁ and d = P D_v y_c / (σ₁ s_c),
 
 .. math::
 
@@ -8,7 +8,9 @@ Per colour channel c, with B = D_v Â / σ₁ and d = D_v y_c / (σ₁ s_c),
     \\qquad \\hat f_c = s_c \\hat g_c
 
 where D_v is the vertical difference (equation 7; background cancellation,
-optional), σ₁ the largest singular value of D_vÂ and s_c the brightness of a
+optional), P the projector removing the plane that D_v leaves of a smooth
+room light sloping in z (:class:`~periscope.engine.operators.BackgroundProjector`),
+σ₁ the largest singular value of P D_vÂ and s_c the brightness of a
 uniform scene giving the channel's mean wall irradiance, so that λ is
 dimensionless and comparable across channels and exposures.
 
@@ -41,11 +43,25 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
-from periscope.engine.operators import VerticalDifference
+from periscope.engine.operators import BackgroundProjector, VerticalDifference
 from periscope.engine.tv import solve_tv_normal
 
 #: λ values of the automatic sweep (dimensionless, see module docstring).
 LAMBDA_GRID = np.logspace(-7, -1, 19)
+
+
+def background_model(a: NDArray, wall_shape: tuple[int, int], *, difference: bool) -> NDArray:
+    """P D_v applied to the columns of ``a`` (M, k): what the solver fits.
+
+    With ``difference`` the vertical difference of equation 7 followed by
+    the projector removing the plane it leaves of a smooth room light;
+    without, only the projector removing a plane.
+    """
+    rows, cols = wall_shape
+    if difference:
+        a = VerticalDifference(wall_shape).apply_rows(a)
+        rows -= 1
+    return BackgroundProjector((rows, cols)).apply_rows(a)
 
 
 @dataclass(frozen=True)
@@ -69,9 +85,13 @@ class NormalSystem:
     def build(
         cls, a: NDArray, wall_shape: tuple[int, int], *, difference: bool = True
     ) -> NormalSystem:
-        """Form BᵀB from Â (M, N) measured on ``wall_shape``."""
+        """Form BᵀB from Â (M, N) measured on ``wall_shape``.
+
+        B = P D_v Â / σ₁, P the :class:`BackgroundProjector` of the
+        differenced grid (the background the difference leaves, a plane).
+        """
         a = np.asarray(a, dtype=np.float64)
-        b = VerticalDifference(wall_shape).apply_rows(a) if difference else a
+        b = background_model(a, wall_shape, difference=difference)
         gram = b.T @ b
         w, v = np.linalg.eigh(gram)
         sigma1 = float(np.sqrt(max(w[-1], 1e-300)))
@@ -100,16 +120,15 @@ class NormalSystem:
     def channel(self, y: NDArray) -> ChannelData:
         """Normalized right-hand side of one channel's measurement image."""
         yv = np.asarray(y, dtype=np.float64).ravel()
-        d = VerticalDifference(self.wall_shape).matvec(yv) if self.difference else yv
+        d = background_model(yv[:, None], self.wall_shape, difference=self.difference)[:, 0]
         scale = yv.mean() / self.mean_column_sum if self.mean_column_sum > 0 else 1.0
         scale = float(max(scale, 1e-30))
         norm = self.sigma1 * scale
-        rhs = (
-            self.transport.T @ VerticalDifference(self.wall_shape).rmatvec(d)
-            if self.difference
-            else self.transport.T @ d
-        ) / (self.sigma1 * norm)
-        return ChannelData(rhs, float(d @ d) / norm**2, scale)
+        # Bᵀd = Âᵀ D_vᵀ P d and P d = d, so B itself is not needed here
+        back = VerticalDifference(self.wall_shape).rmatvec(d) if self.difference else d
+        return ChannelData(
+            (self.transport.T @ back) / (self.sigma1 * norm), float(d @ d) / norm**2, scale
+        )
 
     def residual(self, g: NDArray, data: ChannelData) -> float:
         """‖B g − d‖² = gᵀGg − 2hᵀg + dᵀd for one channel."""
