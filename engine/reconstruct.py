@@ -14,19 +14,22 @@ room light sloping in z (:class:`~periscope.engine.operators.BackgroundProjector
 uniform scene giving the channel's mean wall irradiance, so that λ is
 dimensionless and comparable across channels and exposures.
 
-λ rule (``choose_lambda``): a discrepancy principle measured from the fit's
-floor. Model mismatch on real photos keeps the residual far above the photon
-noise, so a discrepancy target computed from the photon noise alone is
-unreachable (and picks the smallest λ). Instead the noise variance is
-estimated from the data by the residual of the unregularized least-squares
-fit, σ̂² = R_LS / (M − N) (unbiased under the linear model; it absorbs what
-the model cannot explain), and λ is the largest value of a logarithmic
-sweep whose residual stays within R(λ) ≤ R_floor + α·N·σ̂², R_floor the
-smallest residual the constrained solver reaches on the sweep: the fit may
-give back a fraction α of the N degrees of freedom it used. α = 0.1 was
-calibrated on simulations with a finer model than the inversion's
-(``periscope bench pipeline`` reports the auto-λ PSNR beside the best of a
-sweep).
+λ rule (``choose_lambda``): a discrepancy principle with the noise measured
+from the data. Model mismatch on real photos keeps the residual far above
+the photon noise, so a discrepancy target computed from the photon noise
+alone is unreachable (and picks the smallest λ). Instead the noise variance
+is estimated from the data by the residual of the unregularized
+least-squares fit, σ̂² = R_LS / (M − N) (unbiased under the linear model; it
+absorbs whatever the model cannot explain, so mismatch raises the target
+with the floor), and λ is the largest value of a logarithmic sweep whose
+residual satisfies R(λ) ≤ R_LS + α·N·σ̂²: the regularized fit may give back
+a fraction α of the N degrees of freedom the least-squares fit used.
+α = 0.3 was calibrated on simulations with a finer model than the
+inversion's, four scenes, 1e5 and 1e6 photo-electrons (the best-PSNR λ of
+each channel had R/R_LS between 1.016 and 1.053, median 1.022, i.e. α ≈ 0.3);
+``periscope bench pipeline`` reports the auto-λ PSNR beside the best of a
+sweep. The L-curve corner and quasi-optimality were tried on the same data
+and picked λ 1–2 decades off.
 
 Colour balance: A is the same for the three channels, so f̂_c are in the
 channel's own radiometric units; a capture's white-balance gains (from raw
@@ -47,7 +50,7 @@ from periscope.engine.operators import BackgroundProjector, VerticalDifference
 from periscope.engine.tv import solve_tv_normal
 
 #: λ values of the automatic sweep (dimensionless, see module docstring).
-LAMBDA_GRID = np.logspace(-7, -1, 19)
+LAMBDA_GRID = np.logspace(-6, -0.5, 23)
 
 
 def background_model(a: NDArray, wall_shape: tuple[int, int], *, difference: bool) -> NDArray:
@@ -177,7 +180,7 @@ def choose_lambda(
     shape: tuple[int, int],
     *,
     grid: Sequence[float] = tuple(LAMBDA_GRID),
-    alpha: float = 0.1,
+    alpha: float = 0.3,
     nonneg: bool = True,
     max_iter: int = 300,
 ) -> tuple[list[float], NDArray, list[dict]]:
@@ -207,6 +210,7 @@ def choose_lambda(
         nonneg=nonneg,
         max_iter=max_iter,
         tol=1e-4,
+        inner_iter=5,
     )
     images = result.images.reshape(*shape, nc, nl)
     lams, picks, infos = [], [], []
@@ -214,7 +218,7 @@ def choose_lambda(
         res = np.array([system.residual(images[:, :, c, i], d) for i in range(nl)])
         _, r_ls = system.least_squares(d)
         sigma2 = r_ls / max(system.m - system.n, 1)
-        target = float(res.min()) + alpha * system.n * sigma2
+        target = r_ls + alpha * system.n * sigma2
         ok = np.nonzero(res <= target)[0]
         i = int(ok[-1]) if ok.size else int(np.argmin(res))
         lams.append(float(grid_arr[i]))
