@@ -13,11 +13,19 @@ Measurement model, per colour channel c and wall pixel m::
 with b a smooth ambient term ``ambient · mean(A f_c) · (1 + t_x u + t_z v)``
 (u, v ∈ [−1, 1] across the wall: a tilt). y is in the units of A f (the
 peak pixel collects ``photons`` photo-electrons).
+
+Two optional hooks perturb the noiseless signal before the noise is drawn
+(used by :mod:`periscope.engine.mismatch` to simulate model mismatch)::
+
+    s ← s + e(s)        (``extra_signal``: e.g. a weak second bounce)
+    s ← G ⊙ s           (``wall_gain``: e.g. wall albedo, camera vignetting)
+
+Without them the capture is exactly the one above.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,6 +91,8 @@ def simulate_capture(
     model: CaptureModel | None = None,
     seed: int | None = None,
     transport: NDArray | None = None,
+    wall_gain: NDArray | None = None,
+    extra_signal: NDArray | Callable[[NDArray], NDArray] | None = None,
 ) -> NDArray[np.float32]:
     """Render a noisy measurement of ``scene`` with the occluder at ``position``.
 
@@ -98,6 +108,15 @@ def simulate_capture(
         Seed of the noise generator.
     transport : ndarray, optional
         A precomputed fine transport matrix (M, N) to reuse across captures.
+    wall_gain : ndarray, optional
+        Dimensionless gain G, shape (wall_rows, wall_cols) or (wall_rows,
+        wall_cols, 3), multiplying the noiseless signal (ambient included)
+        before the noise is drawn.
+    extra_signal : ndarray or callable, optional
+        A term e added to the noiseless signal (ambient included) before
+        ``wall_gain`` and the noise, in the units of A f: an array of shape
+        (wall_rows, wall_cols, 3), or a function of the signal s (that shape,
+        float64) returning one.
 
     Returns
     -------
@@ -116,6 +135,8 @@ def simulate_capture(
     if model.ambient > 0:
         pattern = ambient_pattern(setup, model.ambient_tilt).reshape(-1, 1)
         signal = signal + model.ambient * signal.mean(axis=0, keepdims=True) * pattern
+    if extra_signal is not None or wall_gain is not None:
+        signal = _perturb(signal.reshape(rows, cols, 3), wall_gain, extra_signal).reshape(-1, 3)
     rng = np.random.default_rng(seed)
     peak = float(signal.max())
     if peak <= 0:
@@ -127,3 +148,28 @@ def simulate_capture(
             electrons += rng.normal(0.0, model.read_noise, size=electrons.shape)
         signal = electrons / gain
     return signal.reshape(rows, cols, 3).astype(np.float32)
+
+
+def _perturb(
+    signal: NDArray,
+    wall_gain: NDArray | None,
+    extra_signal: NDArray | Callable[[NDArray], NDArray] | None,
+) -> NDArray[np.float64]:
+    """s + e(s), then G ⊙ s, on the (rows, cols, 3) noiseless signal."""
+    shape = signal.shape
+    if extra_signal is not None:
+        extra = extra_signal(signal.copy()) if callable(extra_signal) else extra_signal
+        extra = np.asarray(extra, dtype=np.float64)
+        if extra.shape != shape:
+            raise InputError(f"extra_signal has shape {extra.shape}, expected {shape}")
+        signal = signal + extra
+    if wall_gain is not None:
+        gain = np.asarray(wall_gain, dtype=np.float64)
+        if gain.shape == shape[:2]:
+            gain = gain[:, :, None]
+        if gain.shape not in (shape, (*shape[:2], 1)):
+            raise InputError(f"wall_gain has shape {gain.shape}, expected {shape[:2]} or {shape}")
+        signal = signal * gain
+    if not np.all(np.isfinite(signal)):
+        raise InputError("the perturbed signal is not finite")
+    return signal
