@@ -1,9 +1,11 @@
 """``periscope bench``: benchmarks printed as ratios against a baseline.
 
-Each benchmark is a sub-subcommand (``bench transport``; later ones such as
-``bench pipeline`` register next to it in :data:`BENCHMARKS`). The measuring
-lives in :mod:`periscope.engine.bench`; this module parses options, shows
-progress and formats the figures.
+Each benchmark is a sub-subcommand registered in :data:`BENCHMARKS`:
+``bench transport`` (kernel against oracle), ``bench pipeline`` (accuracy,
+time and memory of the whole job) and ``bench mismatch`` (how far simulated
+model mismatch moves the occluder estimate). The measuring lives in
+:mod:`periscope.engine.bench` and :mod:`periscope.engine.bench_pipeline`;
+this module parses options, shows progress and formats the figures.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from periscope.cli._common import (
     add_device_argument,
@@ -81,9 +85,107 @@ def _add_transport(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_transport)
 
 
+def _add_common_job_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--setup",
+        default="nature2019",
+        metavar="S",
+        help="setup TOML file or preset (default: nature2019)",
+    )
+    p.add_argument(
+        "--ambient",
+        type=float,
+        default=0.2,
+        help="ambient light as a fraction of the mean signal (default 0.2)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="noise seed of every capture (default 0)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="a fast look, not the reported figures: 63 x 63 wall grid and 10 instead of 30 "
+        "points per refinement axis of the search",
+    )
+    p.add_argument("--json", type=Path, metavar="OUT", help="also write the figures as JSON")
+    add_device_argument(p)
+
+
+def _add_pipeline(sub: argparse._SubParsersAction) -> None:
+    from periscope.engine.scenes import BUILTIN_SCENES
+
+    p = sub.add_parser(
+        "pipeline",
+        help="localization error, PSNR/SSIM, auto vs swept lambda, time per stage",
+        description="Simulate captures of built-in scenes with the simulator's finer model, "
+        "photon noise and ambient light (no inverse crime), run the whole job on each "
+        "(localize, reconstruct) and print the localization error (cm), PSNR/SSIM of the "
+        "reconstruction at the estimated and at the true position, the automatic lambda "
+        "against the best of a fixed-lambda sweep, seconds per stage and the peak resident "
+        "memory. Default: nature2019 at full size, four scenes at 1e6 and 1e5 "
+        "photo-electrons with 20 %% ambient light (tens of minutes on a few CPU cores).",
+    )
+    p.add_argument(
+        "--scenes",
+        nargs="+",
+        default=list(BUILTIN_SCENES),
+        choices=list(BUILTIN_SCENES),
+        metavar="NAME",
+        help=f"built-in scenes (default: all: {', '.join(BUILTIN_SCENES)})",
+    )
+    p.add_argument(
+        "--photons",
+        nargs="+",
+        type=float,
+        default=[1e6, 1e5],
+        metavar="P",
+        help="photo-electrons at the brightest pixel (default: 1e6 1e5)",
+    )
+    _add_common_job_options(p)
+    p.set_defaults(func=run_pipeline)
+
+
+def _add_mismatch(sub: argparse._SubParsersAction) -> None:
+    from periscope.engine.mismatch import MISMATCHES
+    from periscope.engine.scenes import BUILTIN_SCENES
+
+    p = sub.add_parser(
+        "mismatch",
+        help="how far simulated model mismatch moves the occluder estimate",
+        description="Simulate captures with each model mismatch (fall-off exponent 18, "
+        "rounded plate corner, thicker stand, tilted plate, wall albedo, vignetting, a "
+        "second bounce; and none), invert each with the nominal setup and print where the "
+        "estimate lands, how far it moves from the no-mismatch estimate and from the truth "
+        "(cm, per axis) and the reconstruction's PSNR. Kinds: "
+        + "; ".join(f"{k}: {v}" for k, v in MISMATCHES.items()).replace("%", "%%"),
+    )
+    p.add_argument(
+        "--kinds",
+        nargs="+",
+        default=list(MISMATCHES),
+        choices=list(MISMATCHES),
+        metavar="KIND",
+        help="mismatch kinds (default: all; 'none' always runs first)",
+    )
+    p.add_argument(
+        "--scene",
+        default="mushroom",
+        choices=list(BUILTIN_SCENES),
+        help="built-in scene (default mushroom)",
+    )
+    p.add_argument(
+        "--photons",
+        type=float,
+        default=1e6,
+        help="photo-electrons at the brightest pixel (default 1e6)",
+    )
+    _add_common_job_options(p)
+    p.set_defaults(func=run_mismatch)
+
+
 #: name -> function adding that benchmark's parser.
 BENCHMARKS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
     "transport": _add_transport,
+    "pipeline": _add_pipeline,
+    "mismatch": _add_mismatch,
 }
 
 
@@ -199,4 +301,310 @@ def run_transport(args: argparse.Namespace) -> int:
             "warning: kernel and oracle differ by more than 1e-4 relative",
             file=sys.stderr,
         )
+    return 0
+
+
+# ------------------------------------------------------- pipeline and mismatch
+
+
+def _table(headers: list[str], rows: list[list[str]], *, indent: str = "  ") -> str:
+    """Right-aligned columns (the first left-aligned), one header line and a rule."""
+    widths = [
+        max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)
+    ]
+
+    def line(cells: list[str]) -> str:
+        out = [cells[0].ljust(widths[0])]
+        out += [c.rjust(w) for c, w in zip(cells[1:], widths[1:], strict=True)]
+        return indent + "  ".join(out).rstrip()
+
+    rule = indent + "  ".join("-" * w for w in widths)
+    return "\n".join([line(headers), rule, *(line(r) for r in rows)])
+
+
+def _xyz_cm(v: tuple[float, float, float]) -> str:
+    return f"{v[0]:+.2f} {v[1]:+.2f} {v[2]:+.2f}"
+
+
+def _progress(desc: str):
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=1000,
+        desc=desc,
+        file=sys.stderr,
+        leave=False,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}",
+    )
+
+    def update(label: str, fraction: float) -> None:
+        bar.set_description(f"{desc} [{label}]", refresh=False)
+        bar.n = max(bar.n, int(1000 * min(max(fraction, 0.0), 1.0)))
+        bar.refresh()
+
+    return bar, update
+
+
+def _job_setup(args: argparse.Namespace):
+    if not 0 <= args.ambient < 10:
+        raise InputError(f"--ambient: expected a fraction between 0 and 10, got {args.ambient}")
+    setup = setup_from_args(args)
+    if setup.occluder.position is None:
+        raise InputError("the setup has no [occluder] position (the truth to compare with)")
+    apply_device(args)
+    return setup
+
+
+def _write_json(path: Path | None, data: dict[str, Any]) -> None:
+    if path is None:
+        return
+    data["partial"] = False
+    data["machine"] = _machine()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
+def _write_partial(path: Path | None, benchmark: str, cases: list[Any]) -> None:
+    """The cases finished so far, so that a long run that is stopped leaves its figures."""
+    if path is None:
+        return
+    from dataclasses import asdict
+
+    data = {"benchmark": benchmark, "partial": True, "cases": [asdict(c) for c in cases]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def run_pipeline(args: argparse.Namespace) -> int:
+    from periscope.engine.bench_pipeline import QUICK_WALL, PipelineCase, bench_pipeline
+
+    setup = _job_setup(args)
+    if any(not p > 0 for p in args.photons):
+        raise InputError("--photons: expected positive numbers")
+    wall = QUICK_WALL if args.quick else setup.wall.shape
+    px, py, pz = setup.occluder.position
+    print(
+        f"bench pipeline: {setup.name}, wall {wall[0]}x{wall[1]}, scene "
+        f"{setup.scene.shape[0]}x{setup.scene.shape[1]}, occluder at ({px:.3f}, {py:.3f}, "
+        f"{pz:.3f}) m, {100 * args.ambient:.0f} % ambient, seed {args.seed}"
+        + (" (--quick)" if args.quick else "")
+    )
+    sys.stdout.flush()
+    bar, update = _progress("pipeline")
+
+    finished: list[PipelineCase] = []
+
+    def done(c: PipelineCase) -> None:
+        finished.append(c)
+        _write_partial(args.json, "pipeline", finished)
+        bar.write(
+            f"  {c.scene} {c.photons:.0e}: error {c.error_cm:.2f} cm, PSNR "
+            f"{c.psnr_est_db:.2f} dB (true position {c.psnr_true_db:.2f} dB)",
+            file=sys.stdout,
+        )
+
+    try:
+        r = bench_pipeline(
+            setup,
+            scenes=args.scenes,
+            photons=args.photons,
+            ambient=args.ambient,
+            seed=args.seed,
+            quick=args.quick,
+            progress=update,
+            on_case=done,
+        )
+    finally:
+        bar.close()
+
+    print("\nlocalization (anchor; error = estimate - truth) and reconstruction (automatic lambda)")
+    rows = [
+        [
+            c.scene,
+            f"{c.photons:.0e}",
+            f"{c.error_cm:.2f}",
+            _xyz_cm(c.error_axes_cm),
+            f"{c.subspace_error_cm:.2f}",
+            f"{c.psnr_est_db:.2f}",
+            f"{c.psnr_true_db:.2f}",
+            f"{c.psnr_est_db - c.psnr_true_db:+.2f}",
+            f"{c.ssim_est:.3f}",
+            f"{c.ssim_true:.3f}",
+        ]
+        for c in r.cases
+    ]
+    print(
+        _table(
+            [
+                "scene",
+                "photons",
+                "err cm",
+                "dx dy dz cm",
+                "stage-1 cm",
+                "PSNR est",
+                "PSNR true",
+                "diff dB",
+                "SSIM est",
+                "SSIM true",
+            ],
+            rows,
+        )
+    )
+    print("\nautomatic lambda against the best of a fixed-lambda sweep (PSNR, dB)")
+    rows = [
+        [
+            c.scene,
+            f"{c.photons:.0e}",
+            "/".join(f"{v:.0e}" for v in c.sweep_est.auto_lambda),
+            f"{c.sweep_est.auto_psnr_db:.2f}",
+            f"{c.sweep_est.best_lambda:.0e}",
+            f"{c.sweep_est.best_psnr_db:.2f}",
+            f"{c.sweep_est.gap_db:.2f}",
+            f"{c.sweep_true.auto_psnr_db:.2f}",
+            f"{c.sweep_true.best_psnr_db:.2f}",
+            f"{c.sweep_true.gap_db:.2f}",
+        ]
+        for c in r.cases
+    ]
+    print(
+        _table(
+            [
+                "scene",
+                "photons",
+                "auto lambda R/G/B",
+                "auto",
+                "best lambda",
+                "best",
+                "gap",
+                "auto@true",
+                "best@true",
+                "gap@true",
+            ],
+            rows,
+        )
+    )
+    print("\nseconds per stage")
+    rows = [
+        [
+            c.scene,
+            f"{c.photons:.0e}",
+            f"{c.timings.get('simulate', 0):.1f}",
+            f"{c.timings.get('localize', 0):.1f}",
+            f"{c.timings.get('transport', 0):.1f}",
+            f"{c.timings.get('reconstruct', 0):.1f}",
+            f"{c.timings.get('total', 0):.1f}",
+            f"{c.timings.get('sweep_est', 0) + c.timings.get('sweep_true', 0):.1f}",
+            f"{c.peak_rss_bytes / 1024**2:.0f}",
+        ]
+        for c in r.cases
+    ]
+    print(
+        _table(
+            [
+                "scene",
+                "photons",
+                "simulate",
+                "localize",
+                "transport",
+                "reconstruct",
+                "job total",
+                "sweeps",
+                "peak MiB",
+            ],
+            rows,
+        )
+    )
+    print(
+        f"  shared: fine transport of the simulator {r.fine_transport_s:.1f} s, A and normal "
+        f"system at the true position {r.true_system_s:.1f} s; benchmark {r.total_s:.0f} s, "
+        f"peak memory {r.peak_rss_bytes / 1024**2:.0f} MiB (ru_maxrss)"
+    )
+    _write_json(args.json, r.to_dict())
+    return 0
+
+
+def run_mismatch(args: argparse.Namespace) -> int:
+    from periscope.engine.bench_pipeline import QUICK_WALL, MismatchCase, bench_mismatch
+
+    setup = _job_setup(args)
+    if not args.photons > 0:
+        raise InputError("--photons: expected a positive number")
+    wall = QUICK_WALL if args.quick else setup.wall.shape
+    px, py, pz = setup.occluder.position
+    print(
+        f"bench mismatch: {setup.name}, wall {wall[0]}x{wall[1]}, scene '{args.scene}', "
+        f"occluder at ({px:.3f}, {py:.3f}, {pz:.3f}) m, {args.photons:.0e} photo-electrons, "
+        f"{100 * args.ambient:.0f} % ambient, seed {args.seed}"
+        + (" (--quick)" if args.quick else "")
+    )
+    sys.stdout.flush()
+    bar, update = _progress("mismatch")
+
+    finished: list[MismatchCase] = []
+
+    def done(c: MismatchCase) -> None:
+        finished.append(c)
+        _write_partial(args.json, "mismatch", finished)
+        bar.write(
+            f"  {c.kind}: moved {c.shift_norm_cm:.2f} cm, error {c.error_norm_cm:.2f} cm, "
+            f"PSNR {c.psnr_est_db:.2f} dB",
+            file=sys.stdout,
+        )
+
+    try:
+        r = bench_mismatch(
+            setup,
+            kinds=args.kinds,
+            scene=args.scene,
+            photons=args.photons,
+            ambient=args.ambient,
+            seed=args.seed,
+            quick=args.quick,
+            progress=update,
+            on_case=done,
+        )
+    finally:
+        bar.close()
+
+    print("\nestimate under each mismatch (inversion with the nominal setup); offsets in cm")
+    rows = [
+        [
+            c.kind,
+            f"{c.estimate[0]:.4f} {c.estimate[1]:.4f} {c.estimate[2]:.4f}",
+            _xyz_cm(c.shift_cm),
+            f"{c.shift_norm_cm:.2f}",
+            _xyz_cm(c.error_cm),
+            f"{c.error_norm_cm:.2f}",
+            f"{np.linalg.norm(c.subspace_error_cm):.2f}",
+            f"{c.psnr_est_db:.2f}",
+            f"{c.psnr_true_db:.2f}",
+        ]
+        for c in r.cases
+    ]
+    print(
+        _table(
+            [
+                "mismatch",
+                "estimate x y z (m)",
+                "moved dx dy dz",
+                "|moved|",
+                "error dx dy dz",
+                "|error|",
+                "stage-1 |err|",
+                "PSNR est",
+                "PSNR true",
+            ],
+            rows,
+        )
+    )
+    print(
+        "  moved: from the no-mismatch estimate; error: from the truth; stage-1: the subspace "
+        "search before the model-fit polish; PSNR true: reconstruction at the true position"
+    )
+    moved = [c.kind for c in r.cases if c.shift_norm_cm > 1.0]
+    if moved:
+        print(f"  note: moved by more than 1 cm: {', '.join(moved)}")
+    print(f"  benchmark {r.total_s:.0f} s, peak memory {r.peak_rss_bytes / 1024**2:.0f} MiB")
+    _write_json(args.json, r.to_dict())
     return 0
