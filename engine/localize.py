@@ -73,7 +73,8 @@ class SearchSchedule:
     max_rank : int
         Cap on K (published 10).
     wall_shape, scene_shape, subsamples :
-        Grids used by stage 1 (reduced for speed; ``None`` keeps the setup's).
+        Grids used by stage 1 (reduced for speed, never finer than the setup's;
+        ``None`` keeps the setup's).
     combine : {"mean", "median"}
         How per-channel estimates are combined (published: mean).
     polish : bool
@@ -140,13 +141,18 @@ class OccluderEstimate:
 def _stage_setup(
     setup: Setup, wall: tuple[int, int] | None, scene: tuple[int, int] | None, sub: int | None
 ) -> Setup:
+    """The setup on a stage's reduced grids, each capped at the setup's own."""
+
+    def at_most(shape: tuple[int, int], limit: tuple[int, int]) -> tuple[int, int]:
+        return (min(shape[0], limit[0]), min(shape[1], limit[1]))
+
     s = setup
     if wall is not None:
-        s = s.with_wall_shape(wall)
+        s = s.with_wall_shape(at_most(wall, setup.wall.shape))
     if scene is not None:
-        s = s.with_scene_shape(scene)
+        s = s.with_scene_shape(at_most(scene, setup.scene.shape))
     if sub is not None:
-        s = s.with_subsamples(sub)
+        s = s.with_subsamples(min(sub, setup.scene.subsamples))
     return s
 
 
