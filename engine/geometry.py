@@ -170,15 +170,19 @@ class OccluderPart:
 
     @classmethod
     def mesh(
-        cls, triangles: FloatArray, *, offset: Sequence[float] = (0.0, 0.0, 0.0)
+        cls,
+        triangles: FloatArray,
+        *,
+        stand_width: float = 0.0,
+        offset: Sequence[float] = (0.0, 0.0, 0.0),
     ) -> OccluderPart:
-        """Arbitrary triangles (e.g. from :func:`load_obj`)."""
+        """Arbitrary triangles (e.g. from :func:`load_obj`), optionally on a stand."""
         lo, hi = triangles.reshape(-1, 3).min(0), triangles.reshape(-1, 3).max(0)
         return cls(
             "mesh",
             tuple(float(s) for s in hi - lo),
             _xyz(offset),
-            0.0,
+            stand_width,
             np.asarray(triangles, dtype=np.float64),
         )
 

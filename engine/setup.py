@@ -321,7 +321,10 @@ def _read_part(r: _Reader, base_dir: Path | None) -> OccluderPart:
         if not path.is_file():
             raise r.fail("mesh", f"file not found: {mesh}")
         tris = load_obj(path)
-        return OccluderPart.mesh(tris, offset=offset)
+        stand = r.number("stand_width", 0.0)
+        if stand < 0:
+            raise r.fail("stand_width", f"must be 0 or positive, got {stand}")
+        return OccluderPart.mesh(tris, stand_width=stand, offset=offset)
     shape = r.get("shape")
     if shape not in kinds:
         raise r.fail("shape", f"expected one of {', '.join(kinds)} (or a mesh), got {shape!r}")
