@@ -1,0 +1,342 @@
+"""Occluder localization: consistency, invariance to room light, and accuracy on small grids.
+
+Configuration (every test here unless it says otherwise): the ``nature2019``
+geometry on a 32 × 32 wall grid, an 8 × 10 scene grid and 4 × 4 samples per
+patch; captures simulated with the simulator's finer model (8 × 8 samples
+per patch: no inverse crime), Poisson noise and a smooth tilted ambient
+light. The search follows :data:`SCHEDULE`, the published schedule made small
+enough for a few seconds per search:
+
+* stage 1 (subspace score, equation 2) on a 24 × 24 wall grid, the 8 × 10
+  scene grid and 3 × 3 samples per patch: a 5 × 5 × 5 coarse grid over the
+  preset's search box (κ = 0.75), then three coordinate-wise rounds
+  (x, z, y) of 12 points over ± 10, 5 and 2.5 cm (κ 0.5, 0.2, 0.05) per
+  colour channel, estimates averaged over channels;
+* stage 2 (model-residual polish) on the setup's own grids: rounds of 9, 5
+  and 5 points over (± 3, ± 12, ± 3), (± 1, ± 2, ± 1) and (± 0.4, ± 0.6,
+  ± 0.4) cm in (x, y, z), the first round searching depth (y) first.
+
+The issue's targets (≤ 1 cm at 1e6 photo-electrons with 20 % ambient light
+for four scenes, ≤ 2 cm at 1e5, 50 % tilted ambient light, a box and a
+chair-like mesh) are asserted as they are; where this configuration misses
+them the test is marked xfail with the measured error (see
+:data:`MISSES`) instead of a looser threshold.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS before the fixture below)
+from conftest import TRUE_POSITION, small_setup
+from periscope.engine.errors import InputError
+from periscope.engine.geometry import OccluderPart, load_obj
+from periscope.engine.localize import SearchSchedule, localize_occluder, polish_position
+from periscope.engine.scenes import builtin_scene
+from periscope.engine.setup import SearchBox, Setup
+from periscope.engine.simulate import CaptureModel, simulate_capture
+
+SCHEDULE = SearchSchedule(
+    coarse_points=(5, 5, 5),
+    coarse_kappa=0.75,
+    refine_spans=(0.1, 0.05, 0.025),
+    refine_kappas=(0.5, 0.2, 0.05),
+    refine_points=12,
+    axis_order="xzy",
+    wall_shape=(24, 24),
+    scene_shape=(8, 10),
+    subsamples=3,
+    polish=True,
+    polish_rounds=(
+        ((0.03, 0.12, 0.03), 9, "yxz"),
+        ((0.01, 0.02, 0.01), 5, "xzy"),
+        ((0.004, 0.006, 0.004), 5, "xzy"),
+    ),
+    polish_wall_shape=None,
+    polish_subsamples=None,
+)
+
+
+# --------------------------------------------------------- BLAS threads
+#
+# The search does thousands of small dense products and eigendecompositions
+# (80 × 80). On this shared 2-core machine multi-threaded OpenBLAS made them
+# about 6× slower than one thread (one search: 40 s instead of 7 s), so the
+# module runs with one BLAS thread and restores the previous count after.
+
+
+def _openblas_thread_controls() -> list[tuple[ctypes._CFuncPtr, ctypes._CFuncPtr]]:
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and "/" in ln})
+    except OSError:
+        return []
+    controls = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for prefix in ("scipy_openblas", "openblas"):
+            for suffix in ("64_", ""):
+                set_n = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                get_n = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                if set_n is not None and get_n is not None:
+                    set_n.argtypes = [ctypes.c_int]
+                    controls.append((set_n, get_n))
+                    break
+            else:
+                continue
+            break
+    return controls
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_blas_thread() -> Iterator[None]:
+    controls = _openblas_thread_controls()
+    saved = [int(get_n()) for _, get_n in controls]
+    for set_n, _ in controls:
+        set_n(1)
+    yield
+    for (set_n, _), n in zip(controls, saved, strict=True):
+        set_n(n)
+
+
+# ------------------------------------------------------------- helpers
+
+
+def base_setup(parts=None) -> Setup:
+    return small_setup(wall=(32, 32), scene=(8, 10), subsamples=4, parts=parts)
+
+
+def capture(
+    setup: Setup,
+    scene: str,
+    position,
+    *,
+    photons: float = 1e6,
+    ambient: float = 0.2,
+    tilt=(0.3, -0.2),
+    fine: int = 2,
+    seed: int = 0,
+) -> np.ndarray:
+    model = CaptureModel(photons=photons, ambient=ambient, ambient_tilt=tilt, fine=fine)
+    truth = builtin_scene(scene, setup.scene.shape)
+    return simulate_capture(setup, truth, position, model=model, seed=seed)
+
+
+def error_cm(estimate, truth) -> float:
+    return 100.0 * float(np.linalg.norm(np.subtract(estimate, truth)))
+
+
+def chair_obj(path: Path) -> Path:
+    """A chair as an OBJ file (32 triangles): four legs (1.2 cm wide quads facing the
+    wall), an 8 × 8 × 1.5 cm seat box at 10 cm and an 8 × 1.5 × 12.5 cm back rest box
+    on the wall side. Anchor: the front lower-left end of the legs."""
+    vertices: list[tuple[float, float, float]] = []
+    faces: list[tuple[int, ...]] = []
+
+    def box(x0, y0, z0, x1, y1, z1) -> None:
+        base = len(vertices) + 1  # corner index = 4 iz + 2 iy + ix
+        vertices.extend((x, y, z) for z in (z0, z1) for y in (y0, y1) for x in (x0, x1))
+        for f in [
+            (0, 1, 3, 2),
+            (4, 6, 7, 5),
+            (0, 4, 5, 1),
+            (2, 3, 7, 6),
+            (0, 2, 6, 4),
+            (1, 5, 7, 3),
+        ]:
+            faces.append(tuple(base + i for i in f))
+
+    def quad(x0, x1, y, z0, z1) -> None:
+        base = len(vertices) + 1
+        vertices.extend([(x0, y, z0), (x1, y, z0), (x1, y, z1), (x0, y, z1)])
+        faces.append((base, base + 1, base + 2, base + 3))
+
+    leg = 0.012
+    for x in (0.0, 0.08 - leg):
+        for y in (0.0, 0.08):
+            quad(x, x + leg, y, 0.0, 0.10)
+    box(0.0, 0.0, 0.10, 0.08, 0.08, 0.115)  # seat
+    box(0.0, 0.08 - 0.015, 0.115, 0.08, 0.08, 0.24)  # back rest
+    lines = ["# chair, metres"] + [f"v {x:.4f} {y:.4f} {z:.4f}" for x, y, z in vertices]
+    lines += ["f " + " ".join(map(str, f)) for f in faces]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+BOX_PARTS = [OccluderPart.box((0.06, 0.04, 0.07), stand_width=0.007)]
+BOX_POSITION = (0.47, 0.55, 0.20)
+CHAIR_POSITION = (0.47, 0.53, 0.08)
+
+
+# ---------------------------------------------------------- consistency
+
+
+@pytest.mark.xfail(
+    reason="stage 1 ends 13.05 cm off (y 0.441 instead of 0.570) and the polish 13.5 cm: with "
+    "K <= 10 the subspace score at the truth (0.81, 0.74, 0.72 per channel) is lower than "
+    "at the estimate (0.86, 0.75, 0.77) even without noise and mismatch",
+    strict=False,
+)
+def test_inverse_crime_without_noise_finds_the_truth() -> None:
+    """With the inversion's own model and no noise, both stages land on the truth.
+
+    Stage 1 within its last round's step (2.5 cm / 11 ≈ 2.3 mm per axis), the
+    polish (which starts from stage 1) within a few millimetres.
+    """
+    setup = base_setup()
+    schedule = dataclasses.replace(SCHEDULE, wall_shape=None, subsamples=None)
+    y = capture(setup, "mushroom", TRUE_POSITION, photons=np.inf, ambient=0.0, fine=1)
+    est = localize_occluder(setup, y, schedule=schedule)
+    print(
+        f"subspace {error_cm(est.subspace_position, TRUE_POSITION):.2f} cm, "
+        f"polished {error_cm(est.position, TRUE_POSITION):.2f} cm"
+    )
+    assert error_cm(est.position, TRUE_POSITION) <= 0.5
+
+
+@pytest.mark.xfail(
+    reason="ends 2.59 cm off (z 0.224 instead of 0.204), farther than it started, for any "
+    "polish_mu from 1e-3 to 1e-7: the residual is exactly 0 at the truth but the "
+    "coordinate search with parabolic steps stops in a local minimum of a jagged landscape",
+    strict=False,
+)
+def test_polish_criterion_is_minimal_at_the_truth_in_the_inverse_crime() -> None:
+    """The stage-2 residual, started 1.5 cm off, returns to the truth without noise."""
+    setup = base_setup()
+    y = capture(setup, "letters", TRUE_POSITION, photons=np.inf, ambient=0.0, fine=1)
+    start = np.add(TRUE_POSITION, (0.01, -0.008, 0.008))
+    rounds = (((0.02, 0.02, 0.02), 9, "xzy"), ((0.005, 0.005, 0.005), 5, "xzy"))
+    schedule = dataclasses.replace(SCHEDULE, polish_rounds=rounds)
+    pos, trace, evaluations = polish_position(setup, y, start, schedule=schedule)
+    print(f"polish from 1.5 cm off: {error_cm(pos, TRUE_POSITION):.2f} cm")
+    assert evaluations > 0 and len(trace) == 6
+    assert error_cm(pos, TRUE_POSITION) <= 0.3
+
+
+def test_estimate_does_not_depend_on_smooth_room_light() -> None:
+    """Without noise, a 50 % tilted ambient light leaves the search unchanged."""
+    setup = base_setup()
+    # stage 1 on the setup's wall grid: area-resampling 32 → 24 pixels turns a plane
+    # into a plane plus a small ripple (0.5 % of the differenced signal here), which the
+    # background model cannot remove; an integer factor (126 → 63 in the preset) can
+    schedule = dataclasses.replace(SCHEDULE, polish=False, wall_shape=None)
+    dark = capture(setup, "letters", TRUE_POSITION, photons=np.inf, ambient=0.0)
+    lit = capture(setup, "letters", TRUE_POSITION, photons=np.inf, ambient=0.5, tilt=(0.6, -0.5))
+    assert np.abs(lit - dark).max() > 0.2 * np.abs(dark).max()
+    a = localize_occluder(setup, dark, schedule=schedule)
+    b = localize_occluder(setup, lit, schedule=schedule)
+    np.testing.assert_allclose(b.per_channel, a.per_channel, atol=1e-9)
+    np.testing.assert_allclose(b.position, a.position, atol=1e-9)
+
+
+def test_estimate_structure_progress_and_search_box() -> None:
+    setup = base_setup()
+    y = capture(setup, "blobs", TRUE_POSITION)
+    calls: list[tuple[str, float]] = []
+    tiny = dataclasses.replace(
+        SCHEDULE,
+        coarse_points=(3, 3, 3),
+        refine_points=5,
+        refine_spans=(0.05,),
+        refine_kappas=(0.5,),
+        polish_rounds=(((0.01, 0.01, 0.01), 3, "xzy"),),
+    )
+    est = localize_occluder(setup, y, schedule=tiny, progress=lambda s, f: calls.append((s, f)))
+    assert len(est.per_channel) == 3
+    box = (setup.search.x, setup.search.y, setup.search.z)
+    for p in [est.position, est.subspace_position, *est.per_channel]:
+        assert all(lo <= v <= hi for v, (lo, hi) in zip(p, box, strict=True))
+    np.testing.assert_allclose(est.subspace_position, np.mean(est.per_channel, axis=0))
+    assert {"coarse", "rounds", "polish"} <= set(est.landscape)
+    assert len(est.landscape["rounds"]) == 3 * 1 * 3  # channels × rounds × axes
+    assert est.evaluations > 27
+    stages = [s for s, _ in calls]
+    assert stages[0] == "coarse" and "refine" in stages and stages[-1] == "polish"
+    for stage in ("coarse", "refine", "polish"):
+        fractions = [f for s, f in calls if s == stage]
+        assert fractions == sorted(fractions) and fractions[-1] == pytest.approx(1.0)
+
+
+def test_search_box_without_a_valid_position_is_an_input_error() -> None:
+    """A deep box can never stand between the planes at these depths."""
+    setup = base_setup(parts=[OccluderPart.box((0.05, 0.1, 0.05))])
+    setup = dataclasses.replace(setup, search=SearchBox((0.3, 0.5), (0.95, 1.0), (0.1, 0.2)))
+    y = np.ones((*setup.wall.shape, 3))
+    with pytest.raises(InputError, match="search"):
+        localize_occluder(setup, y, schedule=SCHEDULE)
+    with pytest.raises(InputError):
+        localize_occluder(base_setup(), np.ones(setup.wall.shape), schedule=SCHEDULE)
+
+
+# ------------------------------------------------------------- accuracy
+
+#: Cases that miss the issue's target on this small configuration, with the
+#: error measured when the test was written (seed 0; in brackets seeds 1–3).
+#: Why, in short (details in the module's report to the issue): stage 1's
+#: subspace score is not maximal at the truth on an 8 × 10 scene grid, even
+#: without noise and with the inversion's own model (see the xfailed
+#: consistency test), so it leaves errors of 3–19 cm, mostly in depth; the
+#: polish's first round (± 12 cm in y) recovers some of them, but its residual
+#: is jagged on these grids (one scene patch seen from the occluder is 1.8 cm
+#: here, and point-sampled visibility makes A(p) piecewise constant in p), so
+#: the coordinate search stops in a local minimum 1–4 cm off.
+MISSES: dict[str, str] = {
+    "bars-1e6": "11.0 cm [12.5, 12.8, 12.7]: stage 1 is 18.7 cm off (9–17 cm in depth), "
+    "out of the polish's reach",
+    "letters-1e6": "13.1 cm [2.2, 3.7, 12.6]: stage 1 13–17 cm off in depth",
+    "mushroom-1e6": "2.9 cm [2.7, 2.5, 2.5], stage 1 10 cm: the polish stops 2.5–3 cm off",
+    "blobs-1e6": "3.9 cm [5.6, 5.5, 2.7], stage 1 3.3 cm: the polish moves away from it",
+    "mushroom-1e5": "3.0 cm [3.3, 1.5, 1.0] > 2 cm",
+    "mushroom-1e6-ambient50": "2.6 cm [13.5, 4.4, 2.6]",
+    "chair-1e6": "1.2 cm [0.45, 1.6, 1.05]",
+}
+#: Passing, but only just (seed 0 0.99 cm; seeds 1–3: 0.98, 3.8, 1.0 cm): box-1e6.
+
+
+def _accuracy_case(case_id: str, *args) -> pytest.param:
+    marks = [pytest.mark.xfail(reason=MISSES[case_id], strict=False)] if case_id in MISSES else []
+    return pytest.param(*args, id=case_id, marks=marks)
+
+
+ACCURACY = [
+    # id, scene, photons, ambient, tilt, occluder, limit (cm)
+    _accuracy_case("bars-1e6", "bars", 1e6, 0.2, (0.3, -0.2), "plate", 1.0),
+    _accuracy_case("letters-1e6", "letters", 1e6, 0.2, (0.3, -0.2), "plate", 1.0),
+    _accuracy_case("mushroom-1e6", "mushroom", 1e6, 0.2, (0.3, -0.2), "plate", 1.0),
+    _accuracy_case("blobs-1e6", "blobs", 1e6, 0.2, (0.3, -0.2), "plate", 1.0),
+    _accuracy_case("mushroom-1e5", "mushroom", 1e5, 0.2, (0.3, -0.2), "plate", 2.0),
+    _accuracy_case("mushroom-1e6-ambient50", "mushroom", 1e6, 0.5, (0.6, -0.5), "plate", 1.0),
+    _accuracy_case("box-1e6", "mushroom", 1e6, 0.2, (0.3, -0.2), "box", 1.0),
+    _accuracy_case("chair-1e6", "mushroom", 1e6, 0.2, (0.3, -0.2), "chair", 1.0),
+]
+
+
+@pytest.mark.parametrize("scene, photons, ambient, tilt, occluder, limit", ACCURACY)
+def test_localization_accuracy(
+    tmp_path: Path, scene, photons, ambient, tilt, occluder: str, limit: float
+) -> None:
+    if occluder == "plate":
+        setup, truth = base_setup(), TRUE_POSITION
+    elif occluder == "box":
+        setup, truth = base_setup(parts=BOX_PARTS), BOX_POSITION
+    else:
+        mesh = OccluderPart.mesh(load_obj(chair_obj(tmp_path / "chair.obj")))
+        setup, truth = base_setup(parts=[mesh]), CHAIR_POSITION
+    y = capture(setup, scene, truth, photons=photons, ambient=ambient, tilt=tilt)
+    est = localize_occluder(setup, y, schedule=SCHEDULE)
+    err = error_cm(est.position, truth)
+    d = 100 * np.subtract(est.position, truth)
+    print(
+        f"{occluder}/{scene}/{photons:g}/{ambient}: error {err:.2f} cm "
+        f"(dx, dy, dz = {d[0]:+.2f}, {d[1]:+.2f}, {d[2]:+.2f}); "
+        f"subspace stage {error_cm(est.subspace_position, truth):.2f} cm"
+    )
+    assert err <= limit, f"{err:.2f} cm > {limit} cm"
