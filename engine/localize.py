@@ -48,6 +48,7 @@ from periscope.engine.operators import gradient
 from periscope.engine.reconstruct import background_model
 from periscope.engine.setup import Setup
 from periscope.engine.transport import TransportModel
+from threadpoolctl import threadpool_limits
 
 ProgressFn = Callable[[str, float], None]
 AXES = {"x": 0, "y": 1, "z": 2}
@@ -100,7 +101,7 @@ class SearchSchedule:
     max_rank: int = 10
     wall_shape: tuple[int, int] | None = (63, 63)
     scene_shape: tuple[int, int] | None = (15, 18)
-    subsamples: int | None = 4
+    subsamples: int | None = 2
     combine: str = "mean"
     polish: bool = True
     polish_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = (
@@ -110,7 +111,7 @@ class SearchSchedule:
     )
     polish_wall_shape: tuple[int, int] | None = (63, 63)
     polish_subsamples: int | None = 4
-    polish_mu: float = 1e-3
+    polish_mu: float = 1e-6
     difference: bool = True
 
 
@@ -238,8 +239,21 @@ def localize_occluder(
     Returns
     -------
     OccluderEstimate
+
+    Notes
+    -----
+    BLAS runs single-threaded during the search: its matrices are small and
+    alternate with the OpenCL kernel's own threads, and a multi-threaded
+    OpenBLAS spinning beside them was measured up to 45× slower on a loaded
+    2-core machine.
     """
-    schedule = schedule or SearchSchedule()
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _localize(setup, measurement, schedule or SearchSchedule(), progress)
+
+
+def _localize(
+    setup: Setup, measurement: NDArray, schedule: SearchSchedule, progress: ProgressFn | None
+) -> OccluderEstimate:
     y = np.asarray(measurement, dtype=np.float64)
     if y.ndim != 3:
         raise InputError(f"measurement must be (rows, cols, channels), got shape {y.shape}")
