@@ -111,7 +111,7 @@ class SearchSchedule:
     )
     polish_wall_shape: tuple[int, int] | None = (63, 63)
     polish_subsamples: int | None = 4
-    polish_mu: float = 1e-6
+    polish_mu: float = 1e-3
     difference: bool = True
 
 
