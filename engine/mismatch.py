@@ -143,8 +143,7 @@ def tilted_plate_triangles(width: float, height: float, degrees: float) -> NDArr
 
 def _mesh_part(part: OccluderPart, triangles: NDArray) -> OccluderPart:
     """A mesh part with ``part``'s offset and stand."""
-    mesh = OccluderPart.mesh(triangles, offset=part.offset)
-    return dataclasses.replace(mesh, stand_width=part.stand_width)
+    return OccluderPart.mesh(triangles, stand_width=part.stand_width, offset=part.offset)
 
 
 def _replace_parts(
