@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.opencl import get_state
-from periscope.engine.oracle import oracle_transport
+from periscope.engine.oracle import oracle_area_transport, oracle_transport
 from periscope.engine.setup import Setup, check_occluder_position
 from periscope.engine.transport import TransportModel
 
@@ -92,6 +92,9 @@ class TransportBench:
         M wall pixels, N scene pixels, L samples per patch.
     triangles : int
         Occluder triangles each ray is tested against.
+    visibility : str
+        The kernel measured: "rays" (ray casting) or "area" (exact cell
+        coverage of the flat plate); the oracle is the matching one.
     position : (float, float, float)
         Occluder anchor, metres.
     build_s : float
@@ -124,6 +127,7 @@ class TransportBench:
     n: int
     l_samples: int
     triangles: int
+    visibility: str
     position: tuple[float, float, float]
     build_s: float
     warmup_s: float
@@ -156,6 +160,7 @@ def bench_transport(
     repeats: int = 3,
     oracle: bool = True,
     oracle_progress: Callable[[int, int], None] | None = None,
+    visibility: str = "auto",
 ) -> TransportBench:
     """Time A(p_o) by the OpenCL kernel and by the NumPy oracle.
 
@@ -171,7 +176,10 @@ def bench_transport(
     oracle : bool
         Also run the oracle (slow at full size: minutes) and compare.
     oracle_progress : callable, optional
-        Passed to :func:`oracle_transport` as ``progress(done, total)``.
+        Passed to the oracle as ``progress(done, total)``.
+    visibility : {"auto", "rays", "area"}
+        The kernel (:class:`TransportModel`); compared with
+        :func:`oracle_transport` (rays) or :func:`oracle_area_transport` (area).
 
     Returns
     -------
@@ -189,7 +197,7 @@ def bench_transport(
         raise ValueError(f"repeats must be at least 1, got {repeats}")
 
     t0 = time.perf_counter()
-    model = TransportModel(setup)
+    model = TransportModel(setup, visibility=visibility)
     build_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -215,6 +223,7 @@ def bench_transport(
         n=n,
         l_samples=l_samples,
         triangles=setup.occluder.triangle_count,
+        visibility=model.visibility,
         position=pos,
         build_s=build_s,
         warmup_s=warmup_s,
@@ -226,7 +235,8 @@ def bench_transport(
 
     if oracle:
         t0 = time.perf_counter()
-        a_oracle = oracle_transport(setup, pos, progress=oracle_progress)
+        reference = oracle_area_transport if model.visibility == "area" else oracle_transport
+        a_oracle = reference(setup, pos, progress=oracle_progress)
         result.oracle_s = time.perf_counter() - t0
         result.ratio = result.oracle_s / kernel_s if kernel_s > 0 else float("inf")
         result.comparison = compare(a_kernel, a_oracle)

@@ -432,14 +432,7 @@ def bench_pipeline(
             report(f"{label} {name}", (k + min(max(fraction, 0.0), 1.0)) / len(cases))
 
         truth = builtin_scene(scene_name, setup.scene.shape)
-        model = CaptureModel(
-            photons=n_photons,
-            read_noise=base.read_noise,
-            ambient=ambient,
-            ambient_tilt=base.ambient_tilt,
-            fine=base.fine,
-            wall_oversample=base.wall_oversample,
-        )
+        model = dataclasses.replace(base, photons=n_photons, ambient=ambient)
         t0 = time.perf_counter()
         y = simulate_mismatched(
             setup, truth, truth_pos, "none", model=model, seed=seed, transport=a_fine
@@ -659,14 +652,7 @@ def bench_mismatch(
         )
     schedule = schedule or _default_schedule(quick)
     base = capture or CaptureModel()
-    model = CaptureModel(
-        photons=float(photons),
-        read_noise=base.read_noise,
-        ambient=float(ambient),
-        ambient_tilt=base.ambient_tilt,
-        fine=base.fine,
-        wall_oversample=base.wall_oversample,
-    )
+    model = dataclasses.replace(base, photons=float(photons), ambient=float(ambient))
     report = progress or (lambda label, fraction: None)
     truth = builtin_scene(scene, setup.scene.shape)
     bench = MismatchBench(

@@ -217,6 +217,41 @@ class Occluder:
         return np.concatenate([p.triangles(anchor) for p in self.parts])
 
     @property
+    def is_flat_plate(self) -> bool:
+        """True when the occluder is one fronto-parallel plate (with or without a stand).
+
+        Such an occluder is a union of axis-aligned rectangles in one plane
+        y = const with disjoint interiors (the plate, and the stand below
+        it), whose shadows can be integrated exactly (:meth:`rectangles`).
+        """
+        return len(self.parts) == 1 and self.parts[0].kind == "plate"
+
+    def rectangles(self, anchor: tuple[float, float, float] | NDArray) -> FloatArray:
+        """The flat plate and its stand as rectangles, shape (R, 5), metres.
+
+        Row ``(x0, x1, z0, z1, y)``: the rectangle [x0, x1] × [z0, z1] in the
+        plane at distance y from the scene; R is 2 with a stand, else 1 (a
+        stand of zero height, for an anchor on the floor, is kept as an empty
+        rectangle so that R does not depend on the anchor).
+
+        Raises
+        ------
+        ValueError
+            When the occluder is not a single plate (:attr:`is_flat_plate`).
+        """
+        if not self.is_flat_plate:
+            raise ValueError("rectangles() needs an occluder made of one plate")
+        part = self.parts[0]
+        x0, y, z0 = np.asarray(anchor, dtype=np.float64) + np.asarray(part.offset)
+        width, height = part.size
+        rects = [(x0, x0 + width, z0, z0 + height, y)]
+        if part.stand_width > 0.0:
+            xc, half = x0 + 0.5 * width, 0.5 * part.stand_width
+            top = max(float(z0), 0.0)
+            rects.append((xc - half, xc + half, 0.0, top, y))
+        return np.asarray(rects, dtype=np.float64)
+
+    @property
     def triangle_count(self) -> int:
         """Number of triangles (the same for every anchor position)."""
         return int(self.triangles((0.0, 0.5, 0.1)).shape[0])

@@ -99,3 +99,62 @@ def oracle_transport(
         if progress is not None:
             progress(n + 1, scene.size)
     return out
+
+
+def oracle_area_transport(
+    setup: Setup,
+    position: Sequence[float] | NDArray,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+) -> NDArray[np.float64]:
+    """A(p_o) in float64 with the visibility integrated over each cell, shape (M, N).
+
+    The reference for ``kernels/transport_area.cl`` (flat plate and stand
+    only). For each wall point it casts the rays through the corners of each
+    rectangle of :meth:`Occluder.rectangles` onto the scene plane (3-D
+    line–plane intersection), takes the shadow's bounding rectangle and
+    measures its overlap with every cell explicitly; the weight D²/r⁴·μ is
+    taken at the cell centre, as in :func:`oracle_transport`. ``progress``
+    is called as ``progress(done, total)`` every 64 wall pixels (rows of A).
+    """
+    d = setup.wall.distance
+    scene, wall = setup.scene, setup.wall
+    rects = setup.occluder.rectangles(np.asarray(position, dtype=np.float64))
+    ox, oz = scene.subsample_offsets()
+    cw, ch = scene.patch_width / scene.subsamples, scene.patch_height / scene.subsamples
+    cell_x = (scene.column_x()[:, None] + ox[None, :]).ravel()  # (cols*S,)
+    cell_z = (scene.row_z()[:, None] + oz[None, :]).ravel()  # (rows*S,)
+    s = scene.subsamples
+    weight = d**2 * scene.patch_width * scene.patch_height / s**2
+    out = np.empty((wall.size, scene.size))
+    for m in range(wall.size):
+        w = np.array([wall.column_x()[m % wall.shape[1]], d, wall.row_z()[m // wall.shape[1]]])
+        wz_mu = (
+            wall.z_range[0] + wall.z_range[1] - w[2] if setup.emitter.matlab_vertical_axis else w[2]
+        )
+        visible = np.ones((cell_z.size, cell_x.size))
+        for x0, x1, z0, z1, y in rects:
+            corners = np.array([[x0, y, z0], [x1, y, z1]])
+            t = w[1] / (w[1] - corners[:, 1])  # ray w + t (corner - w) meets y = 0
+            hit = w + t[:, None] * (corners - w)
+            sx0, sx1 = np.sort(hit[:, 0])
+            sz0, sz1 = np.sort(hit[:, 2])
+            fx = np.clip(
+                np.minimum(sx1, cell_x + cw / 2) - np.maximum(sx0, cell_x - cw / 2), 0, None
+            )
+            fz = np.clip(
+                np.minimum(sz1, cell_z + ch / 2) - np.maximum(sz0, cell_z - ch / 2), 0, None
+            )
+            visible -= np.outer(fz / ch, fx / cw)
+        dx = cell_x[None, :] - w[0]
+        dz = cell_z[:, None] - w[2]
+        r2 = d**2 + dx**2 + dz**2
+        mu = (1 + (dx / d) ** 2) ** (-0.5 * setup.emitter.falloff_horizontal) * (
+            1 + ((cell_z[:, None] - wz_mu) / d) ** 2
+        ) ** (-0.5 * setup.emitter.falloff_vertical)
+        val = np.clip(visible, 0, None) * mu / r2**2  # (rows*S, cols*S)
+        rows, cols = scene.shape
+        out[m] = weight * val.reshape(rows, s, cols, s).sum(axis=(1, 3)).ravel()
+        if progress is not None and ((m + 1) % 64 == 0 or m + 1 == wall.size):
+            progress(m + 1, wall.size)
+    return out

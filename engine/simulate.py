@@ -1,9 +1,10 @@
 """Simulated captures: what the camera would record for a known hidden scene.
 
 The simulator uses a *finer and different* discretization than the
-reconstruction (no inverse crime): ``fine`` times more point samples per
-patch axis and, optionally, ``wall_oversample``² points per wall pixel
-averaged (the camera integrates over each block of sensor pixels).
+reconstruction (no inverse crime): ``fine`` times more samples (cells) per
+patch axis and ``wall_oversample``² points per wall pixel averaged (the
+camera integrates over each block of sensor pixels, the reconstruction
+takes the pixel centre).
 
 Measurement model, per colour channel c and wall pixel m::
 
@@ -53,6 +54,8 @@ class CaptureModel:
         Factor on the setup's subsamples per patch axis.
     wall_oversample : int
         Points per wall-pixel axis averaged into each measurement.
+    visibility : {"auto", "rays", "area"}
+        The transport kernel of the fine model (:class:`TransportModel`).
     """
 
     photons: float = 1e6
@@ -60,7 +63,8 @@ class CaptureModel:
     ambient: float = 0.0
     ambient_tilt: tuple[float, float] = (0.3, -0.2)
     fine: int = 2
-    wall_oversample: int = 1
+    wall_oversample: int = 2
+    visibility: str = "auto"
 
 
 def fine_transport(setup: Setup, position: Sequence[float], model: CaptureModel) -> NDArray:
@@ -69,10 +73,12 @@ def fine_transport(setup: Setup, position: Sequence[float], model: CaptureModel)
     k = model.wall_oversample
     if k > 1:
         rows, cols = setup.wall.shape
-        a = TransportModel(fine_setup.with_wall_shape((rows * k, cols * k))).matrix(position)
+        big = fine_setup.with_wall_shape((rows * k, cols * k))
+        a = TransportModel(big, visibility=model.visibility).matrix(position)
         a = a.reshape(rows, k, cols, k, -1).astype(np.float64).mean(axis=(1, 3))
         return a.reshape(rows * cols, -1)
-    return TransportModel(fine_setup).matrix(position).astype(np.float64)
+    a = TransportModel(fine_setup, visibility=model.visibility).matrix(position)
+    return a.astype(np.float64)
 
 
 def ambient_pattern(setup: Setup, tilt: tuple[float, float]) -> NDArray[np.float64]:

@@ -8,9 +8,24 @@ For wall pixel m (centre p_w) and scene patch n,
                   \\, \\mu(x, p_w) \\, V(x; p_w; p_o) \\, dx
 
 (metres⁻², so that ``A @ f`` is the wall irradiance for scene radiance f),
-evaluated with the midpoint rule on ``subsamples × subsamples`` points per
+evaluated with the midpoint rule on ``subsamples × subsamples`` cells per
 patch (see :meth:`SceneGrid.subsample_offsets`). μ is the emitter fall-off of
 :class:`Emitter`; V is 1 where the segment from x to p_w misses the occluder.
+
+Two kernels evaluate V:
+
+* ``rays`` (``kernels/transport.cl``, any occluder): V at each cell centre by
+  ray casting against the occluder's triangles, so A(p_o) is piecewise
+  constant in p_o;
+* ``area`` (``kernels/transport_area.cl``, the flat plate with its stand):
+  the exact visible fraction of each cell, because a fronto-parallel
+  rectangle's shadow on an axis-aligned cell is a product of two interval
+  overlaps. A(p_o) is then continuous in p_o (what a search over p_o needs)
+  and the cost per cell is a few operations per rectangle instead of a
+  point-in-triangle test per triangle.
+
+Both converge to the same integral as the number of cells grows; ``auto``
+(the default) takes ``area`` whenever the occluder allows it.
 
 :class:`TransportModel` uploads the static geometry (grids, fall-off tables)
 once and then evaluates A for batches of candidate occluder positions in one
@@ -29,6 +44,9 @@ from periscope.engine.setup import Setup
 
 #: Bytes of output one kernel launch may produce; larger batches are split.
 MAX_LAUNCH_BYTES = 512 * 1024**2
+
+#: How visibility is evaluated (see the module docstring).
+VISIBILITY_MODES = ("auto", "rays", "area")
 
 
 def falloff_tables(setup: Setup) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -67,6 +85,18 @@ def projection_coefficients(triangles: NDArray[np.float64], distance: float) -> 
     return np.stack([s * triangles[..., 0], s * triangles[..., 2], 1.0 - s], axis=-1)
 
 
+def rectangle_coefficients(rects: NDArray[np.float64], distance: float) -> NDArray:
+    """Per rectangle (s·x0, s·x1, s·z0, s·z1, 1 − s) with s = D / (D − y), shape (R, 5).
+
+    ``rects`` rows are (x0, x1, z0, z1, y) (:meth:`Occluder.rectangles`); the
+    projection from a wall point W maps x to s·x + (1 − s)·W_x (likewise z).
+    """
+    s = distance / (distance - rects[:, 4])
+    return np.stack(
+        [s * rects[:, 0], s * rects[:, 1], s * rects[:, 2], s * rects[:, 3], 1.0 - s], 1
+    )
+
+
 class TransportModel:
     """Evaluates A(p_o) for one setup on the process's OpenCL device.
 
@@ -75,16 +105,27 @@ class TransportModel:
     setup : Setup
         Grids, emitter and occluder shape (the occluder's position is given
         per call).
+    visibility : {"auto", "rays", "area"}
+        The visibility kernel (module docstring); ``auto`` takes ``area`` for
+        a flat plate and ``rays`` otherwise.
     """
 
-    def __init__(self, setup: Setup) -> None:
+    def __init__(self, setup: Setup, *, visibility: str = "auto") -> None:
+        if visibility not in VISIBILITY_MODES:
+            raise ValueError(f"visibility must be one of {VISIBILITY_MODES}, got {visibility!r}")
+        if visibility == "area" and not setup.occluder.is_flat_plate:
+            raise ValueError("area visibility needs an occluder made of one flat plate")
+        if visibility == "auto":
+            visibility = "area" if setup.occluder.is_flat_plate else "rays"
         self.setup = setup
+        self.visibility = visibility
         state = get_state()
         self._state = state
         self._real = np.float64 if state.has_fp64 else np.float32
         s = setup.scene.subsamples
-        self._program = build_program("transport", {"S": s, "GEOM_DOUBLE": int(state.has_fp64)})
-        self._kernel = cl.Kernel(self._program, "transport")
+        name = "transport_area" if visibility == "area" else "transport"
+        self._program = build_program(name, {"S": s, "GEOM_DOUBLE": int(state.has_fp64)})
+        self._kernel = cl.Kernel(self._program, name)
         mu_h, mu_v = falloff_tables(setup)
         ox, oz = setup.scene.subsample_offsets()
         ctx = state.context
@@ -105,7 +146,11 @@ class TransportModel:
             upload(mu_h, np.float32),
             upload(mu_v, np.float32),
         ]
-        self._n_tris = setup.occluder.triangle_count
+        self._n_prims = (
+            len(setup.occluder.rectangles((0.0, 0.5, 0.1)))
+            if visibility == "area"
+            else setup.occluder.triangle_count
+        )
         patch_area = setup.scene.patch_width * setup.scene.patch_height
         self._scale = np.float32(setup.wall.distance**2 * patch_area / s**2)
 
@@ -114,9 +159,14 @@ class TransportModel:
         """(M, N): wall pixels × scene pixels."""
         return (self.setup.wall.size, self.setup.scene.size)
 
-    def _triangles(self, positions: NDArray[np.float64]) -> NDArray:
+    def _primitives(self, positions: NDArray[np.float64]) -> NDArray:
+        """Per candidate: projected triangles (rays) or rectangles (area)."""
         d = self.setup.wall.distance
-        proj = [projection_coefficients(self.setup.occluder.triangles(p), d) for p in positions]
+        occ = self.setup.occluder
+        if self.visibility == "area":
+            proj = [rectangle_coefficients(occ.rectangles(p), d) for p in positions]
+        else:
+            proj = [projection_coefficients(occ.triangles(p), d) for p in positions]
         return np.ascontiguousarray(np.stack(proj), dtype=self._real)
 
     def matrices(
@@ -160,18 +210,20 @@ class TransportModel:
         tris = cl.Buffer(
             state.context,
             cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-            hostbuf=self._triangles(positions),
+            hostbuf=self._primitives(positions),
         )
         result = cl.Buffer(state.context, cl.mem_flags.WRITE_ONLY, size=out.nbytes)
         scene, wall = self.setup.scene, self.setup.wall
         r = self._real
+        # the ray kernel takes the patch's half extents, the area kernel a cell's
+        cells = scene.subsamples if self.visibility == "area" else 1
         self._kernel.set_args(
             np.int32(wall.shape[1]),
             np.int32(scene.shape[1]),
-            np.int32(self._n_tris),
+            np.int32(self._n_prims),
             r(wall.distance),
-            r(0.5 * scene.patch_width),
-            r(0.5 * scene.patch_height),
+            r(0.5 * scene.patch_width / cells),
+            r(0.5 * scene.patch_height / cells),
             self._scale,
             *self._static,
             tris,

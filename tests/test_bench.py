@@ -23,9 +23,15 @@ def tiny_setup():
     return base.with_wall_shape(WALL).with_scene_shape(SCENE).with_subsamples(SUBSAMPLES)
 
 
-def test_bench_transport_structure_and_agreement(tiny_setup):
+@pytest.mark.parametrize("visibility", ["rays", "area"])
+def test_bench_transport_structure_and_agreement(tiny_setup, visibility):
     calls: list[tuple[int, int]] = []
-    r = bench_transport(tiny_setup, repeats=2, oracle_progress=lambda d, t: calls.append((d, t)))
+    r = bench_transport(
+        tiny_setup,
+        repeats=2,
+        oracle_progress=lambda d, t: calls.append((d, t)),
+        visibility=visibility,
+    )
     assert isinstance(r, TransportBench)
     m, n, l_samples = WALL[0] * WALL[1], SCENE[0] * SCENE[1], SUBSAMPLES**2
     assert (r.m, r.n, r.l_samples) == (m, n, l_samples)
@@ -44,7 +50,11 @@ def test_bench_transport_structure_and_agreement(tiny_setup):
     assert r.comparison.entries_over_1e4 == 0
     assert 0 <= r.comparison.worst_entry[0] < m and 0 <= r.comparison.worst_entry[1] < n
     assert r.peak_rss_bytes >= r.peak_rss_kernel_bytes > 0
-    assert calls == [(k, n) for k in range(1, n + 1)]
+    assert r.visibility == visibility
+    if visibility == "rays":  # the ray oracle reports per patch, the area oracle per 64 rows
+        assert calls == [(k, n) for k in range(1, n + 1)]
+    else:
+        assert calls[-1] == (m, m) and all(t == m for _, t in calls)
 
     data = json.loads(json.dumps(r.to_dict()))
     assert data["benchmark"] == "transport"

@@ -14,7 +14,7 @@ from conftest import (
     run_cli,
     small_setup,
 )
-from periscope.engine.oracle import oracle_transport
+from periscope.engine.oracle import oracle_area_transport
 from periscope.engine.scenes import BUILTIN_SCENES, builtin_scene
 from periscope.engine.setup import load_setup
 from periscope.engine.simulate import CaptureModel, simulate_capture
@@ -104,7 +104,7 @@ def test_transport_writes_a_matching_float32_matrix(setup_file, tmp_path) -> Non
     setup = load_setup(setup_file)
     assert a.dtype == np.float32 and a.shape == (16 * 20, 6 * 7)
     np.testing.assert_allclose(a, TransportModel(setup).matrix(TRUE_POSITION), rtol=1e-6, atol=0)
-    assert relative_error(a, oracle_transport(setup, TRUE_POSITION)) <= 1e-4
+    assert relative_error(a, oracle_area_transport(setup, TRUE_POSITION)) <= 1e-4
 
 
 def test_transport_occluder_option_overrides_the_setup(setup_file, tmp_path) -> None:
@@ -219,7 +219,10 @@ def test_simulate_png_and_npy_scenes(setup_file, tmp_path) -> None:
         ys.append(np.load(out))
     np.testing.assert_allclose(ys[0], ys[1], rtol=1e-6)
     setup = load_setup(setup_file)
-    a_fine = TransportModel(setup.with_subsamples(6)).matrix(TRUE_POSITION)
+    # the simulator: 2x the samples per patch axis, 2 x 2 points per wall pixel averaged
+    fine = setup.with_subsamples(6).with_wall_shape((32, 40))
+    a_fine = TransportModel(fine).matrix(TRUE_POSITION).astype(np.float64)
+    a_fine = a_fine.reshape(16, 2, 20, 2, -1).mean(axis=(1, 3)).reshape(16 * 20, -1)
     np.testing.assert_allclose(ys[1][:, :, 0].ravel(), a_fine[:, 0], rtol=1e-5)
 
 
@@ -245,17 +248,21 @@ def test_simulate_bad_scene_exits_2(setup_file, tmp_path, name, content, words) 
 
 
 def test_noiseless_simulation_equals_fine_transport_times_scene() -> None:
-    """photons = inf, ambient = 0: y = A_fine f, A_fine at 2× the subsamples per axis."""
+    """photons = inf, ambient = 0: y = A_fine f.
+
+    A_fine: 2× the cells per patch axis and 2 × 2 points per wall pixel averaged.
+    """
     setup = small_setup(wall=(16, 16), scene=(6, 7), subsamples=2)
     scene = builtin_scene("mushroom", setup.scene.shape)
     y = simulate_capture(
         setup, scene, TRUE_POSITION, model=CaptureModel(photons=np.inf, ambient=0.0)
     )
-    a_fine = oracle_transport(setup.with_subsamples(4), TRUE_POSITION)
-    expected = (a_fine @ scene.reshape(-1, 3)).reshape(16, 16, 3)
+    fine = setup.with_subsamples(4).with_wall_shape((32, 32))
+    a_fine = oracle_area_transport(fine, TRUE_POSITION).reshape(16, 2, 16, 2, -1).mean(axis=(1, 3))
+    expected = (a_fine.reshape(256, -1) @ scene.reshape(-1, 3)).reshape(16, 16, 3)
     assert relative_error(y, expected) <= 1e-4
     # and it is the fine model, not the reconstruction's own sampling
-    a_coarse = oracle_transport(setup, TRUE_POSITION)
+    a_coarse = oracle_area_transport(setup, TRUE_POSITION)
     assert relative_error(y, (a_coarse @ scene.reshape(-1, 3)).reshape(16, 16, 3)) > 1e-3
 
 

@@ -112,7 +112,7 @@ def test_plate_shadow_edges_follow_similar_triangles() -> None:
     plate = OccluderPart.plate(0.12, 0.10)
     setup = small_setup(wall=(24, 24), scene=(6, 7), subsamples=1, parts=[plate])
     x0, y0, z0 = 0.45, 0.55, 0.18
-    a = TransportModel(setup).matrix((x0, y0, z0))
+    a = TransportModel(setup, visibility="rays").matrix((x0, y0, z0))
     free = free_transport(setup)
     d = setup.wall.distance
     wx, wz = wall_pixel_centres(setup)
@@ -157,7 +157,10 @@ def test_top_left_scene_pixel_lights_the_wall_where_geometry_says() -> None:
     scene = np.zeros((5, 6, 3))
     scene[0, 0] = 1.0
     capture = simulate_capture(
-        setup, scene, (x0, y0, z0), model=CaptureModel(photons=np.inf, fine=1)
+        setup,
+        scene,
+        (x0, y0, z0),
+        model=CaptureModel(photons=np.inf, fine=1, wall_oversample=1, visibility="rays"),
     )
     assert capture.shape == (24, 24, 3)
     image = capture[:, :, 0]
@@ -269,7 +272,7 @@ def shifted_visibility(setup: Setup, position, h: int, v: int, *, wall_y: bool =
     shift = np.array(
         [h * setup.scene.patch_width * lever / d, 0.0, v * setup.scene.patch_height * lever / d]
     )
-    model = TransportModel(setup)
+    model = TransportModel(setup, visibility="rays")
     free = free_transport(setup)
     rows, cols = setup.scene.shape
     v0 = (model.matrix(position) / free).reshape(-1, rows, cols)

@@ -341,13 +341,18 @@ def test_lambda_override_is_honoured(bench: Bench) -> None:
 
 @pytest.mark.parametrize("name", ["letters", "mushroom"])
 def test_background_cancellation_survives_strong_tilted_ambient(bench: Bench, name: str) -> None:
-    """50 % ambient light with a tilt costs under 1 dB; a plain least-squares fit loses > 5 dB."""
+    """50 % ambient light with a tilt costs under 2 dB; a plain least-squares fit loses > 5 dB.
+
+    At a fixed photon count at the brightest pixel, 50 % more light leaves the
+    scene's own signal 1/1.5 of the electrons: where photon noise limits the
+    reconstruction that alone costs up to 10·log10(1.5) ≈ 1.8 dB.
+    """
     truth = bench.truth(name)
     clean = psnr(bench.reconstruct(name, ambient=0.0, lam=1e-3).image, truth)
     for tilt in ((0.3, -0.2), (0.6, -0.5)):
         lit = psnr(bench.reconstruct(name, ambient=0.5, tilt=tilt, lam=1e-3).image, truth)
         print(f"{name}: λ 1e-3, no ambient {clean:.2f} dB, 50 % ambient tilt {tilt}: {lit:.2f} dB")
-        assert lit >= clean - 1.0
+        assert lit >= clean - 2.0
     auto = psnr(bench.reconstruct(name, ambient=0.5).image, truth)
     print(f"{name}: automatic λ, 50 % ambient: {auto:.2f} dB")
     assert auto >= PSNR_FLOOR[name]

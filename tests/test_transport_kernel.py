@@ -23,7 +23,7 @@ from conftest import (
 )
 from periscope.engine import transport as transport_module
 from periscope.engine.geometry import OccluderPart
-from periscope.engine.oracle import oracle_transport
+from periscope.engine.oracle import oracle_area_transport, oracle_transport
 from periscope.engine.setup import SceneGrid, Setup, WallGrid
 from periscope.engine.transport import TransportModel
 
@@ -37,7 +37,7 @@ def shadow_fraction(setup: Setup, a_oracle: np.ndarray) -> float:
 
 
 def check_against_oracle(setup: Setup, position, *, min_shadow: float = 0.005) -> np.ndarray:
-    a_kernel = TransportModel(setup).matrix(position)
+    a_kernel = TransportModel(setup, visibility="rays").matrix(position)
     a_oracle = oracle_transport(setup, position)
     assert a_kernel.shape == a_oracle.shape == (setup.wall.size, setup.scene.size)
     assert a_kernel.dtype == np.float32
@@ -262,7 +262,7 @@ def test_kernel_orderings_match_the_documented_grids() -> None:
         wall=(20, 24), scene=(5, 6), subsamples=1, parts=[OccluderPart.plate(0.1, 0.1)]
     )
     pos = np.array([0.5, 0.55, 0.2])
-    a = TransportModel(setup).matrix(pos).reshape(*setup.wall.shape, -1)
+    a = TransportModel(setup, visibility="rays").matrix(pos).reshape(*setup.wall.shape, -1)
     d = setup.wall.distance
     w, h = setup.scene.patch_width, setup.scene.patch_height
     px, pz = setup.scene.x_range[1] - w / 2, setup.scene.z_range[1] - h / 2  # row 0, col 0
@@ -283,9 +283,11 @@ def test_kernel_orderings_match_the_documented_grids() -> None:
 # ------------------------------------------------------------- batching
 
 
-def test_batched_matrices_equal_single_evaluations() -> None:
+@pytest.mark.parametrize("visibility", ["rays", "area"])
+def test_batched_matrices_equal_single_evaluations(visibility: str) -> None:
     setup = small_setup(wall=(16, 16))
-    model = TransportModel(setup)
+    model = TransportModel(setup, visibility=visibility)
+    oracle = oracle_transport if visibility == "rays" else oracle_area_transport
     rng = np.random.default_rng(7)
     positions = np.array(TRUE_POSITION) + rng.uniform(-0.05, 0.05, size=(5, 3))
     batch = model.matrices(positions)
@@ -294,13 +296,14 @@ def test_batched_matrices_equal_single_evaluations() -> None:
         np.testing.assert_array_equal(a, model.matrix(p))
     # and the batch is not five copies of one matrix
     assert relative_error(batch[0], batch[1]) > 1e-3
-    assert relative_error(batch[2], oracle_transport(setup, positions[2])) <= TOL
+    assert relative_error(batch[2], oracle(setup, positions[2])) <= TOL
 
 
-def test_batches_split_across_launches(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("visibility", ["rays", "area"])
+def test_batches_split_across_launches(monkeypatch: pytest.MonkeyPatch, visibility: str) -> None:
     """Batches larger than one launch's output budget are split, with progress reports."""
     setup = small_setup(wall=(16, 16))
-    model = TransportModel(setup)
+    model = TransportModel(setup, visibility=visibility)
     m, n = model.shape
     positions = np.array(TRUE_POSITION) + np.linspace(-0.04, 0.04, 5)[:, None] * [1, 0.5, 1]
     whole = model.matrices(positions)
@@ -311,10 +314,11 @@ def test_batches_split_across_launches(monkeypatch: pytest.MonkeyPatch) -> None:
     assert calls == [(2, 5), (4, 5), (5, 5)]
 
 
-def test_model_reuse_does_not_leak_between_calls() -> None:
+@pytest.mark.parametrize("visibility", ["rays", "area"])
+def test_model_reuse_does_not_leak_between_calls(visibility: str) -> None:
     """Evaluating other positions in between does not change A at a given position."""
     setup = small_setup(wall=(16, 16))
-    model = TransportModel(setup)
+    model = TransportModel(setup, visibility=visibility)
     first = model.matrix(TRUE_POSITION)
     model.matrices([(0.3, 0.4, 0.15), (0.5, 0.7, 0.25)])
     np.testing.assert_array_equal(model.matrix(TRUE_POSITION), first)

@@ -75,6 +75,13 @@ def _add_transport(sub: argparse._SubParsersAction) -> None:
         help="anchor position in metres (default: the setup's position)",
     )
     p.add_argument(
+        "--visibility",
+        choices=("auto", "rays", "area"),
+        default="auto",
+        help="kernel: ray casting, or the exact cell coverage of a flat plate "
+        "(default auto: area for a plate, rays otherwise)",
+    )
+    p.add_argument(
         "--repeats", type=int, default=3, help="timed kernel runs after the warm-up (default 3)"
     )
     p.add_argument(
@@ -231,6 +238,8 @@ def run_transport(args: argparse.Namespace) -> int:
         setup = setup.with_occluder_position(position)
     else:
         position = occluder_position(args, setup)
+    if args.visibility == "area" and not setup.occluder.is_flat_plate:
+        raise InputError("--visibility area needs an occluder made of one flat plate")
     apply_device(args)
 
     m, n, s = setup.wall.size, setup.scene.size, setup.scene.subsamples
@@ -244,9 +253,10 @@ def run_transport(args: argparse.Namespace) -> int:
     sys.stdout.flush()
 
     # The oracle takes minutes at full size: a bar on stderr (off when not a terminal).
-    bar = tqdm(total=n, desc="oracle", unit="patch", leave=False, disable=None)
+    bar = tqdm(total=None, desc="oracle", leave=False, disable=None)
 
     def progress(done: int, total: int) -> None:
+        bar.total = total
         bar.update(done - bar.n)
 
     try:
@@ -256,6 +266,7 @@ def run_transport(args: argparse.Namespace) -> int:
             repeats=args.repeats,
             oracle=not args.no_oracle,
             oracle_progress=progress,
+            visibility=args.visibility,
         )
     finally:
         bar.close()
@@ -288,7 +299,7 @@ def run_transport(args: argparse.Namespace) -> int:
             f"ru_maxrss; {r.peak_rss_kernel_bytes / 1024**2:.0f} MiB after the kernel runs",
         )
     )
-    print(f"  device: {r.device}")
+    print(f"  device: {r.device}; visibility: {r.visibility}")
     for label, value, unit, note in rows:
         print(f"  {label:<15}{value:>10} {unit:<7} {note}")
     if args.json:

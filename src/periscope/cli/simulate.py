@@ -64,8 +64,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--wall-oversample",
         type=int,
-        default=1,
-        help="points per wall-pixel axis averaged per measurement (default 1)",
+        default=2,
+        help="points per wall-pixel axis averaged per measurement, as the camera integrates "
+        "over each block of sensor pixels (default 2)",
     )
     p.add_argument("--seed", type=int, default=None, help="noise seed")
     p.add_argument(
