@@ -36,7 +36,7 @@ from periscope.engine.errors import InputError
 from periscope.engine.localize import SearchSchedule
 from periscope.engine.measurement import Measurement
 from periscope.engine.mismatch import GEOMETRIC, MISMATCHES, mismatched_setup, simulate_mismatched
-from periscope.engine.pipeline import JobOptions, run_job
+from periscope.engine.pipeline import JobOptions, job_fraction, run_job
 from periscope.engine.reconstruct import NormalSystem, reconstruct_scene
 from periscope.engine.report import psnr, ssim
 from periscope.engine.scenes import BUILTIN_SCENES, builtin_scene
@@ -163,20 +163,6 @@ class _Run:
     lam_est: list[float]
     timings: dict[str, float]
     system_est: NormalSystem
-
-
-#: Share of a job's progress per pipeline stage (as ``periscope run``'s bar).
-_STAGES = {
-    "localize:coarse": (0.0, 0.15),
-    "localize:refine": (0.15, 0.7),
-    "localize:polish": (0.7, 0.95),
-    "reconstruct": (0.95, 1.0),
-}
-
-
-def _job_fraction(stage: str, fraction: float) -> float:
-    lo, hi = _STAGES.get(stage, (0.0, 1.0))
-    return lo + (hi - lo) * min(max(fraction, 0.0), 1.0)
 
 
 def _run(
@@ -438,7 +424,7 @@ def bench_pipeline(
             setup, truth, truth_pos, "none", model=model, seed=seed, transport=a_fine
         ).astype(np.float64)
         timings = {"simulate": time.perf_counter() - t0}
-        run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.9 * _job_fraction(s, f)))
+        run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.9 * job_fraction(s, f)))
         timings.update(run.timings)
         p_true, s_true, lam_true, t_true = true_rec.reconstruct(y, truth)
         timings["reconstruct_true"] = t_true
@@ -687,7 +673,7 @@ def bench_mismatch(
             setup, truth, truth_pos, kind, model=model, seed=seed, transport=transports[key]
         ).astype(np.float64)
         timings["simulate"] = time.perf_counter() - t0
-        run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.95 * _job_fraction(s, f)))
+        run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.95 * job_fraction(s, f)))
         timings.update(run.timings)
         p_true, s_true, _, t_true = true_rec.reconstruct(y, truth)
         timings["reconstruct_true"] = t_true

@@ -31,8 +31,20 @@ the full model fitted to all three channels,
            \\,/\\, \\lVert d_c \\rVert^2,
 
 (regularized least squares on the differenced data, normalized so that
-σ₁(B) = 1 and μ is dimensionless) by coordinate search with parabolic
-interpolation, on the full scene grid.
+σ₁(B) = 1 and μ is dimensionless), on the full scene grid, with the exact-area
+visibility kernel for a flat plate (there R is continuous in p).
+
+R is globally right (lowest at the truth) but, starting centimetres away, a
+local search stalls: R is sharply determined across the ray from the
+middle of the scene through the occluder and weak, with local minima, along
+it — the depth ambiguity (moving along that ray keeps the shadow in place
+and only rescales it). Measured on the full-size bars capture: a plain
+coordinate search from the subspace estimate stopped 24 cm off, in a local
+minimum with R = 0.072 against 0.042 at the truth. So stage 2 first scans
+that valley (:func:`scan_valley`): step the depth across the search box,
+carry the point along the ray, re-minimize over (x, z) at each depth, and
+keep the lowest R; then :func:`polish_position` refines all three
+coordinates locally.
 """
 
 from __future__ import annotations
@@ -79,13 +91,21 @@ class SearchSchedule:
     combine : {"mean", "median"}
         How per-channel estimates are combined (published: mean).
     polish : bool
-        Run stage 2.
+        Run stage 2 (the valley scan, when ``valley``, then the polish).
+    valley : bool
+        Scan the residual's valley along depth before polishing.
+    valley_step : float
+        Depth step of the scan (m).
+    valley_rounds : sequence of (span, points)
+        The (x, z) refinement at each depth: half-width (m) and points per
+        axis of each round (x, then z; parabolic steps).
+    valley_wall_shape, valley_subsamples :
+        Grids of the scan (the scene grid is the setup's).
     polish_rounds : sequence of ((span_x, span_y, span_z), points, order)
-        Stage-2 coordinate rounds: half-widths (m), points per axis (odd),
-        axis order. Depth (y) is the weakest axis of the subspace score, so
-        the first round searches it widely and first.
+        Final coordinate rounds: half-widths (m), points per axis (odd),
+        axis order.
     polish_wall_shape, polish_subsamples :
-        Grids of stage 2 (the scene grid is the setup's).
+        Grids of the polish (the scene grid is the setup's).
     polish_mu : float
         μ of the stage-2 smoothness penalty (dimensionless).
     difference : bool
@@ -104,10 +124,14 @@ class SearchSchedule:
     subsamples: int | None = 2
     combine: str = "mean"
     polish: bool = True
+    valley: bool = True
+    valley_step: float = 0.03
+    valley_rounds: tuple[tuple[float, int], ...] = ((0.015, 7), (0.005, 5), (0.0015, 5))
+    valley_wall_shape: tuple[int, int] | None = (42, 42)
+    valley_subsamples: int | None = 2
     polish_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = (
-        ((0.03, 0.12, 0.03), 13, "yxz"),
-        ((0.01, 0.02, 0.01), 7, "xzy"),
-        ((0.004, 0.006, 0.004), 5, "xzy"),
+        ((0.005, 0.012, 0.005), 5, "xzy"),
+        ((0.0015, 0.004, 0.0015), 5, "xzy"),
     )
     polish_wall_shape: tuple[int, int] | None = (63, 63)
     polish_subsamples: int | None = 4
@@ -234,7 +258,8 @@ def localize_occluder(
         area-resized to each stage's grid).
     schedule : SearchSchedule, optional
     progress : callable, optional
-        ``progress(stage, fraction)`` with stage "coarse", "refine", "polish".
+        ``progress(stage, fraction)`` with stage "coarse", "refine", "valley",
+        "polish".
 
     Returns
     -------
@@ -313,12 +338,21 @@ def _localize(
     evaluations = scorer.evaluations
 
     position = combined
+    if schedule.polish and schedule.valley:
+        valley_setup = _stage_setup(
+            setup, schedule.valley_wall_shape, None, schedule.valley_subsamples
+        )
+        position, valley_trace, n_eval = scan_valley(
+            valley_setup, y, position, schedule=schedule, progress=report
+        )
+        landscape["valley"] = valley_trace
+        evaluations += n_eval
     if schedule.polish:
         polish_setup = _stage_setup(
             setup, schedule.polish_wall_shape, None, schedule.polish_subsamples
         )
         position, polish_trace, n_eval = polish_position(
-            polish_setup, y, combined, schedule=schedule, progress=report
+            polish_setup, y, position, schedule=schedule, progress=report
         )
         landscape["polish"] = polish_trace
         evaluations += n_eval
@@ -362,15 +396,119 @@ class _ResidualCriterion:
 
     def _value(self, a: NDArray) -> float:
         b = background_model(a, self.setup.wall.shape, difference=self.difference)
-        gram = b.T @ b
-        s2 = float(
-            scipy.linalg.eigh(gram, eigvals_only=True, subset_by_index=[gram.shape[0] - 1] * 2)[0]
-        )
+        gram = _gram(b)
+        s2 = _largest_eigenvalue(gram)
         h = b.T @ self.d / np.sqrt(s2)
         lhs = gram / s2 + self.penalty
         sol = scipy.linalg.solve(lhs, h, assume_a="pos")
         fit = np.einsum("nc,nc->c", h, sol)
         return float(np.sum((self.dd - fit) / self.dd))
+
+
+def _gram(b: NDArray) -> NDArray[np.float64]:
+    """BᵀB by a symmetric rank-k update (half the work of a general product)."""
+    b = np.asfortranarray(b, dtype=np.float64)
+    upper = scipy.linalg.blas.dsyrk(1.0, b, trans=1)
+    return np.triu(upper) + np.triu(upper, 1).T
+
+
+def _largest_eigenvalue(gram: NDArray, iterations: int = 30) -> float:
+    """σ₁² of B from its Gram matrix by power iteration (a few percent is enough here).
+
+    Only the scale of the regularization depends on it; a full eigensolver
+    costs O(N³), the iteration O(N²) per step.
+    """
+    v = gram.sum(axis=1)
+    lam = 0.0
+    for _ in range(iterations):
+        norm = float(np.linalg.norm(v))
+        if norm == 0.0:
+            return 1e-300
+        v = gram @ (v / norm)
+        lam = norm
+    return max(float(np.linalg.norm(v)), lam, 1e-300)
+
+
+def scene_centre(setup: Setup) -> NDArray[np.float64]:
+    """Centre of the scene region (x, 0, z), metres: the origin of the depth rays."""
+    return np.array([np.mean(setup.scene.x_range), 0.0, np.mean(setup.scene.z_range)])
+
+
+def along_ray(p: NDArray, centre: NDArray, depth: float) -> NDArray[np.float64]:
+    """The point at distance ``depth`` from the scene on the ray from ``centre`` through ``p``.
+
+    Moving the occluder along this ray keeps its shadow, as lit from the
+    middle of the hidden scene, in place on the wall: the direction the
+    residual's valley runs in.
+    """
+    return centre + (np.asarray(p, dtype=np.float64) - centre) * (depth / float(p[1] - centre[1]))
+
+
+def scan_valley(
+    setup: Setup,
+    measurement: NDArray,
+    start: NDArray | Sequence[float],
+    *,
+    schedule: SearchSchedule | None = None,
+    progress: ProgressFn | None = None,
+) -> tuple[NDArray, list[dict], int]:
+    """Follow the residual's valley along depth and return its lowest point.
+
+    The residual R(p) (stage 2, module docstring) is sharply determined
+    across the ray from the scene's centre through the occluder and weakly,
+    with local minima, along it. From ``start`` the scan steps the depth y
+    by ``valley_step`` towards both ends of the ``[search]`` box, carrying
+    the current point along the ray to the new depth and re-minimizing R
+    over (x, z) there (``valley_rounds``, parabolic steps); the point with
+    the lowest R over all depths is returned, with the trace of
+    (depth, position, residual) and the number of evaluations.
+    """
+    schedule = schedule or SearchSchedule()
+    crit = _ResidualCriterion(setup, measurement, schedule.polish_mu, schedule.difference)
+    box = (setup.search.x, setup.search.y, setup.search.z)
+    centre = scene_centre(setup)
+    lo, hi = box[1]
+    n_steps = int(np.floor((hi - lo) / schedule.valley_step)) + 2
+    done = 0
+
+    def refine(p: NDArray) -> tuple[NDArray, float]:
+        p = p.copy()
+        for span, points in schedule.valley_rounds:
+            for axis in (0, 2):
+                p[axis] = _line_minimum(crit, p, axis, span, points, box)[0]
+        return p, float(crit.values(p[None, :])[0])
+
+    def visit(p: NDArray) -> tuple[NDArray, float]:
+        nonlocal done
+        q, r = refine(p)
+        trace.append({"depth": float(q[1]), "position": q.tolist(), "residual": r})
+        done += 1
+        if progress is not None:
+            progress("valley", min(done / n_steps, 1.0))
+        return q, r
+
+    trace: list[dict] = []
+    first = np.asarray(start, dtype=np.float64).copy()
+    first[1] = float(np.clip(first[1], lo, hi))
+    origin, _ = visit(first)
+    for direction in (1.0, -1.0):
+        p = origin
+        while True:
+            depth = float(p[1]) + direction * schedule.valley_step
+            if depth < lo - 1e-9 or depth > hi + 1e-9:
+                break
+            q = along_ray(p, centre, depth)
+            if not _valid(setup, q):
+                break
+            p, _ = visit(q)
+    if progress is not None:
+        progress("valley", 1.0)
+    trace.sort(key=lambda t: t["depth"])
+    finite = [t for t in trace if np.isfinite(t["residual"])]
+    if not finite:
+        return first, trace, crit.evaluations
+    best = min(finite, key=lambda t: t["residual"])
+    return np.asarray(best["position"]), trace, crit.evaluations
 
 
 def polish_position(
@@ -396,10 +534,8 @@ def polish_position(
     for r, (spans, points, order) in enumerate(schedule.polish_rounds):
         for axis_name in order:
             axis = AXES[axis_name]
-            cands = _axis_candidates(current, axis, spans[axis], points, box)
-            vals = crit.values(cands)
-            if np.isfinite(vals).any():
-                current[axis] = _parabolic_minimum(cands[:, axis], vals)
+            value, cands, vals = _line_minimum(crit, current, axis, spans[axis], points, box)
+            current[axis] = value
             trace.append(
                 {
                     "round": r,
@@ -412,6 +548,44 @@ def polish_position(
             if progress is not None:
                 progress("polish", step / total)
     return current, trace, crit.evaluations
+
+
+def _line_minimum(
+    crit: _ResidualCriterion,
+    centre: NDArray,
+    axis: int,
+    span: float,
+    points: int,
+    box,
+    *,
+    max_shifts: int = 4,
+) -> tuple[float, NDArray, NDArray]:
+    """Minimize R along one axis: a window of ``points`` over ± ``span``, moved while
+    the lowest value sits on its edge (at most ``max_shifts`` times, never out of
+    ``box``), then a parabolic step. Returns the value and all candidates and residuals.
+    """
+    p = np.asarray(centre, dtype=np.float64).copy()
+    lo, hi = box[axis]
+    cands = _axis_candidates(p, axis, span, points, box)
+    vals = crit.values(cands)
+    for _ in range(max_shifts):
+        if not np.isfinite(vals).any():
+            break
+        i = int(np.nanargmin(np.where(np.isfinite(vals), vals, np.nan)))
+        edge = cands[i, axis]
+        at_edge = (i == 0 and edge > lo + 1e-12) or (i == len(cands) - 1 and edge < hi - 1e-12)
+        if not at_edge:
+            break
+        p[axis] = edge + (span if i else -span)
+        more = _axis_candidates(p, axis, span, points, box)
+        new = ~np.isin(more[:, axis], cands[:, axis])
+        cands = np.concatenate([cands, more[new]])
+        vals = np.concatenate([vals, crit.values(more[new])])
+        order = np.argsort(cands[:, axis])
+        cands, vals = cands[order], vals[order]
+    if not np.isfinite(vals).any():
+        return float(centre[axis]), cands, vals
+    return _parabolic_minimum(cands[:, axis], vals), cands, vals
 
 
 def _parabolic_minimum(x: NDArray, f: NDArray) -> float:

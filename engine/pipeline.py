@@ -24,6 +24,22 @@ from periscope.engine.transport import TransportModel
 
 ProgressFn = Callable[[str, float], None]
 
+#: Share of a whole job's progress per stage, as (start, end) fractions:
+#: what progress bars and the service's progress field report.
+STAGE_SHARES: dict[str, tuple[float, float]] = {
+    "localize:coarse": (0.0, 0.1),
+    "localize:refine": (0.1, 0.35),
+    "localize:valley": (0.35, 0.8),
+    "localize:polish": (0.8, 0.95),
+    "reconstruct": (0.95, 1.0),
+}
+
+
+def job_fraction(stage: str, fraction: float) -> float:
+    """Overall progress in [0, 1] of a job that is ``fraction`` through ``stage``."""
+    lo, hi = STAGE_SHARES.get(stage, (0.0, 1.0))
+    return lo + (hi - lo) * min(max(fraction, 0.0), 1.0)
+
 
 @dataclass(frozen=True)
 class JobOptions:

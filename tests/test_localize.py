@@ -52,10 +52,14 @@ SCHEDULE = SearchSchedule(
     scene_shape=(8, 10),
     subsamples=3,
     polish=True,
+    valley=True,
+    valley_step=0.03,
+    valley_rounds=((0.015, 7), (0.005, 5), (0.0015, 5)),
+    valley_wall_shape=None,
+    valley_subsamples=2,
     polish_rounds=(
-        ((0.03, 0.12, 0.03), 9, "yxz"),
-        ((0.01, 0.02, 0.01), 5, "xzy"),
-        ((0.004, 0.006, 0.004), 5, "xzy"),
+        ((0.005, 0.012, 0.005), 5, "xzy"),
+        ((0.0015, 0.004, 0.0015), 5, "xzy"),
     ),
     polish_wall_shape=None,
     polish_subsamples=None,
@@ -125,7 +129,14 @@ def capture(
     fine: int = 2,
     seed: int = 0,
 ) -> np.ndarray:
-    model = CaptureModel(photons=photons, ambient=ambient, ambient_tilt=tilt, fine=fine)
+    """A simulated capture; ``fine=1`` is the inversion's own model (the inverse crime)."""
+    model = CaptureModel(
+        photons=photons,
+        ambient=ambient,
+        ambient_tilt=tilt,
+        fine=fine,
+        wall_oversample=1 if fine == 1 else 2,
+    )
     truth = builtin_scene(scene, setup.scene.shape)
     return simulate_capture(setup, truth, position, model=model, seed=seed)
 
@@ -179,17 +190,11 @@ CHAIR_POSITION = (0.47, 0.53, 0.08)
 # ---------------------------------------------------------- consistency
 
 
-@pytest.mark.xfail(
-    reason="stage 1 ends 13.05 cm off (y 0.441 instead of 0.570) and the polish 13.5 cm: with "
-    "K <= 10 the subspace score at the truth (0.81, 0.74, 0.72 per channel) is lower than "
-    "at the estimate (0.86, 0.75, 0.77) even without noise and mismatch",
-    strict=False,
-)
 def test_inverse_crime_without_noise_finds_the_truth() -> None:
-    """With the inversion's own model and no noise, both stages land on the truth.
+    """With the inversion's own model and no noise, the search lands on the truth.
 
-    Stage 1 within its last round's step (2.5 cm / 11 ≈ 2.3 mm per axis), the
-    polish (which starts from stage 1) within a few millimetres.
+    Stage 1 (the subspace score) does not: it ends about 10 cm off, mostly in
+    depth; the valley scan and the polish recover from that.
     """
     setup = base_setup()
     schedule = dataclasses.replace(SCHEDULE, wall_shape=None, subsamples=None)
@@ -203,9 +208,9 @@ def test_inverse_crime_without_noise_finds_the_truth() -> None:
 
 
 @pytest.mark.xfail(
-    reason="ends 2.59 cm off (z 0.224 instead of 0.204), farther than it started, for any "
-    "polish_mu from 1e-3 to 1e-7: the residual is exactly 0 at the truth but the "
-    "coordinate search with parabolic steps stops in a local minimum of a jagged landscape",
+    reason="ends 2.54 cm off: on this 8 x 10 scene grid the letters residual has a local "
+    "minimum about one scene patch (1.8 cm seen from the occluder) away, and the polish "
+    "alone is a local search (the valley scan is what recovers from centimetres)",
     strict=False,
 )
 def test_polish_criterion_is_minimal_at_the_truth_in_the_inverse_crime() -> None:
@@ -247,6 +252,8 @@ def test_estimate_structure_progress_and_search_box() -> None:
         refine_points=5,
         refine_spans=(0.05,),
         refine_kappas=(0.5,),
+        valley_step=0.1,
+        valley_rounds=((0.01, 3),),
         polish_rounds=(((0.01, 0.01, 0.01), 3, "xzy"),),
     )
     est = localize_occluder(setup, y, schedule=tiny, progress=lambda s, f: calls.append((s, f)))
@@ -255,12 +262,15 @@ def test_estimate_structure_progress_and_search_box() -> None:
     for p in [est.position, est.subspace_position, *est.per_channel]:
         assert all(lo <= v <= hi for v, (lo, hi) in zip(p, box, strict=True))
     np.testing.assert_allclose(est.subspace_position, np.mean(est.per_channel, axis=0))
-    assert {"coarse", "rounds", "polish"} <= set(est.landscape)
+    assert {"coarse", "rounds", "valley", "polish"} <= set(est.landscape)
+    depths = [t["depth"] for t in est.landscape["valley"]]
+    assert len(depths) >= 3 and depths == sorted(depths)
     assert len(est.landscape["rounds"]) == 3 * 1 * 3  # channels × rounds × axes
     assert est.evaluations > 27
     stages = [s for s, _ in calls]
     assert stages[0] == "coarse" and "refine" in stages and stages[-1] == "polish"
-    for stage in ("coarse", "refine", "polish"):
+    assert stages.index("valley") > max(i for i, s in enumerate(stages) if s == "refine")
+    for stage in ("coarse", "refine", "valley", "polish"):
         fractions = [f for s, f in calls if s == stage]
         assert fractions == sorted(fractions) and fractions[-1] == pytest.approx(1.0)
 
@@ -279,26 +289,17 @@ def test_search_box_without_a_valid_position_is_an_input_error() -> None:
 # ------------------------------------------------------------- accuracy
 
 #: Cases that miss the issue's target on this small configuration, with the
-#: error measured when the test was written (seed 0; in brackets seeds 1–3).
-#: Why, in short (details in the module's report to the issue): stage 1's
-#: subspace score is not maximal at the truth on an 8 × 10 scene grid, even
-#: without noise and with the inversion's own model (see the xfailed
-#: consistency test), so it leaves errors of 3–19 cm, mostly in depth; the
-#: polish's first round (± 12 cm in y) recovers some of them, but its residual
-#: is jagged on these grids (one scene patch seen from the occluder is 1.8 cm
-#: here, and point-sampled visibility makes A(p) piecewise constant in p), so
-#: the coordinate search stops in a local minimum 1–4 cm off.
+#: error measured when the test was written (seed 0). The plate cases meet
+#: it (0.06–0.28 cm) since the exact-area visibility kernel and the valley
+#: scan, except letters, whose x stays 2 cm off: on an 8 × 10 scene grid one
+#: patch seen from the occluder is 1.8 cm, and the residual along x has a
+#: local minimum there. The box and the chair go through the ray-casting
+#: kernel, whose point-sampled visibility makes A(p) piecewise constant in p
+#: and the residual jagged, so the polish stops 1–4 cm off.
 MISSES: dict[str, str] = {
-    "bars-1e6": "11.0 cm [12.5, 12.8, 12.7]: stage 1 is 18.7 cm off (9–17 cm in depth), "
-    "out of the polish's reach",
-    "letters-1e6": "13.1 cm [2.2, 3.7, 12.6]: stage 1 13–17 cm off in depth",
-    "mushroom-1e6": "2.9 cm [2.7, 2.5, 2.5], stage 1 10 cm: the polish stops 2.5–3 cm off",
-    "blobs-1e6": "3.9 cm [5.6, 5.5, 2.7], stage 1 3.3 cm: the polish moves away from it",
-    "mushroom-1e5": "3.0 cm [3.3, 1.5, 1.0] > 2 cm",
-    "mushroom-1e6-ambient50": "2.6 cm [13.5, 4.4, 2.6]",
-    "chair-1e6": "1.2 cm [0.45, 1.6, 1.05]; 0.71 cm at seed 0 with polish_mu 1e-6",
-    "box-1e6": "on the edge: seed 0 0.99 cm with polish_mu 1e-3, 1.04 cm with 1e-6 "
-    "(dy +0.99 cm); seeds 1–3: 0.98, 3.8, 1.0 cm",
+    "letters-1e6": "2.02 cm (dx +1.98 cm): a local minimum one scene patch away in x",
+    "chair-1e6": "1.32 cm (dx +0.80, dy +1.04 cm): point-sampled visibility, jagged residual",
+    "box-1e6": "3.53 cm (dy +3.35 cm): point-sampled visibility, jagged residual",
 }
 
 

@@ -34,16 +34,10 @@ def progress_bar(desc: str) -> tuple[Callable[[str, float], None], Callable[[], 
         leave=False,
         bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}",
     )
-    weights = {
-        "localize:coarse": (0, 15),
-        "localize:refine": (15, 70),
-        "localize:polish": (70, 95),
-        "reconstruct": (95, 100),
-    }
+    from periscope.engine.pipeline import job_fraction
 
     def update(stage: str, fraction: float) -> None:
-        lo, hi = weights.get(stage, (0, 100))
-        value = lo + (hi - lo) * min(max(fraction, 0.0), 1.0)
+        value = 100 * job_fraction(stage, fraction)
         bar.set_description(f"{desc} [{stage}]")
         bar.n = max(bar.n, round(value, 1))
         bar.refresh()
