@@ -2,7 +2,10 @@
 
 ``result.json`` holds at least ``occluder_position`` [x, y, z] (m),
 ``occluder_position_per_channel``, ``lambda`` per channel, ``timings`` per
-stage (s), ``version`` and ``setup``; ``scene.npy`` is float32 (rows, cols, 3),
+stage (s), ``version``, ``setup`` and ``capture`` (what ingestion found:
+format, camera make and model, black and white levels, exposure times and
+ISO, the saturated fraction per channel with warnings above 0.1 %, the wall
+region used, the burst's frames used and rejected); ``scene.npy`` is float32 (rows, cols, 3),
 linear and non-negative; ``scene.png`` is the 8-bit display image;
 ``report.png`` shows measurement, model fit, residual, score landscape and
 reconstruction side by side.
@@ -71,9 +74,9 @@ def result_summary(result: JobResult) -> dict[str, Any]:
         },
         "measurement": {
             "sources": result.measurement.sources,
-            "metadata": result.measurement.metadata,
             "channel_gains": result.measurement.channel_gains,
         },
+        "capture": result.measurement.metadata,
         "setup": result.setup.to_dict(),
     }
     if est is not None:

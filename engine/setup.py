@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import SetupError
 from periscope.engine.geometry import Occluder, OccluderPart, load_obj
+from periscope.engine.rectify import quadrilateral_problem
 
 FloatArray = NDArray[np.float64]
 Range = tuple[float, float]
@@ -140,6 +141,38 @@ class SearchBox:
     z: Range
 
 
+#: Colour filter layouts accepted for files that carry none (MATLAB captures).
+CFA_PATTERNS = ("RGGB", "BGGR", "GRBG", "GBRG")
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Where the wall is in the photo, and what the photo's files do not say.
+
+    Attributes
+    ----------
+    corners : ((u, v), × 4) or None
+        Photo pixel positions of the wall rectangle's top-left, top-right,
+        bottom-right and bottom-left corners (sensor coordinates, see
+        :mod:`periscope.engine.rectify`); the wall region is rectified to the
+        wall grid by the projective map they define.
+    crop : (u0, v0, u1, v1) or None
+        An axis-aligned wall region (the simple case); neither: the whole image.
+    cfa : str
+        The 2 × 2 colour filter layout, top-left first, of raw mosaics whose
+        files do not record it (the published dataset's MATLAB files); raw
+        camera files always use the layout they record.
+    burst_tolerance : float
+        A frame of a burst whose mean (per second of exposure) differs from
+        the median frame's by more than this fraction is rejected.
+    """
+
+    corners: tuple[tuple[float, float], ...] | None = None
+    crop: tuple[float, float, float, float] | None = None
+    cfa: str = "RGGB"
+    burst_tolerance: float = 0.1
+
+
 @dataclass(frozen=True)
 class Setup:
     """A validated experiment geometry (see module docstring for the frame)."""
@@ -150,6 +183,7 @@ class Setup:
     occluder: Occluder
     search: SearchBox
     name: str = "setup"
+    camera: Camera = dataclasses.field(default_factory=Camera)
 
     def with_wall_shape(self, shape: tuple[int, int]) -> Setup:
         """The same setup measured on a different wall grid."""
@@ -214,19 +248,28 @@ class Setup:
                 "y": list(self.search.y),
                 "z": list(self.search.z),
             },
+            "camera": {
+                "corners": None
+                if self.camera.corners is None
+                else [list(c) for c in self.camera.corners],
+                "crop": None if self.camera.crop is None else list(self.camera.crop),
+                "cfa": self.camera.cfa,
+                "burst_tolerance": self.camera.burst_tolerance,
+            },
         }
 
 
 # ---------------------------------------------------------------- validation
 
 _ALLOWED = {
-    "": {"scene", "wall", "emitter", "occluder", "search", "name"},
+    "": {"scene", "wall", "emitter", "occluder", "search", "camera", "name"},
     "scene": {"x_range", "z_range", "shape", "subsamples"},
     "wall": {"distance", "x_range", "z_range", "shape"},
     "emitter": {"falloff_vertical", "falloff_horizontal", "matlab_vertical_axis"},
     "occluder": {"shape", "size", "stand_width", "mesh", "position", "offset", "part"},
     "occluder.part": {"shape", "size", "stand_width", "mesh", "offset"},
     "search": {"x", "y", "z"},
+    "camera": {"corners", "crop", "cfa", "burst_tolerance"},
 }
 
 
@@ -338,6 +381,43 @@ def _read_part(r: _Reader, base_dir: Path | None) -> OccluderPart:
     return OccluderPart.box((size[0], size[1], size[2]), stand_width=stand, offset=offset)
 
 
+def _read_camera(r: _Reader) -> Camera:
+    corners = None
+    if "corners" in r.table:
+        value = r.get("corners")
+        if (
+            not isinstance(value, list)
+            or len(value) != 4
+            or any(
+                not isinstance(p, list)
+                or len(p) != 2
+                or any(isinstance(v, bool) or not isinstance(v, int | float) for v in p)
+                for p in value
+            )
+        ):
+            raise r.fail("corners", f"expected four [u, v] pixel positions, got {value!r}")
+        problem = quadrilateral_problem(value)
+        if problem:
+            raise r.fail("corners", problem)
+        corners = tuple((float(u), float(v)) for u, v in value)
+    crop = None
+    if "crop" in r.table:
+        if corners is not None:
+            raise r.fail("crop", "give either corners or crop, not both")
+        u0, v0, u1, v1 = r.numbers("crop", 4)
+        if not (u0 < u1 and v0 < v1):
+            got = r.get("crop")
+            raise r.fail("crop", f"expected [u0, v0, u1, v1] with u0 < u1 and v0 < v1, got {got}")
+        if u0 < 0 or v0 < 0:
+            raise r.fail("crop", f"pixel positions must not be negative, got {r.get('crop')}")
+        crop = (u0, v0, u1, v1)
+    cfa = r.get("cfa", "RGGB")
+    if not isinstance(cfa, str) or cfa.upper() not in CFA_PATTERNS:
+        raise r.fail("cfa", f"expected one of {', '.join(CFA_PATTERNS)}, got {cfa!r}")
+    tol = r.number("burst_tolerance", 0.1, positive=True)
+    return Camera(corners=corners, crop=crop, cfa=cfa.upper(), burst_tolerance=tol)
+
+
 def check_occluder_position(setup: Setup, position) -> None:
     """Raise :class:`SetupError` unless the occluder at ``position`` lies between the planes."""
     pos = np.asarray(position, dtype=np.float64)
@@ -417,10 +497,12 @@ def parse_setup(data: dict[str, Any], *, origin: str, base_dir: Path | None) -> 
     if search.y[0] <= 0 or search.y[1] >= d:
         raise search_r.fail("y", f"must lie strictly between 0 and the wall distance {d}")
 
+    camera = _read_camera(_Reader(top.get("camera", {}), "camera", origin))
+
     name = top.get("name", origin)
     if not isinstance(name, str):
         raise top.fail("name", "expected a string")
-    setup = Setup(scene, wall, emitter, occluder, search, name=name)
+    setup = Setup(scene, wall, emitter, occluder, search, name=name, camera=camera)
     if position is not None:
         pos = occ_r.numbers("position", 3)
         try:

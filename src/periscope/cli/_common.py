@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from periscope.engine.errors import InputError
+from periscope.engine.measurement import Measurement
 from periscope.engine.opencl import select_device
 from periscope.engine.setup import Setup, load_setup
 
@@ -33,6 +35,35 @@ def apply_device(args: argparse.Namespace) -> None:
     """Honour ``--device`` before any OpenCL work."""
     if getattr(args, "device", None):
         select_device(args.device)
+
+
+CAPTURE_HELP = (
+    "capture file(s): a camera raw file (DNG, CR2/CR3, NEF, ARW, RAF, ORF, RW2, ...), "
+    "16-bit TIFF, PNG, the published dataset's .mat, or .npy/.npz (rows, cols, 3); "
+    "several files are a burst of one capture"
+)
+
+
+def add_capture_argument(parser: argparse.ArgumentParser) -> None:
+    """``CAPTURE...``: one file or a burst of files of one capture."""
+    parser.add_argument("capture", nargs="+", metavar="CAPTURE", help=CAPTURE_HELP)
+
+
+def load_capture_from_args(args: argparse.Namespace, setup: Setup) -> Measurement:
+    """Ingest ``args.capture`` and print the ingestion's warnings on standard error."""
+    from periscope.engine.ingest import load_capture
+
+    measurement = load_capture(args.capture, setup)
+    for warning in measurement.metadata.get("warnings", []):
+        print(f"periscope {args.command}: warning: {warning}", file=sys.stderr)
+    rejected = measurement.metadata.get("frames_rejected") or []
+    if rejected:
+        print(
+            f"periscope {args.command}: warning: burst frames rejected (mean off the median "
+            f"by more than the tolerance): {', '.join(rejected)}",
+            file=sys.stderr,
+        )
+    return measurement
 
 
 def setup_from_args(args: argparse.Namespace) -> Setup:

@@ -8,9 +8,11 @@ import json
 from pathlib import Path
 
 from periscope.cli._common import (
+    add_capture_argument,
     add_device_argument,
     add_setup_argument,
     apply_device,
+    load_capture_from_args,
     setup_from_args,
 )
 from periscope.cli._job import add_search_arguments, progress_bar
@@ -24,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "paper (coarse grid, coordinate-wise refinement per colour channel), then refine "
         "by the fit of the full model. Writes the estimate and the score landscape as JSON.",
     )
-    p.add_argument("capture", help="capture file (.npy, (rows, cols, 3))")
+    add_capture_argument(p)
     add_setup_argument(p)
     p.add_argument("--json", type=Path, required=True, metavar="OUT.json", help="output file")
     add_search_arguments(p)
@@ -33,11 +35,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from periscope.engine.ingest import load_capture
     from periscope.engine.localize import SearchSchedule, localize_occluder
 
     setup = setup_from_args(args)
-    measurement = load_capture(args.capture, setup)
+    measurement = load_capture_from_args(args, setup)
     apply_device(args)
     schedule = SearchSchedule(polish=not args.no_polish, combine=args.combine)
     update, close = progress_bar("localize")
@@ -55,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
         "occluder_position_per_channel": [list(p) for p in est.per_channel],
         "occluder_position_subspace": list(est.subspace_position),
         "evaluations": est.evaluations,
+        "capture": measurement.metadata,
         "schedule": dataclasses.asdict(schedule),
         "landscape": est.landscape,
     }

@@ -6,9 +6,11 @@ import argparse
 from pathlib import Path
 
 from periscope.cli._common import (
+    add_capture_argument,
     add_device_argument,
     add_setup_argument,
     apply_device,
+    load_capture_from_args,
     parse_xyz,
     setup_from_args,
 )
@@ -17,7 +19,7 @@ from periscope.engine.errors import InputError
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("capture", help="capture file (.npy, (rows, cols, 3))")
+    add_capture_argument(p)
     add_setup_argument(p)
     p.add_argument(
         "--out",
@@ -67,13 +69,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _execute(args: argparse.Namespace, *, localize: bool) -> int:
-    from periscope.engine.ingest import load_capture
     from periscope.engine.localize import SearchSchedule
     from periscope.engine.pipeline import JobOptions, run_job
     from periscope.engine.report import write_result
 
     setup = setup_from_args(args)
-    measurement = load_capture(args.capture, setup)
+    measurement = load_capture_from_args(args, setup)
     if args.lam is not None and not args.lam >= 0:
         raise InputError("--lambda must be a non-negative number")
     occluder = None
