@@ -149,7 +149,7 @@ def problem_in_image(region: Region, image_shape: tuple[int, int], grid: tuple[i
         width, height = u1 - u0, v1 - v0
     if width < cols or height < rows:
         return (
-            f"the wall region spans about {width:.0f}x{height:.0f} pixels, fewer than the "
+            f"the wall region spans about {width:.0f}x{height:.0f} pixels, smaller than the "
             f"wall grid's {cols}x{rows}"
         )
     return ""
