@@ -41,15 +41,25 @@ def psnr(image: NDArray, truth: NDArray) -> float:
 
 
 def ssim(image: NDArray, truth: NDArray) -> float:
-    """Structural similarity (scikit-image, per channel averaged), same gain as :func:`psnr`."""
+    """Structural similarity (scikit-image, per channel averaged), same gain as :func:`psnr`.
+
+    The window is 7 × 7, or the largest odd size that fits a smaller image
+    (NaN below 3 × 3).
+    """
     from skimage.metrics import structural_similarity
 
     t = np.asarray(truth, dtype=np.float64)
     x = np.asarray(image, dtype=np.float64)
     gain = float((x * t).sum() / max((x * x).sum(), 1e-300))
     peak = float(t.max()) or 1.0
+    side = min(t.shape[0], t.shape[1])
+    win = min(7, side if side % 2 else side - 1)
+    if win < 3:
+        return float("nan")
     return float(
-        structural_similarity(gain * x / peak, t / peak, channel_axis=2, data_range=1.0, win_size=7)
+        structural_similarity(
+            gain * x / peak, t / peak, channel_axis=2, data_range=1.0, win_size=win
+        )
     )
 
 
