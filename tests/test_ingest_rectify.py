@@ -75,7 +75,7 @@ def test_oblique_view_is_rectified_to_the_ideal_cell_means() -> None:
     photo = photograph(OBLIQUE, GRID, (210, 270))
     rect = resample(photo, Region(corners=OBLIQUE), GRID)
     err = np.abs(rect - ideal).max() / np.abs(ideal).max()
-    assert err < 2e-3, err
+    assert err < 1e-3, err
     # point sampling at the cell centres would be worse than integrating
     centres = wall_function(*np.meshgrid(np.arange(20) + 0.5, np.arange(16) + 0.5))
     assert np.abs(centres - ideal).max() / np.abs(ideal).max() > 2 * err
