@@ -438,12 +438,12 @@ def _decode_mat(path: Path, request: DecodeRequest, limits: DecodeLimits) -> Fra
     import scipy.io
 
     name = path.name
+    with path.open("rb") as fh:
+        header = fh.read(128)
+    if header.startswith(b"MATLAB 7.3"):
+        raise InputError(f"{name}: MATLAB v7.3 (HDF5) files are not supported; save with -v7")
     try:
         listing = {n: (shape, cls) for n, shape, cls in scipy.io.whosmat(str(path))}
-    except NotImplementedError:
-        raise InputError(
-            f"{name}: MATLAB v7.3 (HDF5) files are not supported; save with -v7"
-        ) from None
     except Exception as exc:  # noqa: BLE001 - scipy raises many kinds on corrupt files
         raise _unreadable(name, "MATLAB file", exc) from None
     if "image" not in listing:
