@@ -147,7 +147,7 @@ def test_white_balance_gains_come_from_the_file(tmp_path: Path) -> None:
 
 
 def test_x_trans_is_an_unsupported_sensor_layout(tmp_path: Path) -> None:
-    xtrans = "GGRGGB" "GGBGGR" "BRGRBG" "GGBGGR" "GGRGGB" "RBGBRG"
+    xtrans = "GGRGGBGGBGGRBRGRBGGGBGGRGGRGGBRBGBRG"
     path = write_dng(tmp_path / "xt.raf.dng", random_mosaic((48, 60)), cfa=xtrans)
     with pytest.raises(InputError, match="unsupported sensor layout") as info:
         load_capture(path, small_setup(wall=WALL))
