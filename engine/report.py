@@ -2,7 +2,10 @@
 
 ``result.json`` holds at least ``occluder_position`` [x, y, z] (m),
 ``occluder_position_per_channel``, ``lambda`` per channel, ``timings`` per
-stage (s), ``version`` and ``setup``; ``scene.npy`` is float32 (rows, cols, 3),
+stage (s), ``version``, ``setup`` and ``capture`` (what ingestion found:
+format, camera make and model, black and white levels, exposure times and
+ISO, the saturated fraction per channel with warnings above 0.1 %, the wall
+region used, the burst's frames used and rejected); ``scene.npy`` is float32 (rows, cols, 3),
 linear and non-negative; ``scene.png`` is the 8-bit display image;
 ``report.png`` shows measurement, model fit, residual, score landscape and
 reconstruction side by side.
@@ -38,15 +41,25 @@ def psnr(image: NDArray, truth: NDArray) -> float:
 
 
 def ssim(image: NDArray, truth: NDArray) -> float:
-    """Structural similarity (scikit-image, per channel averaged), same gain as :func:`psnr`."""
+    """Structural similarity (scikit-image, per channel averaged), same gain as :func:`psnr`.
+
+    The window is 7 × 7, or the largest odd size that fits a smaller image
+    (NaN below 3 × 3).
+    """
     from skimage.metrics import structural_similarity
 
     t = np.asarray(truth, dtype=np.float64)
     x = np.asarray(image, dtype=np.float64)
     gain = float((x * t).sum() / max((x * x).sum(), 1e-300))
     peak = float(t.max()) or 1.0
+    side = min(t.shape[0], t.shape[1])
+    win = min(7, side if side % 2 else side - 1)
+    if win < 3:
+        return float("nan")
     return float(
-        structural_similarity(gain * x / peak, t / peak, channel_axis=2, data_range=1.0, win_size=7)
+        structural_similarity(
+            gain * x / peak, t / peak, channel_axis=2, data_range=1.0, win_size=win
+        )
     )
 
 
@@ -71,9 +84,9 @@ def result_summary(result: JobResult) -> dict[str, Any]:
         },
         "measurement": {
             "sources": result.measurement.sources,
-            "metadata": result.measurement.metadata,
             "channel_gains": result.measurement.channel_gains,
         },
+        "capture": result.measurement.metadata,
         "setup": result.setup.to_dict(),
     }
     if est is not None:
