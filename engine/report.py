@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from periscope.engine.measurement import Measurement
 from periscope.engine.pipeline import JobResult
 from periscope.engine.reconstruct import to_display
 
@@ -182,3 +183,8 @@ def _plot_landscape(ax: Any, result: JobResult) -> None:
     ax.set_xlabel("offset from estimate (cm)")
     ax.set_title("score per axis (x — , z --, y ··)\nblack: model-fit polish", fontsize=9)
     ax.set_ylim(-0.05, 1.05)
+
+
+def write_measurement_png(measurement: Measurement, path: Path) -> None:
+    """The measurement as an 8-bit image (the same display scaling as ``scene.png``)."""
+    _save_png(path, to_display(measurement.data))

@@ -1,4 +1,10 @@
 """The periscope HTTP service (FastAPI + uvicorn).
 
-Arrives with the service issue; nothing is importable from here yet.
+:func:`~periscope.server.app.create_app` builds the application for a
+:class:`~periscope.server.config.ServiceConfig`; ``periscope serve`` runs it
+with uvicorn. Modules, one job each: ``config`` (settings), ``app``
+(assembly, health, the page), ``api`` (the ``/v1`` routes), ``uploads``
+(safe names, setup and options), ``limits``, ``auth``, ``errors``,
+``models`` and ``views`` (JSON bodies), ``jobs_store`` (SQLite),
+``workers`` (the process pool) and ``worker_main`` (inside a worker).
 """

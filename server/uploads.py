@@ -1,0 +1,187 @@
+"""What a job is made of: uploaded files under safe names, the setup, the options.
+
+Uploaded file names never become paths. Captures are stored as
+``capture-<i><suffix>`` (the suffix kept only when it is a short run of
+letters and digits, since ingestion goes by it), the setup as
+``setup.toml`` and meshes as ``mesh-<i>.obj``; the names the client gave are
+kept for messages and reports only. A setup's ``mesh = "…"`` references are
+matched by their final name component against the uploaded meshes and
+rewritten to the stored names before the setup is parsed, so an uploaded
+setup cannot make the server read any other file.
+
+A job's *spec* (stored with its record) is JSON::
+
+    {"captures": [{"file": "capture-0.npy", "name": "photo.npy"}, …],
+     "setup": {"preset": "nature2019"}
+              | {"file": "setup.toml", "name": "lab.toml", "meshes": {"chair.obj": "mesh-0.obj"}},
+     "options": {"occluder": [x, y, z] | null, "ensemble": false, "lambda": null}}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import tomllib
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from periscope.engine.errors import InputError, SetupError
+from periscope.engine.measurement import Measurement
+from periscope.engine.pipeline import JobOptions
+from periscope.engine.setup import Setup, list_presets, load_setup, parse_setup
+
+_SUFFIX = re.compile(r"\.[A-Za-z0-9]{1,5}")
+_TRUE = {"1", "true", "yes", "on"}
+_FALSE = {"0", "false", "no", "off", ""}
+
+
+def display_name(filename: str | None, fallback: str) -> str:
+    """The last component of a client's file name, printable and short, for messages."""
+    base = PurePosixPath((filename or "").replace("\\", "/")).name
+    base = "".join(ch for ch in base if ch.isprintable())[:100]
+    return base if base not in ("", ".", "..") else fallback
+
+
+def safe_suffix(filename: str | None) -> str:
+    """The file name's extension, lowercased, if it is 1-5 letters or digits; else empty."""
+    suffix = PurePosixPath((filename or "").replace("\\", "/")).suffix
+    return suffix.lower() if _SUFFIX.fullmatch(suffix) else ""
+
+
+def capture_file_name(index: int, filename: str | None) -> str:
+    """The stored name of the ``index``-th capture file."""
+    return f"capture-{index}{safe_suffix(filename)}"
+
+
+def mesh_file_name(index: int) -> str:
+    """The stored name of the ``index``-th mesh."""
+    return f"mesh-{index}.obj"
+
+
+# ------------------------------------------------------------------ options
+
+
+def parse_options(*, occluder: str | None, ensemble: str | None, lam: str | None) -> dict[str, Any]:
+    """The form's option fields as the spec's ``options``.
+
+    Raises
+    ------
+    InputError
+        A field that does not parse, one line naming it.
+    """
+    position: list[float] | None = None
+    if occluder is not None and occluder.strip():
+        try:
+            values = [float(v) for v in occluder.split(",")]
+        except ValueError:
+            values = []
+        if len(values) != 3 or not all(math.isfinite(v) for v in values):
+            raise InputError(f"occluder: expected x,y,z in metres, got '{occluder[:60]}'")
+        position = values
+    flag = (ensemble or "").strip().lower()
+    if flag not in _TRUE | _FALSE:
+        raise InputError(f"ensemble: expected true or false, got '{flag[:20]}'")
+    lam_value: float | None = None
+    if lam is not None and lam.strip():
+        try:
+            lam_value = float(lam)
+        except ValueError:
+            lam_value = -1.0
+        if not (math.isfinite(lam_value) and lam_value >= 0):
+            raise InputError(f"lambda: expected a non-negative number, got '{lam[:30]}'")
+    return {"occluder": position, "ensemble": flag in _TRUE, "lambda": lam_value}
+
+
+def job_options(spec: dict[str, Any]) -> JobOptions:
+    """The pipeline's options for a spec (the same defaults as ``periscope run``)."""
+    opts = spec["options"]
+    occluder = opts.get("occluder")
+    return JobOptions(
+        localize=occluder is None,
+        occluder=tuple(occluder) if occluder is not None else None,
+        ensemble=bool(opts.get("ensemble")),
+        lam=opts.get("lambda"),
+    )
+
+
+# -------------------------------------------------------------------- setup
+
+
+def check_preset(name: str) -> str:
+    """``name`` if it is a built-in preset, else :class:`SetupError`."""
+    known = list_presets()
+    if name not in known:
+        raise SetupError(f"preset '{name[:60]}': unknown (presets: {', '.join(known)})")
+    return name
+
+
+def _mesh_refs(data: dict[str, Any]) -> list[dict[str, Any]]:
+    """The tables of a parsed setup that may hold a ``mesh`` key."""
+    occ = data.get("occluder")
+    if not isinstance(occ, dict):
+        return []
+    tables = [occ]
+    parts = occ.get("part")
+    if isinstance(parts, list):
+        tables += [p for p in parts if isinstance(p, dict)]
+    return tables
+
+
+def rewrite_meshes(data: dict[str, Any], meshes: dict[str, str], *, origin: str) -> None:
+    """Point every ``mesh`` reference at its stored upload (in place)."""
+    for table in _mesh_refs(data):
+        ref = table.get("mesh")
+        if not isinstance(ref, str):
+            continue
+        key = display_name(ref, ref)
+        if key not in meshes:
+            raise SetupError(
+                f"{origin}: mesh '{ref[:80]}' was not uploaded (send it in the field 'meshes')"
+            )
+        table["mesh"] = meshes[key]
+
+
+def load_job_setup(spec: dict[str, Any], inputs: Path) -> Setup:
+    """The job's setup: a preset, or the stored TOML with its meshes from ``inputs``.
+
+    Raises
+    ------
+    SetupError
+        One line naming the problem.
+    """
+    setup_spec = spec["setup"]
+    if "preset" in setup_spec:
+        return load_setup(check_preset(setup_spec["preset"]))
+    origin = setup_spec.get("name", "setup.toml")
+    try:
+        text = (inputs / setup_spec["file"]).read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise SetupError(f"{origin}: not UTF-8 text") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SetupError(f"{origin}: invalid TOML ({exc})") from None
+    rewrite_meshes(data, setup_spec.get("meshes", {}), origin=origin)
+    return parse_setup(data, origin=origin, base_dir=inputs)
+
+
+# ----------------------------------------------------------------- captures
+
+
+def capture_paths(spec: dict[str, Any], inputs: Path) -> list[str | Path]:
+    """The stored capture files, in upload order."""
+    return [inputs / c["file"] for c in spec["captures"]]
+
+
+def user_names(text: str, spec: dict[str, Any]) -> str:
+    """``text`` with stored file names replaced by the names the client gave."""
+    for c in spec["captures"]:
+        text = text.replace(c["file"], c["name"])
+    return text
+
+
+def with_user_names(measurement: Measurement, spec: dict[str, Any]) -> Measurement:
+    """The measurement with its sources named as the client named the files."""
+    sources = [user_names(str(s), spec) for s in measurement.sources]
+    return dataclasses.replace(measurement, sources=sources)

@@ -1,0 +1,320 @@
+"""The pool of worker processes and the dispatcher thread that drives it.
+
+One thread in the server owns the workers: it hands queued jobs to idle
+workers, turns their messages into state moves in the job table, and
+watches for the three ways an attempt ends early —
+
+* the worker process dies (killed, crashed, out of memory): the worker is
+  replaced and the job queued again, once (``max_retries``); the next death
+  fails it with code ``worker_died``;
+* the job runs past ``job_timeout``: its worker is killed and replaced and
+  the job fails with code ``timeout``;
+* the job is cancelled: its worker is killed and replaced.
+
+It also deletes finished jobs older than ``retention`` with their folders.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import shutil
+import threading
+import time
+from dataclasses import dataclass
+from multiprocessing.connection import Connection, wait
+from multiprocessing.process import BaseProcess
+from pathlib import Path
+from typing import Any
+
+from periscope.server.config import ServiceConfig
+from periscope.server.jobs_store import JobStore
+from periscope.server.worker_main import main as worker_main
+
+log = logging.getLogger("periscope.server")
+
+#: How long the dispatcher sleeps waiting for messages, seconds.
+TICK = 0.1
+#: Pause before replacing a worker that died before it was ready, seconds.
+RESTART_BACKOFF = 2.0
+
+
+@dataclass
+class _Worker:
+    process: BaseProcess
+    conn: Connection
+    ready: bool = False
+    device: str | None = None
+    job: tuple[str, int] | None = None  # (id, attempt)
+    job_started: float = 0.0
+    restart_at: float | None = None  # set once the process is found dead
+
+
+class WorkerPool:
+    """``config.workers`` worker processes fed from ``store``."""
+
+    def __init__(self, config: ServiceConfig, store: JobStore) -> None:
+        self.config = config
+        self.store = store
+        self._ctx = multiprocessing.get_context("spawn")
+        self._workers: list[_Worker] = []
+        self._lock = threading.Lock()
+        self._cancels: set[str] = set()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._next_janitor = 0.0
+        self.last_error: str | None = None
+
+    # --------------------------------------------------------- public
+
+    def start(self) -> None:
+        """Start the workers and the dispatcher thread."""
+        for _ in range(self.config.workers):
+            self._workers.append(self._spawn())
+        self._thread = threading.Thread(target=self._run, name="dispatcher", daemon=True)
+        self._thread.start()
+
+    def stop(self, *, grace: float = 3.0) -> None:
+        """Stop dispatching and end every worker (running attempts are re-run at next start)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        with self._lock:
+            workers, self._workers = self._workers, []
+        for w in workers:
+            try:
+                w.conn.send(None)
+            except (OSError, ValueError):
+                pass
+        deadline = time.monotonic() + grace
+        for w in workers:
+            w.process.join(timeout=max(0.0, deadline - time.monotonic()))
+            if w.process.is_alive():
+                w.process.kill()
+                w.process.join(timeout=2)
+        for w in workers:
+            if w.job is not None:
+                self.store.requeue(w.job[0], w.job[1], failure=False)
+
+    def cancel(self, job_id: str) -> None:
+        """Stop the attempt running ``job_id``, if any (its state is already cancelled)."""
+        with self._lock:
+            self._cancels.add(job_id)
+
+    def status(self) -> dict[str, Any]:
+        """Workers, how many are ready and idle, the device, the last start error."""
+        with self._lock:
+            workers = [
+                {
+                    "pid": w.process.pid,
+                    "ready": w.ready,
+                    "busy": w.job is not None,
+                }
+                for w in self._workers
+            ]
+            device = next((w.device for w in self._workers if w.device), None)
+        free = sum(1 for w in workers if w["ready"] and not w["busy"])
+        return {"workers": workers, "free": free, "device": device, "error": self.last_error}
+
+    # ------------------------------------------------------- internals
+
+    def _spawn(self) -> _Worker:
+        ours, theirs = self._ctx.Pipe(duplex=True)
+        process = self._ctx.Process(
+            target=worker_main,
+            args=(theirs, os.getpid(), self.config.device),
+            name="periscope-worker",
+            daemon=True,
+        )
+        process.start()
+        theirs.close()
+        return _Worker(process, ours)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._tick()
+            except Exception:  # the dispatcher must outlive any one bad job
+                log.exception("dispatcher error")
+                time.sleep(TICK)
+
+    def _tick(self) -> None:
+        self._handle_cancels()
+        self._enforce_timeouts()
+        self._replace_dead()
+        self._dispatch()
+        self._janitor()
+        with self._lock:
+            alive = [w for w in self._workers if w.restart_at is None]
+        waitables: list[Any] = [w.conn for w in alive] + [w.process.sentinel for w in alive]
+        if not waitables:
+            time.sleep(TICK)
+            return
+        for ready in wait(waitables, timeout=TICK):
+            if isinstance(ready, Connection):
+                self._receive(ready)
+
+    def _worker_of(self, conn: Connection) -> _Worker | None:
+        with self._lock:
+            return next((w for w in self._workers if w.conn is conn), None)
+
+    def _receive(self, conn: Connection) -> None:
+        worker = self._worker_of(conn)
+        if worker is None:
+            return
+        while True:
+            try:
+                if not conn.poll():
+                    return
+                message = conn.recv()
+            except (EOFError, OSError):
+                return  # the process is gone; _replace_dead handles it
+            self._handle(worker, message)
+
+    def _handle(self, worker: _Worker, message: tuple) -> None:
+        kind = message[0]
+        if kind == "ready":
+            worker.ready = True
+            worker.device = message[1].get("device")
+            self.last_error = None
+        elif kind == "broken":
+            self.last_error = f"worker could not start: {message[1]}"
+            log.error(self.last_error)
+        elif kind == "progress":
+            _, job_id, attempt, stage, fraction = message
+            self.store.progress(job_id, attempt, stage, fraction)
+        elif kind == "done":
+            _, job_id, attempt, summary = message
+            worker.job = None
+            self._publish(job_id, attempt)
+            if not self.store.finish(job_id, attempt, "succeeded", summary=summary):
+                shutil.rmtree(self._job_dir(job_id) / "out", ignore_errors=True)
+        elif kind == "error":
+            _, job_id, attempt, code, text = message
+            worker.job = None
+            self.store.finish(job_id, attempt, "failed", error_code=code, error_message=text)
+
+    def _job_dir(self, job_id: str) -> Path:
+        return self.config.jobs_dir / job_id
+
+    def _publish(self, job_id: str, attempt: int) -> None:
+        """Move an attempt's files to ``out`` (replacing any earlier attempt's)."""
+        job_dir = self._job_dir(job_id)
+        out = job_dir / "out"
+        shutil.rmtree(out, ignore_errors=True)
+        os.replace(job_dir / f"attempt-{attempt}", out)
+
+    def _kill(self, worker: _Worker) -> None:
+        worker.process.kill()
+        worker.process.join(timeout=5)
+
+    def _handle_cancels(self) -> None:
+        with self._lock:
+            cancels, self._cancels = self._cancels, set()
+        if not cancels:
+            return
+        for w in list(self._workers):
+            if w.job is not None and w.job[0] in cancels:
+                w.job = None
+                self._kill(w)
+
+    def _enforce_timeouts(self) -> None:
+        now = time.monotonic()
+        for w in list(self._workers):
+            if w.job is None or now - w.job_started <= self.config.job_timeout:
+                continue
+            job_id, attempt = w.job
+            w.job = None
+            self._kill(w)
+            self.store.finish(
+                job_id,
+                attempt,
+                "failed",
+                error_code="timeout",
+                error_message=f"the job ran past the time limit of {self.config.job_timeout:g} s",
+            )
+            shutil.rmtree(self._job_dir(job_id) / f"attempt-{attempt}", ignore_errors=True)
+
+    def _replace_dead(self) -> None:
+        now = time.monotonic()
+        for i, w in enumerate(list(self._workers)):
+            if w.restart_at is None:
+                if w.process.is_alive():
+                    continue
+                w.process.join(timeout=1)
+                self._receive(w.conn)  # a result sent just before dying still counts
+                if w.job is not None:
+                    self._retry_or_fail(w)
+                # a worker that died before it was ready is replaced after a pause
+                w.restart_at = now + (0.0 if w.ready else RESTART_BACKOFF)
+            if now >= w.restart_at:
+                w.conn.close()
+                with self._lock:
+                    self._workers[i] = self._spawn()
+
+    def _retry_or_fail(self, worker: _Worker) -> None:
+        assert worker.job is not None
+        job_id, attempt = worker.job
+        worker.job = None
+        shutil.rmtree(self._job_dir(job_id) / f"attempt-{attempt}", ignore_errors=True)
+        record = self.store.get(job_id)
+        if record is None or record.state != "running" or record.attempts != attempt:
+            return
+        exit_code = worker.process.exitcode
+        if record.failures < self.config.max_retries:
+            log.warning("worker died (exit %s) on job %s; retrying", exit_code, job_id)
+            self.store.requeue(job_id, attempt, failure=True)
+        else:
+            self.store.finish(
+                job_id,
+                attempt,
+                "failed",
+                error_code="worker_died",
+                error_message=f"the worker process died (exit code {exit_code}) on "
+                f"{record.failures + 1} attempts",
+            )
+
+    def _dispatch(self) -> None:
+        for w in list(self._workers):
+            if not w.ready or w.job is not None or not w.process.is_alive():
+                continue
+            record = self.store.claim()
+            if record is None:
+                return
+            task = {
+                "id": record.id,
+                "attempt": record.attempts,
+                "spec": record.spec,
+                "dir": str(self._job_dir(record.id)),
+            }
+            try:
+                w.conn.send(task)
+            except (OSError, ValueError):
+                self.store.requeue(record.id, record.attempts, failure=False)
+                continue
+            w.job = (record.id, record.attempts)
+            w.job_started = time.monotonic()
+
+    def _janitor(self) -> None:
+        now = time.monotonic()
+        if now < self._next_janitor:
+            return
+        self._next_janitor = now + min(60.0, max(0.5, self.config.retention / 4))
+        for job_id in self.store.expired(time.time() - self.config.retention):
+            shutil.rmtree(self._job_dir(job_id), ignore_errors=True)
+            self.store.delete(job_id)
+        remove_orphans(self.config.jobs_dir, self.store, older_than=300.0)
+
+
+def remove_orphans(jobs_dir: Path, store: JobStore, *, older_than: float) -> None:
+    """Delete job folders that have no record (a submission cut short, a deleted job)."""
+    if not jobs_dir.is_dir():
+        return
+    cutoff = time.time() - older_than
+    for folder in jobs_dir.iterdir():
+        try:
+            if folder.stat().st_mtime < cutoff and store.get(folder.name) is None:
+                shutil.rmtree(folder, ignore_errors=True)
+        except OSError:
+            continue
