@@ -13,10 +13,32 @@ import sys
 from collections.abc import Sequence
 
 from periscope import __version__
-from periscope.cli import bench, demo, devices, localize, presets, reconstruct, simulate, transport
+from periscope.cli import (
+    bench,
+    demo,
+    devices,
+    localize,
+    presets,
+    reconstruct,
+    serve,
+    simulate,
+    submit,
+    transport,
+)
 from periscope.engine.errors import InputError
 
-COMMANDS = (presets, devices, simulate, transport, localize, reconstruct, demo, bench)
+COMMANDS = (
+    presets,
+    devices,
+    simulate,
+    transport,
+    localize,
+    reconstruct,
+    demo,
+    bench,
+    serve,
+    submit,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
