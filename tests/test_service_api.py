@@ -1,0 +1,386 @@
+"""The service's API against a real ``periscope serve``: jobs, results, limits, bad input.
+
+Results must be those of the command line on the same files: the service
+runs the same pipeline (``run_job``) on the same ingestion (``load_capture``).
+Captures are ``.npy`` for now; raw files join the parametrizations once
+ingestion reads them.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from conftest import SMALL_TOML, run_cli
+from PIL import Image
+from service_harness import (  # noqa: F401  (fixtures)
+    OCCLUDER,
+    SHARED_LIMITS,
+    JobFiles,
+    Server,
+    job_files,
+    shared_server,
+    submit_form,
+    wait_final,
+    wait_idle,
+    wait_state,
+)
+
+
+def _submit(http: httpx.Client, files: JobFiles, **fields: str) -> httpx.Response:
+    data, upload = submit_form(files, **fields)
+    return http.post("/v1/jobs", data=data, files=upload)
+
+
+def _same_as_cli(http: httpx.Client, job_id: str, reference: Path) -> None:
+    result = http.get(f"/v1/jobs/{job_id}/result").json()
+    expected = json.loads((reference / "result.json").read_text())
+    np.testing.assert_allclose(
+        result["occluder_position"], expected["occluder_position"], atol=1e-9
+    )
+    np.testing.assert_allclose(result["lambda"], expected["lambda"], rtol=1e-9)
+    assert result["setup"] == expected["setup"]
+    assert result["measurement"]["sources"] == expected["measurement"]["sources"]
+    scene = np.load(io.BytesIO(http.get(f"/v1/jobs/{job_id}/scene.npy").content))
+    np.testing.assert_allclose(scene, np.load(reference / "scene.npy"), rtol=1e-5, atol=1e-7)
+
+
+# ------------------------------------------------------------------- jobs
+
+
+def test_job_localizes_like_periscope_run(shared_server: Server, job_files: JobFiles) -> None:
+    with shared_server.client() as http:
+        response = _submit(http, job_files)
+        assert response.status_code == 202, response.text
+        job = response.json()
+        assert response.headers["location"] == f"/v1/jobs/{job['id']}"
+        assert job["state"] == "queued" and job["captures"] == ["wall.npy"]
+        seen = set()
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            body = http.get(f"/v1/jobs/{job['id']}").json()
+            seen.add((body["state"], body["progress"]["stage"]))
+            if body["state"] in ("succeeded", "failed"):
+                break
+            time.sleep(0.1)
+        assert body["state"] == "succeeded", body
+        assert any(stage and stage.startswith("localize") for _, stage in seen), seen
+        assert body["progress"]["percent"] == 100.0 and body["attempts"] == 1
+        assert body["timings"]["queued"] >= 0 and body["timings"]["running"] > 0
+        assert {"localize", "reconstruct", "total"} <= set(body["timings"]["stages"])
+        _same_as_cli(http, job["id"], job_files.run_out)
+        for name in ("scene.png", "report.png", "measurement.png"):
+            r = http.get(f"/v1/jobs/{job['id']}/{name}")
+            assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+            Image.open(io.BytesIO(r.content)).verify()
+
+
+def test_known_occluder_like_periscope_reconstruct(
+    shared_server: Server, job_files: JobFiles
+) -> None:
+    with shared_server.client() as http:
+        response = _submit(http, job_files, occluder=OCCLUDER)
+        assert response.status_code == 202, response.text
+        body = wait_final(http, response.json()["id"])
+        assert body["state"] == "succeeded", body
+        assert "localize" not in body["timings"]["stages"]
+        _same_as_cli(http, body["id"], job_files.reconstruct_out)
+
+
+def test_periscope_submit_writes_what_run_writes(
+    shared_server: Server, job_files: JobFiles, tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    proc = run_cli(
+        "submit",
+        str(job_files.capture),
+        "--setup",
+        str(job_files.setup),
+        "--server",
+        shared_server.url,
+        "--occluder",
+        OCCLUDER,
+        "--out",
+        str(out),
+        "--quiet",
+        timeout=180,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "occluder at" in proc.stdout
+    ref = job_files.reconstruct_out
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in ref.iterdir())
+    np.testing.assert_allclose(np.load(out / "scene.npy"), np.load(ref / "scene.npy"), rtol=1e-5)
+    got, want = (json.loads((d / "result.json").read_text()) for d in (out, ref))
+    assert got["occluder_position"] == pytest.approx(want["occluder_position"])
+    with Image.open(out / "scene.png") as a, Image.open(ref / "scene.png") as b:
+        assert a.size == b.size
+
+
+def test_submit_command_reports_a_bad_setup_in_one_line(
+    shared_server: Server, job_files: JobFiles, tmp_path: Path
+) -> None:
+    proc = run_cli(
+        "submit",
+        str(job_files.capture),
+        "--setup",
+        "no-such-preset",
+        "--server",
+        shared_server.url,
+        "--out",
+        str(tmp_path / "o"),
+    )
+    assert proc.returncode == 2, proc.stderr
+    err = proc.stderr.strip()
+    assert "\n" not in err and "Traceback" not in err and "unknown_preset" in err, err
+
+
+def test_list_is_newest_first_and_paginated(shared_server: Server, job_files: JobFiles) -> None:
+    with shared_server.client() as http:
+        ids = []
+        for _ in range(3):
+            r = _submit(http, job_files, occluder=OCCLUDER)
+            assert r.status_code == 202, r.text
+            ids.append(r.json()["id"])
+        first = http.get("/v1/jobs", params={"limit": 2}).json()
+        assert [j["id"] for j in first["jobs"]] == ids[::-1][:2]
+        assert first["next"]
+        second = http.get("/v1/jobs", params={"limit": 2, "before": first["next"]}).json()
+        assert second["jobs"][0]["id"] == ids[0]
+        for job_id in ids:
+            assert wait_final(http, job_id)["state"] == "succeeded"
+
+
+def test_cancel_a_running_job_then_delete_it(shared_server: Server, job_files: JobFiles) -> None:
+    with shared_server.client() as http:
+        job_id = _submit(http, job_files).json()["id"]
+        wait_state(http, job_id, lambda b: b["state"] == "running" and b["progress"]["stage"])
+        r = http.delete(f"/v1/jobs/{job_id}")
+        assert r.status_code == 200 and r.json()["state"] == "cancelled", r.text
+        assert r.json()["error"]["code"] == "cancelled"
+        time.sleep(0.5)
+        assert http.get(f"/v1/jobs/{job_id}").json()["state"] == "cancelled"
+        r = http.get(f"/v1/jobs/{job_id}/scene.npy")
+        assert r.status_code == 409 and r.json()["code"] == "not_ready"
+        assert http.delete(f"/v1/jobs/{job_id}").status_code == 204
+        r = http.get(f"/v1/jobs/{job_id}")
+        assert r.status_code == 404 and r.json()["code"] == "not_found"
+        assert not (shared_server.data_dir / "jobs" / job_id).exists()
+        shared_server.wait_until(ready=True, timeout=60)  # the killed worker was replaced
+
+
+def test_eight_at_once_succeed_and_a_ninth_is_429(
+    shared_server: Server, job_files: JobFiles
+) -> None:
+    assert SHARED_LIMITS["max_queued"] == 8
+    with shared_server.client() as http:
+        wait_idle(http)
+        answers: list[httpx.Response] = []
+
+        def post() -> None:
+            with shared_server.client() as own:
+                answers.append(_submit(own, job_files))
+
+        threads = [threading.Thread(target=post) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert [r.status_code for r in answers] == [202] * 8, [r.text for r in answers]
+        ninth = _submit(http, job_files)
+        assert ninth.status_code == 429, ninth.text
+        assert ninth.json()["code"] == "queue_full" and int(ninth.headers["retry-after"]) > 0
+        for r in answers:
+            body = wait_final(http, r.json()["id"], timeout=300)
+            assert body["state"] == "succeeded", body
+            _same_as_cli(http, body["id"], job_files.run_out)
+
+
+# -------------------------------------------------------------- bad input
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array)
+    return buf.getvalue()
+
+
+def _case_files(case: str, files: JobFiles) -> tuple[dict, list]:
+    capture = files.capture.read_bytes()
+    setup = files.setup.read_bytes()
+    data: dict = {}
+    cap = ("wall.npy", capture, "application/octet-stream")
+    upload = {"captures": [cap], "setup": [("small.toml", setup, "application/toml")]}
+    if case == "truncated":
+        upload["captures"] = [("wall.npy", capture[: len(capture) // 2], "x")]
+    elif case == "truncated-raw":
+        upload["captures"] = [("photo.dng", b"II*\x00\x08\x00\x00\x00" + capture[:200], "x")]
+    elif case == "random-bytes":
+        rng = np.random.default_rng(0)
+        upload["captures"] = [("wall.npy", rng.bytes(5000), "x")]
+    elif case == "empty-file":
+        upload["captures"] = [("wall.npy", b"", "x")]
+    elif case == "no-capture":
+        del upload["captures"]
+    elif case == "malformed-setup":
+        upload["setup"] = [("small.toml", b"[scene\nshape = ", "x")]
+    elif case == "invalid-setup":
+        bad = SMALL_TOML.replace("shape = [6, 7]", "shape = [6, -7]").encode()
+        upload["setup"] = [("small.toml", bad, "x")]
+    elif case == "unknown-preset":
+        del upload["setup"]
+        data["preset"] = "atlantis"
+    elif case == "setup-and-preset":
+        data["preset"] = "nature2019"
+    elif case == "capture-too-small-for-preset":
+        del upload["setup"]
+        data["preset"] = "nature2019"
+    elif case == "mesh-not-uploaded":
+        text = SMALL_TOML.replace(
+            'shape = "plate"\nsize = [0.077, 0.075]\nstand_width = 0.007\n',
+            'mesh = "../../../etc/passwd"\n',
+        ).encode()
+        upload["setup"] = [("small.toml", text, "x")]
+    elif case == "bad-occluder":
+        data["occluder"] = "0.4,0.5"
+    elif case == "occluder-through-wall":
+        data["occluder"] = "0.4,1.5,0.2"
+    elif case == "negative-lambda":
+        data["lambda"] = "-1"
+    elif case == "unknown-field":
+        data["colour"] = "blue"
+    elif case == "too-many-frames":
+        upload["captures"] = [cap] * (SHARED_LIMITS["max_frames"] + 1)
+    elif case == "too-many-pixels":
+        big = _npy_bytes(np.ones((800, 800, 3), dtype=np.uint8))
+        upload["captures"] = [("big.npy", big, "x")]
+    else:
+        raise AssertionError(case)
+    return data, [(k, v) for k, vs in upload.items() for v in vs]
+
+
+BAD_CASES = {
+    # case: (status, code, words in the message)
+    "truncated": (422, "invalid_capture", ["wall.npy"]),
+    "truncated-raw": (422, "invalid_capture", ["photo.dng"]),
+    "random-bytes": (422, "invalid_capture", ["wall.npy"]),
+    "empty-file": (422, "invalid_capture", ["wall.npy"]),
+    "no-capture": (422, "invalid_request", ["captures"]),
+    "malformed-setup": (422, "invalid_setup", ["small.toml", "toml"]),
+    "invalid-setup": (422, "invalid_setup", ["shape"]),
+    "unknown-preset": (422, "unknown_preset", ["atlantis"]),
+    "setup-and-preset": (422, "invalid_setup", ["preset"]),
+    "capture-too-small-for-preset": (422, "invalid_capture", ["smaller"]),
+    "mesh-not-uploaded": (422, "invalid_setup", ["mesh", "not uploaded"]),
+    "bad-occluder": (422, "invalid_option", ["occluder"]),
+    "occluder-through-wall": (422, "invalid_option", ["occluder", "outside"]),
+    "negative-lambda": (422, "invalid_option", ["lambda"]),
+    "unknown-field": (422, "invalid_request", ["colour"]),
+    "too-many-frames": (413, "too_many_frames", ["limit"]),
+    "too-many-pixels": (413, "too_many_pixels", ["big.npy"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CASES))
+def test_bad_submission_is_4xx_with_code_and_message(
+    shared_server: Server, job_files: JobFiles, case: str
+) -> None:
+    status, code, words = BAD_CASES[case]
+    data, upload = _case_files(case, job_files)
+    with shared_server.client() as http:
+        before = len(list((shared_server.data_dir / "jobs").iterdir()))
+        r = http.post("/v1/jobs", data=data, files=upload)
+        assert r.status_code == status, r.text
+        body = r.json()
+        assert body["code"] == code, body
+        assert "\n" not in body["message"] and "Traceback" not in body["message"]
+        for word in words:
+            assert word.lower() in body["message"].lower(), body
+        # nothing kept of a refused submission
+        assert len(list((shared_server.data_dir / "jobs").iterdir())) == before
+
+
+def test_other_bad_requests_are_4xx(shared_server: Server, job_files: JobFiles) -> None:
+    with shared_server.client() as http:
+        r = http.post("/v1/jobs", json={"captures": ["x"]})
+        assert r.status_code == 415 and r.json()["code"] == "unsupported_media_type"
+        fields = {f"f{i}": "x" for i in range(10_000)}
+        r = http.post("/v1/jobs", data=fields, files={"captures": ("a.npy", b"x")})
+        assert 400 <= r.status_code < 500 and r.json()["code"], r.text
+        r = http.get("/v1/jobs/../../etc/passwd")
+        assert r.status_code == 404
+        r = http.get("/v1/jobs/" + "0" * 32)
+        assert r.status_code == 404 and r.json()["code"] == "not_found"
+        r = http.get("/v1/jobs", params={"limit": 0})
+        assert r.status_code == 422 and r.json()["code"] == "invalid_request"
+        r = http.get("/v1/jobs", params={"before": "x"})
+        assert r.status_code == 422
+        r = http.put("/v1/jobs")
+        assert r.status_code == 405 and r.json()["code"] == "method_not_allowed"
+        assert http.get("/healthz").status_code == 200
+
+
+@pytest.mark.parametrize("how", ["declared", "streamed"])
+def test_over_limit_body_is_413(shared_server: Server, job_files: JobFiles, how: str) -> None:
+    size = SHARED_LIMITS["max_upload_bytes"] + 1024 * 1024
+    boundary = "periscopeboundary"
+    head = (
+        f'--{boundary}\r\nContent-Disposition: form-data; name="captures"; filename="a.npy"\r\n'
+        "Content-Type: application/octet-stream\r\n\r\n"
+    ).encode()
+    body = head + b"\0" * size + f"\r\n--{boundary}--\r\n".encode()
+    headers = {"content-type": f"multipart/form-data; boundary={boundary}"}
+    with shared_server.client() as http:
+        if how == "declared":
+            r = http.post("/v1/jobs", content=body, headers=headers)
+        else:
+
+            def chunks():
+                for i in range(0, len(body), 256 * 1024):
+                    yield body[i : i + 256 * 1024]
+
+            r = http.post("/v1/jobs", content=chunks(), headers=headers)
+        assert r.status_code == 413, r.text
+        assert r.json()["code"] == "too_large"
+        assert http.get("/healthz").status_code == 200
+
+
+def test_uploaded_names_never_become_paths(
+    shared_server: Server, job_files: JobFiles, tmp_path: Path
+) -> None:
+    evil = "../../../../" + str(tmp_path / "escaped.npy")
+    upload = [
+        ("captures", (evil, job_files.capture.read_bytes(), "application/octet-stream")),
+        ("setup", ("../setup.toml", job_files.setup.read_bytes(), "application/toml")),
+    ]
+    with shared_server.client() as http:
+        r = http.post("/v1/jobs", data={"occluder": OCCLUDER}, files=upload)
+        assert r.status_code == 202, r.text
+        job = r.json()
+        assert job["captures"] == ["escaped.npy"] and job["setup"] == "setup.toml"
+        assert wait_final(http, job["id"])["state"] == "succeeded"
+    assert not (tmp_path / "escaped.npy").exists()
+    inputs = shared_server.data_dir / "jobs" / job["id"] / "inputs"
+    assert sorted(p.name for p in inputs.iterdir()) == ["capture-0.npy", "setup.toml"]
+
+
+def test_health_ready_docs_and_presets(shared_server: Server) -> None:
+    with shared_server.client() as http:
+        assert http.get("/healthz").json() == {"status": "ok"}
+        ready = http.get("/readyz").json()
+        assert ready["status"] == "ready" and ready["free_workers"] >= 1
+        assert "Portable Computing Language" in ready["device"] or ready["device"]
+        assert ready["limits"]["max_queued"] == SHARED_LIMITS["max_queued"]
+        assert http.get("/docs").status_code == 200
+        spec = http.get("/openapi.json").json()
+        assert "/v1/jobs" in spec["paths"] and "/v1/jobs/{job_id}" in spec["paths"]
+        presets = http.get("/v1/presets").json()["presets"]
+        assert any(p["name"] == "nature2019" for p in presets)
+        # CORS is closed: no allow-origin header for a foreign origin
+        r = http.get("/v1/jobs", headers={"Origin": "http://evil.example"})
+        assert "access-control-allow-origin" not in r.headers
