@@ -1,11 +1,16 @@
-# periscope in a container: the `periscope` command line on PoCL's CPU device.
-# OpenCL comes from the pyopencl and pocl-binary-distribution wheels (no
-# system OpenCL); PoCL links each compiled kernel with the system linker, so
-# the image needs binutils' `ld` (nothing else).
+# periscope in a container: the service (`periscope serve`) on PoCL's CPU
+# device by default, or any `periscope` subcommand. OpenCL comes from the
+# pyopencl and pocl-binary-distribution wheels (no system OpenCL); PoCL links
+# each compiled kernel with the system linker, so the image needs binutils'
+# `ld` (nothing else).
 #
 #   docker build -t periscope .
-#   docker run --rm periscope                      # periscope --help
-#   docker run --rm periscope bench transport      # any subcommand
+#   docker run --rm -p 8000:8000 -v periscope-data:/data periscope   # the service
+#   docker run --rm periscope bench transport                        # any subcommand
+#
+# Job records and files live in the volume /data (PERISCOPE_DATA_DIR). The
+# service listens on 0.0.0.0 inside the container; set PERISCOPE_API_KEYS (or
+# mount a key file and pass --api-key-file) before exposing it beyond this host.
 FROM python:3.11-slim
 
 ENV PYTHONUNBUFFERED=1 \
@@ -28,9 +33,12 @@ RUN pip install ".[all]"
 RUN useradd --create-home periscope && mkdir /data && chown periscope /data
 USER periscope
 WORKDIR /data
+ENV PERISCOPE_DATA_DIR=/data
+VOLUME ["/data"]
+EXPOSE 8000
+
+HEALTHCHECK --interval=30s --timeout=5s --start-period=30s \
+    CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"
 
 ENTRYPOINT ["periscope"]
-# The service (`periscope serve --host 0.0.0.0 --port 8000`, with EXPOSE 8000)
-# becomes the default command when the service issue lands; until then the
-# image shows the command line's help.
-CMD ["--help"]
+CMD ["serve", "--host", "0.0.0.0", "--port", "8000"]

@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 PKG_DIRS := src engine kernels server client tests
 
-.PHONY: install demo test lint typecheck unit bench clean
+.PHONY: install browser demo test lint typecheck unit bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,18 @@ $(VENV)/.deps: pyproject.toml | $(PY)
 install: $(VENV)/.deps
 	$(PIP) install --no-deps --force-reinstall .
 
+# Debian's chromium for the web page's browser test (tests/test_service_page.py),
+# installed once when missing; needs root (CI runs as root). Without it the
+# browser test skips with the reason (and fails under CI=true).
+CHROMIUM ?= /usr/bin/chromium
+browser:
+	@if [ -x $(CHROMIUM) ]; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends chromium; \
+	else \
+		echo "make: $(CHROMIUM) missing and not root: the browser test will skip"; \
+	fi
+
 demo: install
 	$(VENV)/bin/periscope demo
 
@@ -32,7 +44,7 @@ lint: $(VENV)/.deps
 typecheck: install
 	cd tests && ../$(VENV)/bin/mypy -p periscope
 
-unit: install
+unit: install browser
 	$(VENV)/bin/pytest -q
 
 test: lint typecheck unit

@@ -1,10 +1,21 @@
-# One service built from the Dockerfile. Until the service issue adds
-# `periscope serve`, it prints `periscope --help`; run a subcommand with
+# The periscope service built from the Dockerfile: the API and web page on
+# http://localhost:8000/, job records and files in ./periscope-data.
+#   docker compose up --build
+# Any other subcommand:
 #   docker compose run --rm periscope simulate --setup nature2019 ...
-# (once the service exists: command serve --host 0.0.0.0 --port 8000, ports 8000:8000).
+# Set PERISCOPE_API_KEYS (comma-separated) before publishing the port beyond
+# this machine; every PERISCOPE_* limit (see the README) can be set here too.
 services:
   periscope:
     build: .
     image: periscope:latest
+    command: ["serve", "--host", "0.0.0.0", "--port", "8000"]
+    ports:
+      - "127.0.0.1:8000:8000"
+    environment:
+      PERISCOPE_DATA_DIR: /data
+      PERISCOPE_WORKERS: "1"
+      # PERISCOPE_API_KEYS: "change-me"
     volumes:
       - ./periscope-data:/data
+    restart: unless-stopped

@@ -32,6 +32,22 @@ async function showImage(img, path) {
   img.src = URL.createObjectURL(blob);
 }
 
+// Downloads need the key too: fetch the file, then save it from a blob.
+async function download(event) {
+  event.preventDefault();
+  const link = event.currentTarget;
+  try {
+    const blob = await (await api(link.getAttribute("href"))).blob();
+    const save = document.createElement("a");
+    save.href = URL.createObjectURL(blob);
+    save.download = link.dataset.name;
+    save.click();
+    setTimeout(() => URL.revokeObjectURL(save.href), 10000);
+  } catch (e) {
+    $("job-error").textContent = e.message;
+  }
+}
+
 async function loadPresets() {
   try {
     const body = await (await api("/v1/presets")).json();
@@ -185,6 +201,7 @@ document.addEventListener("DOMContentLoaded", () => {
   $("api-key").value = sessionStorage.getItem("periscope-api-key") || "";
   setupDropZone();
   $("job-form").addEventListener("submit", submitJob);
+  for (const id of ["link-result", "link-npy", "link-report"]) $(id).addEventListener("click", download);
   $("setup-file").addEventListener("change", () => {
     document.querySelector("input[name=setup-kind][value=file]").checked = true;
   });

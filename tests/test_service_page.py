@@ -1,0 +1,119 @@
+"""The web page at ``/`` in a real headless browser (Debian's chromium, driven by Playwright).
+
+Choose a setup file, drop a capture on the drop zone, submit, watch the job
+succeed and check that the reconstruction, the measurement and the report
+figure are shown as images, with the occluder's position.
+
+Needs ``/usr/bin/chromium`` (``make test`` installs it when run as root). In
+CI (``CI`` set) a missing browser is a failure, elsewhere a skip.
+"""
+
+from __future__ import annotations
+
+import base64
+import os
+from pathlib import Path
+
+import pytest
+from service_harness import (  # noqa: F401  (fixtures)
+    OCCLUDER,
+    JobFiles,
+    Server,
+    job_files,
+    shared_server,
+)
+
+CHROMIUM = Path("/usr/bin/chromium")
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+@pytest.fixture
+def page(tmp_path: Path):
+    if not CHROMIUM.exists():
+        reason = f"{CHROMIUM} missing (make test installs Debian's chromium when run as root)"
+        if os.environ.get("CI"):
+            pytest.fail(reason)
+        pytest.skip(reason)
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS, headless=True)
+        try:
+            context = browser.new_context(viewport={"width": 1200, "height": 1400})
+            yield context.new_page()
+        finally:
+            browser.close()
+
+
+def _drop(page, selector: str, name: str, data: bytes) -> None:
+    transfer = page.evaluate_handle(
+        """([name, b64]) => {
+            const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
+            const dt = new DataTransfer();
+            dt.items.add(new File([bytes], name));
+            return dt;
+        }""",
+        [name, base64.b64encode(data).decode()],
+    )
+    page.dispatch_event(selector, "drop", {"dataTransfer": transfer})
+
+
+def _natural_width(page, selector: str) -> int:
+    return int(page.eval_on_selector(selector, "img => img.complete ? img.naturalWidth : 0"))
+
+
+def test_page_submits_a_job_and_shows_the_result(
+    page, shared_server: Server, job_files: JobFiles, tmp_path: Path
+) -> None:
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(shared_server.url + "/")
+    page.wait_for_selector("#preset option[value=nature2019]", state="attached")
+
+    page.click("#submit")  # nothing chosen yet: the page says what is missing
+    assert "capture" in page.inner_text("#form-error").lower()
+
+    page.check("input[name=setup-kind][value=file]")
+    page.set_input_files("#setup-file", str(job_files.setup))
+    _drop(page, "#drop-zone", "wall.npy", job_files.capture.read_bytes())
+    assert "wall.npy" in page.inner_text("#capture-list")
+    page.fill("#occluder", OCCLUDER)
+    page.click("#submit")
+
+    page.wait_for_function(
+        "document.getElementById('job-state').textContent === 'succeeded'", timeout=120_000
+    )
+    for img in ("#scene-img", "#measurement-img", "#report-img"):
+        page.wait_for_function(
+            f"document.querySelector('{img}').complete && "
+            f"document.querySelector('{img}').naturalWidth > 0",
+            timeout=30_000,
+        )
+    assert _natural_width(page, "#scene-img") == 7  # the small setup's scene: 6 x 7
+    assert _natural_width(page, "#measurement-img") == 20  # its wall: 16 x 20
+    assert _natural_width(page, "#report-img") > 400
+    assert page.is_visible("#scene-img") and page.is_visible("#measurement-img")
+    assert page.inner_text("#occluder-position") == "0.4700, 0.5700, 0.2040"
+    page.wait_for_selector("#jobs-body tr.job-row")
+    assert "wall.npy" in page.inner_text("#jobs-body")
+    page.screenshot(path=str(tmp_path / "page.png"), full_page=True)
+    assert not errors, errors
+
+
+def test_page_shows_a_refused_submission(page, shared_server: Server, job_files: JobFiles) -> None:
+    page.goto(shared_server.url + "/")
+    page.wait_for_selector("#preset option[value=nature2019]", state="attached")
+    _drop(page, "#drop-zone", "wall.npy", b"definitely not an array")
+    page.select_option("#preset", "nature2019")
+    page.click("#submit")
+    page.wait_for_function("document.getElementById('form-error').textContent.length > 0")
+    message = page.inner_text("#form-error")
+    assert "wall.npy" in message and "invalid_capture" in message
