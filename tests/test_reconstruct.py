@@ -278,28 +278,11 @@ def _sweep_psnr(bench: Bench, name: str) -> tuple[np.ndarray, np.ndarray]:
     return SWEEP, values
 
 
-#: Scenes on which the automatic λ missed the sweep's best by more than 1 dB
-#: when this test was written (seed 0, λ rule "R ≤ R_LS + 0.3 N σ̂²"):
-#: blobs, auto λ 0.0056 → 19.43 dB, best λ 0.018 → 21.10 dB (1.67 dB short;
-#: over seeds 0–7 the gap was 1.6–2.5 dB). Left failing on purpose so that the
-#: rule gets fixed, not the test. (At seed 0 the gaps of the others were
-#: bars −0.1, letters 0.4, mushroom 0.65 dB; over seeds 0–7 up to 0.4, 1.3
-#: and 1.7 dB.)
-AUTO_LAMBDA_MISSES = {
-    "blobs": "auto λ 0.0056 gives 19.4 dB, the sweep's best (λ 0.018) 21.1 dB: the "
-    "discrepancy rule under-regularizes smooth scenes",
-}
-
-
-@pytest.mark.parametrize(
-    "name",
-    [
-        pytest.param(n, marks=pytest.mark.xfail(reason=AUTO_LAMBDA_MISSES[n], strict=False))
-        if n in AUTO_LAMBDA_MISSES
-        else n
-        for n in SCENES
-    ],
-)
+#: λ rule "R ≤ R_LS + 0.3 N σ̂²". With the point-sampled model it missed on
+#: blobs (auto λ 0.0056 → 19.4 dB, best 0.018 → 21.1 dB); with the exact-area
+#: visibility kernel the model error that pushed it too small is gone and all
+#: four scenes are within 1 dB (seed 0: blobs 28.71 vs 28.97 dB).
+@pytest.mark.parametrize("name", SCENES)
 def test_automatic_lambda_within_1_db_of_the_best_of_a_sweep(bench: Bench, name: str) -> None:
     rec = bench.reconstruct(name)
     auto = psnr(rec.image, bench.truth(name))
