@@ -138,7 +138,8 @@ def plot_report(result: JobResult, path: Path) -> None:
     y = result.measurement.data
     fit = result.model_fit
     truth = result.measurement.ground_truth
-    panels = 5 + (truth is not None)
+    valley = result.estimate.landscape.get("valley") if result.estimate else None
+    panels = 5 + (truth is not None) + bool(valley)
     fig, axes = plt.subplots(1, panels, figsize=(3.4 * panels, 3.6), constrained_layout=True)
     scale = max(float(np.percentile(y, 99.5)), 1e-30)
     axes[0].imshow(np.clip(y / scale, 0, 1))
@@ -154,17 +155,33 @@ def plot_report(result: JobResult, path: Path) -> None:
     axes[2].set_title(f"residual ({100 * rel:.1f} % of contrast)")
     fig.colorbar(im, ax=axes[2], shrink=0.7)
     _plot_landscape(axes[3], result)
-    axes[4].imshow(to_display(result.reconstruction.image))
+    k = 4
+    if valley:
+        _plot_valley(axes[k], valley, result.position)
+        k += 1
+    axes[k].imshow(to_display(result.reconstruction.image))
     x, yy, z = result.position
-    axes[4].set_title(f"reconstruction\noccluder ({x:.3f}, {yy:.3f}, {z:.3f}) m", fontsize=9)
+    axes[k].set_title(f"reconstruction\noccluder ({x:.3f}, {yy:.3f}, {z:.3f}) m", fontsize=9)
     if truth is not None:
-        axes[5].imshow(to_display(truth))
-        axes[5].set_title("ground truth")
-    for ax in (axes[0], axes[1], axes[2], axes[4], *axes[5:]):
+        axes[k + 1].imshow(to_display(truth))
+        axes[k + 1].set_title("ground truth")
+    for ax in (axes[0], axes[1], axes[2], *axes[k:]):
         ax.set_xticks([])
         ax.set_yticks([])
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def _plot_valley(ax: Any, valley: list[dict], position: tuple[float, float, float]) -> None:
+    """The valley scan: lowest model residual over (x, z) at each depth."""
+    depth = 100 * np.array([t["depth"] for t in valley])
+    res = np.array([t["residual"] for t in valley], dtype=np.float64)
+    ax.plot(depth, res, "o-", color="k", ms=3, lw=1)
+    ax.axvline(100 * position[1], color="tab:red", lw=1, label="estimate")
+    ax.set_xlabel("depth y, distance from the scene (cm)")
+    ax.set_ylabel("relative residual")
+    ax.set_title("valley scan: residual per depth", fontsize=9)
+    ax.legend(fontsize=7)
 
 
 def _plot_landscape(ax: Any, result: JobResult) -> None:
