@@ -1,20 +1,23 @@
 """Occluder localization: consistency, invariance to room light, and accuracy on small grids.
 
 Configuration (every test here unless it says otherwise): the ``nature2019``
-geometry on a 32 × 32 wall grid, an 8 × 10 scene grid and 4 × 4 samples per
-patch; captures simulated with the simulator's finer model (8 × 8 samples
-per patch: no inverse crime), Poisson noise and a smooth tilted ambient
-light. The search follows :data:`SCHEDULE`, the published schedule made small
-enough for a few seconds per search:
+geometry on a 32 × 32 wall grid, an 8 × 10 scene grid and 4 × 4 cells per
+patch (the plate's exact-area kernel; the box and the chair, ray-cast, get
+the paper's 8 × 8 samples); captures simulated with the simulator's finer
+model (twice the cells per patch axis and 2 × 2 points per wall pixel: no
+inverse crime), Poisson noise and a smooth tilted ambient light. The search
+follows :data:`SCHEDULE`, the published schedule made small enough for a
+few seconds per search:
 
 * stage 1 (subspace score, equation 2) on a 24 × 24 wall grid, the 8 × 10
   scene grid and 3 × 3 samples per patch: a 5 × 5 × 5 coarse grid over the
   preset's search box (κ = 0.75), then three coordinate-wise rounds
   (x, z, y) of 12 points over ± 10, 5 and 2.5 cm (κ 0.5, 0.2, 0.05) per
   colour channel, estimates averaged over channels;
-* stage 2 (model-residual polish) on the setup's own grids: rounds of 9, 5
-  and 5 points over (± 3, ± 12, ± 3), (± 1, ± 2, ± 1) and (± 0.4, ± 0.6,
-  ± 0.4) cm in (x, y, z), the first round searching depth (y) first.
+* stage 2 on the setup's own grids: the valley scan (3 cm depth steps,
+  (x, z) re-minimized over ± 1.5, ± 0.5, ± 0.15 cm at each, 2 × 2 cells),
+  then two polish rounds over (± 0.5, ± 1.2, ± 0.5) and (± 0.15, ± 0.4,
+  ± 0.15) cm in (x, y, z).
 
 The issue's targets (≤ 1 cm at 1e6 photo-electrons with 20 % ambient light
 for four scenes, ≤ 2 cm at 1e5, 50 % tilted ambient light, a box and a
@@ -294,12 +297,14 @@ def test_search_box_without_a_valid_position_is_an_input_error() -> None:
 #: scan, except letters, whose x stays 2 cm off: on an 8 × 10 scene grid one
 #: patch seen from the occluder is 1.8 cm, and the residual along x has a
 #: local minimum there. The box and the chair go through the ray-casting
-#: kernel, whose point-sampled visibility makes A(p) piecewise constant in p
-#: and the residual jagged, so the polish stops 1–4 cm off.
+#: kernel (here with the paper's L = 64 samples per patch, the simulator 256),
+#: whose point-sampled visibility makes A(p) piecewise constant in p and the
+#: residual jagged: the chair lands 0.8–1.8 cm off, the box 1.75 cm.
 MISSES: dict[str, str] = {
     "letters-1e6": "2.02 cm (dx +1.98 cm): a local minimum one scene patch away in x",
-    "chair-1e6": "1.32 cm (dx +0.80, dy +1.04 cm): point-sampled visibility, jagged residual",
-    "box-1e6": "3.53 cm (dy +3.35 cm): point-sampled visibility, jagged residual",
+    "box-1e6": "1.75 cm (dx -1.73 cm): point-sampled visibility, jagged residual",
+    "chair-1e6": "on the edge: 1.84 cm (dz -1.69 cm) in the suite, 0.79 cm in a standalone "
+    "run of the same case: the jagged residual amplifies last-bit differences",
 }
 
 
@@ -328,10 +333,11 @@ def test_localization_accuracy(
     if occluder == "plate":
         setup, truth = base_setup(), TRUE_POSITION
     elif occluder == "box":
-        setup, truth = base_setup(parts=BOX_PARTS), BOX_POSITION
+        # meshes go through the ray-casting kernel: the paper's L = 64 samples per patch
+        setup, truth = base_setup(parts=BOX_PARTS).with_subsamples(8), BOX_POSITION
     else:
         mesh = OccluderPart.mesh(load_obj(chair_obj(tmp_path / "chair.obj")))
-        setup, truth = base_setup(parts=[mesh]), CHAIR_POSITION
+        setup, truth = base_setup(parts=[mesh]).with_subsamples(8), CHAIR_POSITION
     y = capture(setup, scene, truth, photons=photons, ambient=ambient, tilt=tilt)
     est = localize_occluder(setup, y, schedule=SCHEDULE)
     err = error_cm(est.position, truth)
