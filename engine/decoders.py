@@ -16,9 +16,12 @@ Formats:
   (:mod:`periscope.engine.cfa`);
 * 16-bit (or 8-bit, or float) TIFF, linear and already demosaiced, through
   tifffile;
-* PNG, linear RGB(A), through Pillow (8 bits per channel: Pillow reduces
-  16-bit colour PNG to 8 bits, so such files are refused rather than
-  silently truncated — save them as 16-bit TIFF);
+* PNG, linear and already demosaiced, 8- or 16-bit RGB or RGBA (alpha is
+  dropped), through imagecodecs (libpng), which keeps all 16 bits (Pillow
+  reduces 16-bit colour PNG to 8). Width, height, bit depth and colour type
+  are read from the IHDR chunk and checked before anything is decompressed;
+  greyscale and palette PNGs are refused, as greyscale TIFFs are (a capture
+  needs three colour channels);
 * the published dataset's MATLAB files (``image``, a raw Bayer mosaic in the
   layout ``[camera] cfa``; ``shutter_speed``; ``iterations`` or
   ``averaged_iterations``; optionally ``ground_truth``), through
@@ -389,36 +392,56 @@ def _clipped_fraction(
 
 # --------------------------------------------------------------------- PNG
 
+#: PNG colour types (IHDR byte 25) and their channels.
+_PNG_COLOUR_TYPES = {0: "greyscale", 2: "RGB", 3: "palette", 4: "greyscale + alpha", 6: "RGBA"}
 
-def _decode_png(path: Path, request: DecodeRequest, limits: DecodeLimits) -> Frame:
-    from PIL import Image
 
-    name = path.name
+def _png_header(name: str, path: Path) -> tuple[int, int, int, int]:
+    """Width, height, bit depth and colour type from the IHDR chunk (the first, 13 bytes)."""
     with path.open("rb") as fh:
         head = fh.read(33)
-    if len(head) < 33 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+    if len(head) < 33 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[8:16] != b"\0\0\0\x0dIHDR":
         raise InputError(f"{name}: not a PNG file")
     width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-    depth, colour_type = head[24], head[25]
+    return width, height, head[24], head[25]
+
+
+def _decode_png(path: Path, request: DecodeRequest, limits: DecodeLimits) -> Frame:
+    import imagecodecs
+
+    name = path.name
+    width, height, depth, colour_type = _png_header(name, path)
     _check_pixels(name, width, height, limits, "the header")
     if colour_type not in (2, 6):
-        raise InputError(f"{name}: expected an RGB PNG, got colour type {colour_type}")
-    if depth != 8:
+        kind = _PNG_COLOUR_TYPES.get(colour_type, f"colour type {colour_type}")
+        raise InputError(f"{name}: expected an RGB or RGBA PNG (rows, cols, 3), got {kind}")
+    if depth not in (8, 16):
+        raise InputError(f"{name}: invalid bit depth {depth} for an RGB PNG")
+    dtype = np.dtype(np.uint8 if depth == 8 else np.uint16)
+    channels = 3 if colour_type == 2 else 4
+    decoded = width * height * channels * dtype.itemsize
+    size = path.stat().st_size
+    if decoded > limits.memory_bytes // 4 or size > limits.memory_bytes // 4:
         raise InputError(
-            f"{name}: {depth}-bit colour PNG is not supported (Pillow reads it as 8 bits); "
-            "save the capture as a 16-bit TIFF"
+            f"{name}: the image ({width}x{height}, {channels} x {depth} bits) is too large "
+            "to decode"
         )
-    Image.MAX_IMAGE_PIXELS = int(limits.max_megapixels * 1e6)
     try:
-        with Image.open(path) as im:
-            im.load()
-            a = np.asarray(im.convert("RGB"))
-    except Exception as exc:  # noqa: BLE001 - Pillow raises many kinds on corrupt files
+        a = imagecodecs.png_decode(path.read_bytes())
+    except MemoryError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - libpng reports corrupt files in many ways
         raise _unreadable(name, "PNG", exc) from None
+    if a.shape != (height, width, channels) or a.dtype != dtype:
+        raise InputError(
+            f"{name}: decoded {a.shape} {a.dtype}, the header says "
+            f"({height}, {width}, {channels}) {dtype}"
+        )
+    a = _colour_image(name, a, "PNG")
     data, _, region = _to_grid(name, a, None, request.region, request.grid, 1.0)
     camera = {"make": None, "model": None, "sensor": [width, height], "format": "png"}
-    info = {"dtype": "uint8", "region": region, "note": "8-bit PNG taken as linear"}
-    return Frame(name, data, None, _clipped_fraction(a, np.dtype(np.uint8), request), camera, info)
+    info = {"dtype": str(dtype), "region": region, "note": f"{depth}-bit PNG taken as linear"}
+    return Frame(name, data, None, _clipped_fraction(a, dtype, request), camera, info)
 
 
 # ------------------------------------------------------------------ MATLAB

@@ -5,9 +5,9 @@ service call it). A capture is one file or a burst of several files of one
 format from one camera:
 
 * camera raw files (DNG, CR2/CR3, NEF, ARW, RAF, ORF, RW2, …; any Bayer
-  sensor LibRaw reads), 16-bit TIFF, RGB PNG and the published dataset's
-  MATLAB files are decoded in an isolated, resource-limited process
-  (:mod:`periscope.engine.isolate`, :mod:`periscope.engine.decoders`);
+  sensor LibRaw reads), 16-bit TIFF, 8- or 16-bit RGB(A) PNG and the
+  published dataset's MATLAB files are decoded in an isolated,
+  resource-limited process (:mod:`periscope.engine.isolate`, :mod:`periscope.engine.decoders`);
 * NumPy arrays (``.npy``, or ``.npz`` holding one array or one named
   ``capture``, optionally with ``ground_truth``), (rows, cols, 3), any real
   dtype, are read here: the header is checked before anything is allocated

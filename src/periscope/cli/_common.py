@@ -39,7 +39,7 @@ def apply_device(args: argparse.Namespace) -> None:
 
 CAPTURE_HELP = (
     "capture file(s): a camera raw file (DNG, CR2/CR3, NEF, ARW, RAF, ORF, RW2, ...), "
-    "16-bit TIFF, PNG, the published dataset's .mat, or .npy/.npz (rows, cols, 3); "
+    "16-bit TIFF, 8/16-bit PNG, the published dataset's .mat, or .npy/.npz (rows, cols, 3); "
     "several files are a burst of one capture"
 )
 
