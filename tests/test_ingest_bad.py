@@ -20,6 +20,7 @@ import tifffile
 from conftest import SMALL_TOML, assert_one_line_error, run_cli
 from periscope.engine.errors import InputError
 from periscope.engine.isolate import DecodeLimits, run_isolated
+from pngfiles import write_png, write_png_bomb
 from rawfiles import write_dng
 
 from periscope.cli import main
@@ -77,6 +78,23 @@ def tiff_bomb(folder: Path) -> list[Path]:
     return [folder / "bomb.tif"]
 
 
+def png_bomb(folder: Path) -> list[Path]:
+    """A 16-bit RGB PNG whose header claims 60000 × 60000 (21.6 GB decoded) in a few kB."""
+    return [write_png_bomb(folder / "bomb.png", 60000, 60000)]
+
+
+def png_over_memory(folder: Path) -> list[Path]:
+    """Within the pixel cap (196 MP) but 1.18 GB decoded: over a quarter of the 4 GiB limit."""
+    return [write_png_bomb(folder / "wide.png", 14000, 14000)]
+
+
+def truncated_png(folder: Path) -> list[Path]:
+    img = np.random.default_rng(2).integers(0, 65535, size=(64, 80, 3), dtype=np.uint16)
+    data = write_png(folder / "full.png", img).read_bytes()
+    (folder / "cut.png").write_bytes(data[: len(data) // 2])
+    return [folder / "cut.png"]
+
+
 def npy_huge_shape(folder: Path) -> list[Path]:
     path = folder / "huge.npy"
     with path.open("wb") as fh:
@@ -113,6 +131,9 @@ BAD = {
     "empty-file": (empty, "empty.dng", ["empty"]),
     "header-65535": (huge_header, "huge.dng", ["65535x65535", "limit"]),
     "tiff-bomb": (tiff_bomb, "bomb.tif", ["20000x20000", "limit"]),
+    "png-bomb": (png_bomb, "bomb.png", ["60000x60000", "limit"]),
+    "png-over-memory": (png_over_memory, "wide.png", ["14000x14000", "too large"]),
+    "truncated-png": (truncated_png, "cut.png", ["not a readable png"]),
     "npy-huge-shape": (npy_huge_shape, "huge.npy", ["too large"]),
     "npy-pickle": (npy_pickle, "pickled.npy", ["pickle"]),
     "corrupt-mat": (corrupt_mat, "broken.mat", ["matlab"]),
@@ -139,7 +160,7 @@ def test_bad_capture_is_one_line_naming_the_file(tmp_path: Path, capsys, case: s
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("case", ["truncated-raw", "tiff-bomb"])
+@pytest.mark.parametrize("case", ["truncated-raw", "tiff-bomb", "png-bomb"])
 def test_bad_capture_in_a_real_process(tmp_path: Path, case: str) -> None:
     """What a user sees: one line (LibRaw's own complaints are not shown), status 2."""
     maker, name, words = BAD[case]

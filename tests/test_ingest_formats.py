@@ -17,6 +17,7 @@ from periscope.engine.scenes import builtin_scene
 from periscope.engine.setup import Camera, load_setup_text
 from periscope.engine.simulate import CaptureModel, simulate_capture
 from PIL import Image
+from pngfiles import write_png
 from rawfiles import mosaic_from_planes
 
 from periscope.cli import main
@@ -93,21 +94,37 @@ def test_mat_averaged_iterations_take_precedence(tmp_path: Path) -> None:
     assert m.metadata["averaged_iterations"] == 10
 
 
-def test_16_bit_colour_png_is_refused_not_truncated(tmp_path: Path) -> None:
-    import struct
-    import zlib
+@pytest.mark.parametrize("channels", [3, 4])
+def test_16_bit_png_reads_back_exactly(tmp_path: Path, channels: int) -> None:
+    """All 16 bits survive (values above 255, odd low bytes), alpha is dropped."""
+    img = np.random.default_rng(6).integers(0, 65535, size=(*WALL, channels), dtype=np.uint16)
+    img[0, :4, :3] = 65535  # 4 of 320 cells saturated in every channel
+    img[1, 0, :3] = (256, 257, 65534)
+    write_png(tmp_path / "deep.png", img)
+    m = load_capture(tmp_path / "deep.png", small_setup(wall=WALL))
+    assert m.data.dtype == np.float64 and m.data.max() > 255
+    np.testing.assert_array_equal(m.data, img[:, :, :3].astype(np.float64))
+    assert m.metadata["format"] == "png" and m.metadata["dtype"] == "uint16"
+    assert m.metadata["saturated_fraction"] == {"R": 4 / 320, "G": 4 / 320, "B": 4 / 320}
 
-    a = np.full((32, 40, 3), 1000, dtype=">u2")
-    raw = b"".join(b"\x00" + row.tobytes() for row in a)
 
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+def test_16_bit_png_with_crop_matches_tiff(tmp_path: Path) -> None:
+    """The same pixels as PNG and as TIFF give the same measurement."""
+    img = np.random.default_rng(7).integers(0, 65535, size=(40, 50, 3), dtype=np.uint16)
+    write_png(tmp_path / "c.png", img)
+    tifffile.imwrite(tmp_path / "c.tif", img, photometric="rgb")
+    setup = dataclasses.replace(small_setup(wall=WALL), camera=Camera(crop=(5, 4, 45, 36)))
+    from_png = load_capture(tmp_path / "c.png", setup)
+    np.testing.assert_array_equal(from_png.data, load_capture(tmp_path / "c.tif", setup).data)
+    np.testing.assert_allclose(from_png.data, blocks(img[4:36, 5:45]), rtol=1e-12)
 
-    ihdr = struct.pack(">IIBBBBB", 40, 32, 16, 2, 0, 0, 0)
-    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw))
-    (tmp_path / "deep.png").write_bytes(png + chunk(b"IEND", b""))
-    with pytest.raises(InputError, match="deep.png: 16-bit colour PNG .* TIFF"):
-        load_capture(tmp_path / "deep.png", small_setup(wall=WALL))
+
+@pytest.mark.parametrize("channels", [1, 2])
+def test_greyscale_png_is_refused_like_greyscale_tiff(tmp_path: Path, channels: int) -> None:
+    img = np.full((*WALL, channels), 1000, dtype=np.uint16)
+    write_png(tmp_path / "grey.png", img)
+    with pytest.raises(InputError, match=r"grey.png: expected an RGB or RGBA PNG .* greyscale"):
+        load_capture(tmp_path / "grey.png", small_setup(wall=WALL))
 
 
 def test_dataset_file_ground_truth_reaches_the_report(tmp_path: Path) -> None:
