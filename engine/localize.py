@@ -57,9 +57,15 @@ import scipy.linalg
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
 from periscope.engine.operators import gradient
-from periscope.engine.reconstruct import background_model
+from periscope.engine.reconstruct import (
+    NormalSystem,
+    background_model,
+    gram_matrix,
+    largest_eigenvalue,
+)
 from periscope.engine.setup import Setup
 from periscope.engine.transport import TransportModel
+from periscope.engine.tv import solve_tv_normal
 from threadpoolctl import threadpool_limits
 
 ProgressFn = Callable[[str, float], None]
@@ -108,6 +114,13 @@ class SearchSchedule:
         Grids of the polish (the scene grid is the setup's).
     polish_mu : float
         μ of the stage-2 smoothness penalty (dimensionless).
+    tv_polish : bool
+        Run stage 3 (:func:`polish_by_tv_fit`) after stage 2.
+    tv_rounds, tv_wall_shape, tv_subsamples, tv_lambda :
+        Its coordinate rounds (as ``polish_rounds``), grids and λ. The first
+        round scans x alone at 1 mm over ± 2 cm: x is the weakest axis there
+        and F ripples with a period of one scene patch seen from the
+        occluder (about 5 mm), so a local step can stop a ripple away.
     difference : bool
         Apply the vertical difference (background cancellation).
     """
@@ -136,6 +149,15 @@ class SearchSchedule:
     polish_wall_shape: tuple[int, int] | None = (63, 63)
     polish_subsamples: int | None = 4
     polish_mu: float = 1e-3
+    tv_polish: bool = True
+    tv_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = (
+        ((0.02, 0.0, 0.0), 41, "x"),
+        ((0.002, 0.004, 0.002), 5, "xzy"),
+        ((0.0008, 0.0015, 0.0008), 5, "xzy"),
+    )
+    tv_wall_shape: tuple[int, int] | None = (63, 63)
+    tv_subsamples: int | None = 4
+    tv_lambda: float = 1e-3
     difference: bool = True
 
 
@@ -259,7 +281,7 @@ def localize_occluder(
     schedule : SearchSchedule, optional
     progress : callable, optional
         ``progress(stage, fraction)`` with stage "coarse", "refine", "valley",
-        "polish".
+        "polish", "tv".
 
     Returns
     -------
@@ -356,6 +378,13 @@ def _localize(
         )
         landscape["polish"] = polish_trace
         evaluations += n_eval
+    if schedule.polish and schedule.tv_polish:
+        tv_setup = _stage_setup(setup, schedule.tv_wall_shape, None, schedule.tv_subsamples)
+        position, tv_trace, n_eval = polish_by_tv_fit(
+            tv_setup, y, position, schedule=schedule, progress=report
+        )
+        landscape["tv"] = tv_trace
+        evaluations += n_eval
     return OccluderEstimate(
         position=_tuple3(position),
         per_channel=[_tuple3(p) for p in pc],
@@ -369,7 +398,70 @@ def _tuple3(p: NDArray | Sequence[float]) -> tuple[float, float, float]:
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
-class _ResidualCriterion:
+class _Criterion:
+    """A misfit to minimize over anchor positions (lower is better)."""
+
+    setup: Setup
+    model: TransportModel
+    evaluations: int
+
+    def values(self, positions: NDArray) -> NDArray[np.float64]:
+        """The misfit of each position (C, 3); +inf where the occluder is invalid."""
+        out = np.full(len(positions), np.inf)
+        ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
+        for start in range(0, len(ok), 8):
+            idx = ok[start : start + 8]
+            for i, a in zip(idx, self.model.matrices(positions[idx]), strict=True):
+                out[i] = self._value(a.astype(np.float64))
+        self.evaluations += len(ok)
+        return out
+
+    def _value(self, a: NDArray) -> float:
+        raise TypeError(f"{type(self).__name__} does not define _value")
+
+
+class _TVFitCriterion(_Criterion):
+    """F(p) of stage 3: the data misfit of the TV-regularized, non-negative fit, over channels.
+
+    Successive evaluations warm-start FISTA from the previous images (the
+    positions of a line search are millimetres apart).
+    """
+
+    def __init__(self, setup: Setup, y: NDArray, lam: float, difference: bool) -> None:
+        self.setup = setup
+        self.model = TransportModel(setup)
+        self.y = block_resize(y, setup.wall.shape)
+        self.lam = float(lam)
+        self.difference = difference
+        self.warm: NDArray | None = None
+        self.evaluations = 0
+
+    def _value(self, a: NDArray) -> float:
+        system = NormalSystem.build(
+            a, self.setup.wall.shape, difference=self.difference, spectrum=False
+        )
+        data = [system.channel(self.y[:, :, c]) for c in range(self.y.shape[2])]
+        rhs = np.stack([d.rhs for d in data], axis=1)
+        shape = self.setup.scene.shape
+        result = solve_tv_normal(
+            system.gram,
+            rhs,
+            np.full(len(data), self.lam),
+            shape,
+            lipschitz=2.0,
+            x0=self.warm,
+            nonneg=True,
+            max_iter=300,
+            tol=1e-6,
+        )
+        self.warm = result.images.reshape(-1, len(data))
+        total = 0.0
+        for c, d in enumerate(data):
+            total += system.residual(result.images[:, :, c], d) / max(d.dd, 1e-300)
+        return float(total)
+
+
+class _ResidualCriterion(_Criterion):
     """R(p) of stage 2: regularized least-squares misfit, summed over channels."""
 
     def __init__(self, setup: Setup, y: NDArray, mu: float, difference: bool) -> None:
@@ -384,49 +476,15 @@ class _ResidualCriterion:
         self.penalty = mu * (g.T @ g)
         self.evaluations = 0
 
-    def values(self, positions: NDArray) -> NDArray[np.float64]:
-        out = np.full(len(positions), np.inf)
-        ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
-        for start in range(0, len(ok), 8):
-            idx = ok[start : start + 8]
-            for i, a in zip(idx, self.model.matrices(positions[idx]), strict=True):
-                out[i] = self._value(a.astype(np.float64))
-        self.evaluations += len(ok)
-        return out
-
     def _value(self, a: NDArray) -> float:
         b = background_model(a, self.setup.wall.shape, difference=self.difference)
-        gram = _gram(b)
-        s2 = _largest_eigenvalue(gram)
+        gram = gram_matrix(b)
+        s2 = largest_eigenvalue(gram)
         h = b.T @ self.d / np.sqrt(s2)
         lhs = gram / s2 + self.penalty
         sol = scipy.linalg.solve(lhs, h, assume_a="pos")
         fit = np.einsum("nc,nc->c", h, sol)
         return float(np.sum((self.dd - fit) / self.dd))
-
-
-def _gram(b: NDArray) -> NDArray[np.float64]:
-    """BᵀB by a symmetric rank-k update (half the work of a general product)."""
-    b = np.asfortranarray(b, dtype=np.float64)
-    upper = scipy.linalg.blas.dsyrk(1.0, b, trans=1)
-    return np.triu(upper) + np.triu(upper, 1).T
-
-
-def _largest_eigenvalue(gram: NDArray, iterations: int = 30) -> float:
-    """σ₁² of B from its Gram matrix by power iteration (a few percent is enough here).
-
-    Only the scale of the regularization depends on it; a full eigensolver
-    costs O(N³), the iteration O(N²) per step.
-    """
-    v = gram.sum(axis=1)
-    lam = 0.0
-    for _ in range(iterations):
-        norm = float(np.linalg.norm(v))
-        if norm == 0.0:
-            return 1e-300
-        v = gram @ (v / norm)
-        lam = norm
-    return max(float(np.linalg.norm(v)), lam, 1e-300)
 
 
 def scene_centre(setup: Setup) -> NDArray[np.float64]:
@@ -526,12 +584,53 @@ def polish_position(
     """
     schedule = schedule or SearchSchedule()
     crit = _ResidualCriterion(setup, measurement, schedule.polish_mu, schedule.difference)
+    return _coordinate_search(crit, setup, start, schedule.polish_rounds, "polish", progress)
+
+
+def polish_by_tv_fit(
+    setup: Setup,
+    measurement: NDArray,
+    start: NDArray | Sequence[float],
+    *,
+    schedule: SearchSchedule | None = None,
+    progress: ProgressFn | None = None,
+) -> tuple[NDArray, list[dict], int]:
+    """Stage 3: coordinate search of the data fit of the TV-regularized, non-negative scene.
+
+    .. math::
+
+        F(p) = \\sum_c \\lVert B(p) \\hat g_c(p) - d_c \\rVert^2 / \\lVert d_c \\rVert^2,
+        \\qquad \\hat g_c(p) = \\arg\\min_{g \\ge 0}
+        \\lVert B(p) g - d_c \\rVert^2 + \\lambda \\, \\mathrm{TV}(g)
+
+    (λ = ``tv_lambda``, dimensionless, B normalized to σ₁ = 1). The Tikhonov
+    residual of stage 2 fits a shifted scene with negative values at the
+    field's edge about as well as the true one, which leaves x a centimetre
+    off on some scenes (letters, full size: 1.45 cm); non-negativity and TV
+    remove that freedom, and F is lowest at the truth there. Only the data
+    term counts: the objective with λ·TV added prefers positions whose
+    reconstruction is blurrier (letters: 1 cm off). Returns the position,
+    the trace and the number of evaluations.
+    """
+    schedule = schedule or SearchSchedule()
+    crit = _TVFitCriterion(setup, measurement, schedule.tv_lambda, schedule.difference)
+    return _coordinate_search(crit, setup, start, schedule.tv_rounds, "tv", progress)
+
+
+def _coordinate_search(
+    crit: _Criterion,
+    setup: Setup,
+    start: NDArray | Sequence[float],
+    rounds: Sequence[tuple[tuple[float, float, float], int, str]],
+    stage: str,
+    progress: ProgressFn | None,
+) -> tuple[NDArray, list[dict], int]:
     box = (setup.search.x, setup.search.y, setup.search.z)
     current = np.asarray(start, dtype=np.float64).copy()
     trace = []
-    total = sum(len(order) for _, _, order in schedule.polish_rounds)
+    total = sum(len(order) for _, _, order in rounds)
     step = 0
-    for r, (spans, points, order) in enumerate(schedule.polish_rounds):
+    for r, (spans, points, order) in enumerate(rounds):
         for axis_name in order:
             axis = AXES[axis_name]
             value, cands, vals = _line_minimum(crit, current, axis, spans[axis], points, box)
@@ -546,12 +645,12 @@ def polish_position(
             )
             step += 1
             if progress is not None:
-                progress("polish", step / total)
+                progress(stage, step / total)
     return current, trace, crit.evaluations
 
 
 def _line_minimum(
-    crit: _ResidualCriterion,
+    crit: _Criterion,
     centre: NDArray,
     axis: int,
     span: float,

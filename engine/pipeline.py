@@ -27,10 +27,11 @@ ProgressFn = Callable[[str, float], None]
 #: Share of a whole job's progress per stage, as (start, end) fractions:
 #: what progress bars and the service's progress field report.
 STAGE_SHARES: dict[str, tuple[float, float]] = {
-    "localize:coarse": (0.0, 0.1),
-    "localize:refine": (0.1, 0.35),
-    "localize:valley": (0.35, 0.8),
-    "localize:polish": (0.8, 0.95),
+    "localize:coarse": (0.0, 0.08),
+    "localize:refine": (0.08, 0.3),
+    "localize:valley": (0.3, 0.65),
+    "localize:polish": (0.65, 0.75),
+    "localize:tv": (0.75, 0.95),
     "reconstruct": (0.95, 1.0),
 }
 

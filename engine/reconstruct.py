@@ -86,17 +86,28 @@ class NormalSystem:
 
     @classmethod
     def build(
-        cls, a: NDArray, wall_shape: tuple[int, int], *, difference: bool = True
+        cls,
+        a: NDArray,
+        wall_shape: tuple[int, int],
+        *,
+        difference: bool = True,
+        spectrum: bool = True,
     ) -> NormalSystem:
         """Form BᵀB from Â (M, N) measured on ``wall_shape``.
 
         B = P D_v Â / σ₁, P the :class:`BackgroundProjector` of the
         differenced grid (the background the difference leaves, a plane).
+        With ``spectrum=False`` the eigendecomposition (O(N³)) is skipped: σ₁
+        comes from power iteration and :meth:`least_squares` is unavailable
+        (what a search that only runs the TV solver needs).
         """
         a = np.asarray(a, dtype=np.float64)
         b = background_model(a, wall_shape, difference=difference)
-        gram = b.T @ b
-        w, v = np.linalg.eigh(gram)
+        gram = gram_matrix(b)
+        if spectrum:
+            w, v = np.linalg.eigh(gram)
+        else:
+            w, v = np.array([largest_eigenvalue(gram)]), np.empty((gram.shape[0], 0))
         sigma1 = float(np.sqrt(max(w[-1], 1e-300)))
         return cls(
             a,
@@ -140,10 +151,38 @@ class NormalSystem:
 
     def least_squares(self, data: ChannelData, *, rcond: float = 1e-10) -> tuple[NDArray, float]:
         """The unregularized least-squares solution (pseudo-inverse) and its residual."""
+        if self.eigvecs.shape[1] == 0:
+            raise ValueError("least_squares needs a NormalSystem built with spectrum=True")
         keep = self.eigvals > rcond * self.eigvals[-1]
         coef = self.eigvecs[:, keep].T @ data.rhs
         g = self.eigvecs[:, keep] @ (coef / self.eigvals[keep])
         return g, float(max(data.dd - np.sum(coef**2 / self.eigvals[keep]), 0.0))
+
+
+def gram_matrix(b: NDArray) -> NDArray[np.float64]:
+    """BᵀB by a symmetric rank-k update (half the work of a general product)."""
+    import scipy.linalg.blas
+
+    bf = np.asfortranarray(b, dtype=np.float64)
+    upper = scipy.linalg.blas.dsyrk(1.0, bf, trans=1)
+    return np.triu(upper) + np.triu(upper, 1).T
+
+
+def largest_eigenvalue(gram: NDArray, iterations: int = 30) -> float:
+    """λ_max of a symmetric positive semi-definite matrix by power iteration.
+
+    A few digits are enough where only the scale of a regularization
+    depends on it; a full eigensolver costs O(N³), an iteration O(N²).
+    """
+    v = np.asarray(gram).sum(axis=1)
+    lam = 0.0
+    for _ in range(iterations):
+        norm = float(np.linalg.norm(v))
+        if norm == 0.0:
+            return 1e-300
+        v = gram @ (v / norm)
+        lam = norm
+    return max(float(np.linalg.norm(v)), lam, 1e-300)
 
 
 @dataclass(frozen=True)
