@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.cfa import bayer_planes, bayer_tile
-from periscope.engine.errors import InputError
+from periscope.engine.errors import InputError, LimitError
 from periscope.engine.isolate import DecodeLimits, one_line
 from periscope.engine.rectify import Region, problem_in_image, resample
 
@@ -127,7 +127,7 @@ def _check_pixels(name: str, width: int, height: int, limits: DecodeLimits, what
     if width <= 0 or height <= 0:
         raise InputError(f"{name}: {what} claims an empty {width}x{height} image")
     if mp > limits.max_megapixels:
-        raise InputError(
+        raise LimitError(
             f"{name}: {what} claims {width}x{height} pixels ({mp:.0f} MP), over the "
             f"{limits.max_megapixels:g} MP limit"
         )

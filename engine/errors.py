@@ -17,3 +17,12 @@ class InputError(PeriscopeError, ValueError):
 
 class SetupError(InputError):
     """A setup file or preset that fails validation."""
+
+
+class LimitError(InputError):
+    """A capture over a configured size limit (pixels of an image or sensor).
+
+    Raised from the header, before any pixel data is decoded; the service
+    answers it with ``413`` rather than ``422``, as it does a body over the
+    byte limit.
+    """

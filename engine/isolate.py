@@ -8,8 +8,10 @@ OpenCL or thread pools), limits its address space (``RLIMIT_AS``: what it
 has after start-up plus :attr:`DecodeLimits.memory_bytes`) and gives each
 file a wall-clock budget. Whatever goes wrong in the child — an exception, a
 segmentation fault, an allocation refused by the limit, a hang — reaches the
-caller as one :class:`InputError` line naming the file; the child is killed
-and reaped, never left behind.
+caller as one :class:`InputError` line naming the file (a
+:class:`LimitError` where the header claims more pixels than
+:attr:`DecodeLimits.max_megapixels`); the child is killed and reaped, never
+left behind.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from periscope.engine.errors import InputError
+from periscope.engine.errors import InputError, LimitError
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,21 @@ def _limit_memory(extra: int) -> None:
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
 
 
+def _die_with_parent() -> None:
+    """Have the kernel kill this process when its parent dies (Linux).
+
+    A caller killed mid-decode (a service worker cancelled or timed out)
+    then leaves no decoder behind.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _child(
     conn: Any, func: Callable[[Any, DecodeLimits], Any], items: Sequence[Any], limits: DecodeLimits
 ) -> None:
@@ -81,6 +98,7 @@ def _child(
     Native decoders print their complaints on the C streams; they are sent to
     /dev/null so that the caller's terminal shows only the one-line error.
     """
+    _die_with_parent()
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
     os.dup2(devnull, 2)
@@ -92,6 +110,9 @@ def _child(
         conn.send(("start", i, None))
         try:
             result = func(item, limits)
+        except LimitError as exc:
+            conn.send(("limit", i, one_line(exc)))
+            return
         except InputError as exc:
             conn.send(("named", i, one_line(exc)))
             return
@@ -136,7 +157,8 @@ def run_isolated(
     ------
     InputError
         ``"<name>: <problem>"`` for the first item that fails, times out or
-        kills the child.
+        kills the child; :class:`LimitError` (a subclass) for a file over
+        the size limit.
     """
     limits = limits or DecodeLimits()
     ctx = multiprocessing.get_context("spawn")
@@ -145,8 +167,10 @@ def run_isolated(
     results: list[Any] = []
     current = 0
     started = False
+    launched = False
     try:
         proc.start()
+        launched = True
         sender.close()
         deadline = time.monotonic() + limits.startup_s
         while len(results) < len(items):
@@ -179,11 +203,14 @@ def run_isolated(
                 results.append(payload)
             elif kind == "named":
                 raise InputError(payload)
+            elif kind == "limit":
+                raise LimitError(payload)
             else:
                 raise InputError(f"{names[index]}: {payload}")
     finally:
         receiver.close()
-        if proc.is_alive():
-            proc.kill()
-        proc.join(10)
+        if launched:
+            if proc.is_alive():
+                proc.kill()
+            proc.join(10)
     return results
