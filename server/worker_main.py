@@ -53,6 +53,23 @@ def _die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
+def _warm_up() -> None:
+    """Import what every job needs (the report's matplotlib included) before ``ready``.
+
+    A job's time limit is then for its work, not for the first job's
+    imports, which take most of a second on a busy machine.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot
+    import periscope.engine.ingest
+    import periscope.engine.pipeline
+    import periscope.engine.report
+    import periscope.server.limits
+    import periscope.server.uploads  # noqa: F401
+
+
 def main(conn: Connection, parent_pid: int, device: str | None) -> None:
     """Entry point of the worker process."""
     _die_with_parent(parent_pid)
@@ -64,6 +81,8 @@ def main(conn: Connection, parent_pid: int, device: str | None) -> None:
             select_device(device)
         state = get_state()
         state.queue.finish()
+        _warm_up()
+
         conn.send(("ready", {"pid": os.getpid(), "device": state.describe()}))
     except Exception as exc:  # no usable OpenCL device: say so and stop
         conn.send(("broken", f"{type(exc).__name__}: {exc}"))
@@ -84,6 +103,7 @@ def run_task(task: dict[str, Any], conn: Connection) -> tuple:
     from periscope.engine.ingest import load_capture
     from periscope.engine.pipeline import run_job
     from periscope.engine.report import write_measurement_png, write_result
+    from periscope.server.limits import decode_limits
     from periscope.server.uploads import (
         capture_paths,
         job_options,
@@ -109,7 +129,9 @@ def run_task(task: dict[str, Any], conn: Connection) -> tuple:
         inputs = job_dir / "inputs"
         setup = load_job_setup(spec, inputs)
         progress("ingest", 0.0)
-        measurement = with_user_names(load_capture(capture_paths(spec, inputs), setup), spec)
+        limits = decode_limits(task["max_pixels"])
+        captured = load_capture(capture_paths(spec, inputs), setup, limits=limits)
+        measurement = with_user_names(captured, spec)
         result = run_job(setup, measurement, job_options(spec), progress=progress)
         summary = write_result(result, work)
         write_measurement_png(measurement, work / "measurement.png")

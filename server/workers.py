@@ -125,7 +125,11 @@ class WorkerPool:
             target=worker_main,
             args=(theirs, os.getpid(), self.config.device),
             name="periscope-worker",
-            daemon=True,
+            # not daemonic: a worker starts a child of its own (ingestion's
+            # isolated decoder), which daemonic processes may not. It still
+            # ends with the server (PR_SET_PDEATHSIG, a parent watcher) and
+            # stop() ends it on shutdown.
+            daemon=False,
         )
         process.start()
         theirs.close()
@@ -287,6 +291,7 @@ class WorkerPool:
                 "attempt": record.attempts,
                 "spec": record.spec,
                 "dir": str(self._job_dir(record.id)),
+                "max_pixels": self.config.max_pixels,
             }
             try:
                 w.conn.send(task)
