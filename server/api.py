@@ -3,8 +3,10 @@
 A submission is validated completely before it is accepted: the form's
 fields, the limits, the setup (parsed, meshes resolved) and every capture
 file (read by :func:`~periscope.engine.ingest.load_capture`, exactly as the
-worker will read it). Only then is the job recorded and ``202`` answered;
-from that moment it reaches exactly one final state.
+worker will read it: camera raw, TIFF, PNG and MAT files in ingestion's
+isolated, resource-limited decoder process, with the service's pixel cap).
+Only then is the job recorded and ``202`` answered; from that moment it
+reaches exactly one final state.
 """
 
 from __future__ import annotations
@@ -17,14 +19,14 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import FileResponse, JSONResponse, Response
-from periscope.engine.errors import InputError, SetupError
+from periscope.engine.errors import InputError, LimitError, SetupError
 from periscope.engine.ingest import load_capture
 from periscope.engine.setup import check_occluder_position, list_presets, load_setup
 from periscope.server.auth import require_key
 from periscope.server.config import ServiceConfig
 from periscope.server.errors import ApiError
 from periscope.server.jobs_store import JobStore
-from periscope.server.limits import check_frames, check_pixels
+from periscope.server.limits import check_frames, check_pixels, decode_limits
 from periscope.server.models import ErrorBody, Job, JobList, Preset, Presets
 from periscope.server.uploads import (
     capture_file_name,
@@ -218,7 +220,9 @@ def _build_job(form: FormData, config: ServiceConfig, inputs: Path) -> dict[str,
         max_pixels=config.max_pixels,
     )
     try:
-        load_capture(paths, setup)
+        load_capture(paths, setup, limits=decode_limits(config.max_pixels))
+    except LimitError as exc:
+        raise ApiError(413, "too_many_pixels", user_names(str(exc), spec)) from None
     except InputError as exc:
         raise ApiError(422, "invalid_capture", user_names(str(exc), spec)) from None
     if options["occluder"] is not None:

@@ -1,5 +1,10 @@
 """Request limits: the upload size (counted while the body streams) and image sizes.
 
+Image sizes: ``.npy`` headers are checked here; every other format is
+checked by ingestion's isolated decoder, from its header, against the same
+``max_pixels`` (:func:`decode_limits`). Both are answered ``413`` with code
+``too_many_pixels``.
+
 Neither Starlette nor uvicorn limits the size of a request body, so
 :class:`BodyLimitMiddleware` counts the bytes of ``POST`` bodies as they
 arrive: a declared ``Content-Length`` over the limit is refused before any
@@ -14,6 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from periscope.engine.isolate import DecodeLimits
 from periscope.server.errors import ApiError, error_response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -90,11 +96,22 @@ def check_frames(count: int, *, max_frames: int) -> None:
         )
 
 
+def decode_limits(max_pixels: int) -> DecodeLimits:
+    """Ingestion's decoder limits with the service's pixel cap (``--max-pixels``).
+
+    The time and memory limits of the decoder process stay ingestion's own.
+    """
+    return DecodeLimits(max_megapixels=max_pixels / 1e6)
+
+
 def check_pixels(paths: Sequence[Path], names: Sequence[str], *, max_pixels: int) -> None:
     """Refuse capture files whose image is larger than ``max_pixels`` (``413``).
 
-    Only headers are read. ``.npy`` headers are checked here; other formats
-    carry their own caps in ingestion, which checks them before decoding.
+    Only headers are read. ``.npy`` headers are checked here; the formats
+    ingestion decodes in its isolated process (camera raw, TIFF, PNG, MAT)
+    are checked there, from their headers, against the same limit passed
+    as :func:`decode_limits` (a :class:`~periscope.engine.errors.LimitError`,
+    which the service also answers ``413``).
     """
     for path, name in zip(paths, names, strict=True):
         if path.suffix != ".npy":

@@ -175,13 +175,36 @@ def capture_paths(spec: dict[str, Any], inputs: Path) -> list[str | Path]:
 
 
 def user_names(text: str, spec: dict[str, Any]) -> str:
-    """``text`` with stored file names replaced by the names the client gave."""
-    for c in spec["captures"]:
-        text = text.replace(c["file"], c["name"])
-    return text
+    """``text`` with stored file names replaced by the names the client gave.
+
+    One pass, longest stored name first, so that ``capture-1`` never eats the
+    start of ``capture-10`` and a client's name is never replaced again.
+    """
+    names = {c["file"]: c["name"] for c in spec["captures"]}
+    if not names:
+        return text
+    stored = sorted(names, key=len, reverse=True)
+    pattern = re.compile("|".join(re.escape(f) for f in stored))
+    return pattern.sub(lambda m: names[m.group(0)], text)
+
+
+def _renamed(value: Any, spec: dict[str, Any]) -> Any:
+    if isinstance(value, str):
+        return user_names(value, spec)
+    if isinstance(value, dict):
+        return {k: _renamed(v, spec) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_renamed(v, spec) for v in value)
+    return value
 
 
 def with_user_names(measurement: Measurement, spec: dict[str, Any]) -> Measurement:
-    """The measurement with its sources named as the client named the files."""
+    """The measurement with the files named as the client named them.
+
+    Its sources and every text of its ingestion metadata (a burst's frame
+    list, rejected frames, warnings), so that ``result.json`` reads as
+    ``periscope run`` writes it for files of those names.
+    """
     sources = [user_names(str(s), spec) for s in measurement.sources]
-    return dataclasses.replace(measurement, sources=sources)
+    metadata = _renamed(measurement.metadata, spec)
+    return dataclasses.replace(measurement, sources=sources, metadata=metadata)
