@@ -3,7 +3,9 @@
 No mocks: the server is the installed console command in its own process,
 with real worker processes; tests talk to it over HTTP on 127.0.0.1 only.
 Also the files the service tests share: a small setup, a simulated capture
-of it, and what ``periscope run`` / ``reconstruct`` make of them.
+of it (``.npy``, and a DNG burst of a camera whose sensor holds the wall
+inside a ``[camera] crop``), and what ``periscope run`` / ``reconstruct``
+make of them.
 """
 
 from __future__ import annotations
@@ -200,6 +202,93 @@ def job_files(tmp_path_factory) -> JobFiles:
     )
     assert proc.returncode == 0, proc.stderr
     return JobFiles(folder, setup, capture, run_out, rec_out)
+
+
+#: Margin of the raw burst's sensor around the wall, in colour pixels (2 × 2 sites).
+RAW_MARGIN = 3
+
+
+@dataclass(frozen=True)
+class RawFiles:
+    """A DNG burst of the small setup (a ``[camera] crop``) and ``periscope run`` on it."""
+
+    folder: Path
+    setup: Path
+    frames: tuple[Path, ...]
+    crop: tuple[int, int, int, int]
+    run_out: Path  # periscope run on the burst
+
+
+def raw_setup_text() -> tuple[str, tuple[int, int, int, int]]:
+    """The small setup with a search box of ± 4 cm (as test_ingest_e2e) and a crop.
+
+    Each wall cell is 2 × 2 colour pixels (4 × 4 sensor sites); the sensor
+    has :data:`RAW_MARGIN` colour pixels of margin around the wall, which
+    the crop ``(u0, v0, u1, v1)`` cuts off.
+    """
+    from periscope.engine.setup import load_setup_text
+
+    text = (
+        SMALL_TOML.replace("x = [0.1, 0.6]", "x = [0.43, 0.51]")
+        .replace("y = [0.1, 0.6]", "y = [0.53, 0.61]")
+        .replace("z = [0.0, 0.3]", "z = [0.17, 0.24]")
+    )
+    rows, cols = load_setup_text(text).wall.shape
+    m = 2 * RAW_MARGIN
+    crop = (m, m, m + 4 * cols, m + 4 * rows)
+    return text + f"\n[camera]\ncrop = {list(crop)}\n", crop
+
+
+def write_raw_burst(
+    folder: Path, text: str, *, exposures=(0.1, 0.2, 0.3), seed: int = 1, **dng
+) -> list[Path]:
+    """DNGs of the simulated small setup: black level 512, Poisson and read noise."""
+    from periscope.engine.scenes import builtin_scene
+    from periscope.engine.setup import load_setup_text
+    from periscope.engine.simulate import CaptureModel, simulate_capture
+    from rawfiles import mosaic_from_planes, write_dng
+
+    s = load_setup_text(text)
+    truth = builtin_scene("letters", s.scene.shape)
+    wall = simulate_capture(
+        s, truth, TRUE_POSITION, model=CaptureModel(photons=np.inf, ambient=0.2)
+    ).astype(np.float64)
+    planes = np.repeat(np.repeat(wall, 2, axis=0), 2, axis=1)
+    margin = ((RAW_MARGIN, RAW_MARGIN), (RAW_MARGIN, RAW_MARGIN), (0, 0))
+    planes = np.pad(planes, margin, mode="edge")
+    rate = 9000.0 / planes.max() / max(exposures)  # data numbers per second, brightest site
+    rng = np.random.default_rng(seed)
+    paths = []
+    for i, exposure in enumerate(exposures):
+        signal = mosaic_from_planes(planes * rate * exposure, "RGGB")
+        dn = 512 + rng.poisson(signal) + rng.normal(0.0, 2.0, signal.shape)
+        mosaic = np.clip(np.round(dn), 0, 16383).astype(np.uint16)
+        path = folder / f"frame{i}.dng"
+        write_dng(path, mosaic, black=(512,) * 4, exposure=exposure, **dng)
+        paths.append(path)
+    return paths
+
+
+@pytest.fixture(scope="session")
+def raw_files(tmp_path_factory) -> RawFiles:
+    """A three-frame DNG burst and ``periscope run`` on it (made once per session)."""
+    folder = tmp_path_factory.mktemp("service-raw")
+    text, crop = raw_setup_text()
+    setup = folder / "raw.toml"
+    setup.write_text(text)
+    frames = write_raw_burst(folder, text)
+    run_out = folder / "run"
+    argv = [*(str(f) for f in frames), "--setup", str(setup), "--out", str(run_out)]
+    proc = run_cli("run", *argv, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return RawFiles(folder, setup, tuple(frames), crop, run_out)
+
+
+def raw_upload(raw: RawFiles) -> list:
+    """The ``files`` of a POST /v1/jobs with the DNG burst and its setup."""
+    upload = [("captures", (f.name, f.read_bytes(), "image/x-adobe-dng")) for f in raw.frames]
+    upload.append(("setup", (raw.setup.name, raw.setup.read_bytes(), "application/toml")))
+    return upload
 
 
 def submit_form(files: JobFiles, **fields: str) -> tuple[dict, list]:

@@ -2,8 +2,9 @@
 
 Results must be those of the command line on the same files: the service
 runs the same pipeline (``run_job``) on the same ingestion (``load_capture``).
-Captures are ``.npy`` for now; raw files join the parametrizations once
-ingestion reads them.
+Captures are a simulated ``.npy`` and a DNG burst of the same setup written
+with pidng (``tests/rawfiles.py``), decoded by LibRaw in ingestion's
+isolated process, before ``202`` and again in the worker.
 """
 
 from __future__ import annotations
@@ -19,17 +20,22 @@ import numpy as np
 import pytest
 from conftest import SMALL_TOML, run_cli
 from PIL import Image
+from rawfiles import write_dng
 from service_harness import (  # noqa: F401  (fixtures)
     OCCLUDER,
     SHARED_LIMITS,
     JobFiles,
+    RawFiles,
     Server,
     job_files,
+    raw_files,
+    raw_upload,
     shared_server,
     submit_form,
     wait_final,
     wait_idle,
     wait_state,
+    write_raw_burst,
 )
 
 
@@ -79,6 +85,32 @@ def test_job_localizes_like_periscope_run(shared_server: Server, job_files: JobF
             r = http.get(f"/v1/jobs/{job['id']}/{name}")
             assert r.status_code == 200 and r.headers["content-type"] == "image/png"
             Image.open(io.BytesIO(r.content)).verify()
+
+
+def test_dng_burst_localizes_like_periscope_run(shared_server: Server, raw_files: RawFiles) -> None:
+    with shared_server.client() as http:
+        r = http.post("/v1/jobs", files=raw_upload(raw_files))
+        assert r.status_code == 202, r.text
+        job = r.json()
+        assert job["captures"] == ["frame0.dng", "frame1.dng", "frame2.dng"]
+        body = wait_final(http, job["id"])
+        assert body["state"] == "succeeded", body
+        assert "localize" in body["timings"]["stages"]
+        _same_as_cli(http, job["id"], raw_files.run_out)
+        result = http.get(f"/v1/jobs/{job['id']}/result").json()
+    expected = json.loads((raw_files.run_out / "result.json").read_text())
+    # ingestion's report, with the client's file names (not the stored ones)
+    assert result["capture"] == expected["capture"]
+    cap = result["capture"]
+    assert cap["format"] == "raw" and cap["frames_used"] == 3 and cap["frames_rejected"] == []
+    assert cap["camera"]["make"] == "Periscope" and cap["camera"]["model"] == "Test Camera"
+    assert cap["black_level"]["R"] == 512 and cap["white_level"]["R"] == 16383
+    assert cap["region"] == {"kind": "crop", "crop": list(map(float, raw_files.crop))}
+    assert [f["file"] for f in cap["frames"]] == ["frame0.dng", "frame1.dng", "frame2.dng"]
+    # stored under safe names that keep the suffix ingestion goes by
+    inputs = shared_server.data_dir / "jobs" / job["id"] / "inputs"
+    stored = sorted(p.name for p in inputs.iterdir())
+    assert stored == ["capture-0.dng", "capture-1.dng", "capture-2.dng", "setup.toml"]
 
 
 def test_known_occluder_like_periscope_reconstruct(
@@ -305,6 +337,103 @@ def test_bad_submission_is_4xx_with_code_and_message(
         assert len(list((shared_server.data_dir / "jobs").iterdir())) == before
 
 
+def _bad_raw_upload(case: str, raw: RawFiles, folder: Path) -> tuple[list, str]:
+    """The captures of a bad raw submission, and the file its message must name."""
+    good = [(f.name, f.read_bytes(), "image/x-adobe-dng") for f in raw.frames]
+    if case == "truncated-dng":
+        data = raw.frames[1].read_bytes()
+        return [good[0], ("cut.dng", data[: len(data) // 2], "x"), good[2]], "cut.dng"
+    if case == "random-bytes-dng":
+        return [("noise.dng", np.random.default_rng(0).bytes(20_000), "x")], "noise.dng"
+    if case == "empty-dng":
+        return [good[0], ("empty.dng", b"", "x")], "empty.dng"
+    if case == "two-cameras":
+        other = write_raw_burst(folder, raw.setup.read_text(), exposures=(0.2,), model="Other")
+        return [*good[:2], ("other.dng", other[0].read_bytes(), "x")], "other.dng"
+    if case == "tiff-header-dng":  # a TIFF header that promises a DNG and stops
+        return [("header.dng", b"II*\x00\x08\x00\x00\x00" + b"\x00" * 64, "x")], "header.dng"
+    raise AssertionError(case)
+
+
+BAD_RAW_CASES = {
+    # case: words in the message besides the file's name
+    "truncated-dng": [],
+    "random-bytes-dng": [],
+    "empty-dng": ["empty"],
+    "two-cameras": ["one camera", "Other"],
+    "tiff-header-dng": [],
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_RAW_CASES))
+def test_bad_raw_upload_is_422_naming_the_file(
+    shared_server: Server, raw_files: RawFiles, tmp_path: Path, case: str
+) -> None:
+    captures, name = _bad_raw_upload(case, raw_files, tmp_path)
+    upload = [("captures", c) for c in captures]
+    upload.append(("setup", ("raw.toml", raw_files.setup.read_bytes(), "application/toml")))
+    with shared_server.client() as http:
+        before = len(list((shared_server.data_dir / "jobs").iterdir()))
+        r = http.post("/v1/jobs", data={"occluder": OCCLUDER}, files=upload)
+        assert r.status_code == 422, r.text
+        body = r.json()
+        assert body["code"] == "invalid_capture", body
+        message = body["message"]
+        assert "\n" not in message and "Traceback" not in message, message
+        assert message.startswith(name + ":"), message  # the client's name, not capture-<i>
+        assert "capture-" not in message, message
+        for word in BAD_RAW_CASES[case]:
+            assert word.lower() in message.lower(), message
+        assert len(list((shared_server.data_dir / "jobs").iterdir())) == before
+        # the decoder's trouble stayed in its own process: the server goes on
+        assert http.get("/healthz").status_code == 200
+        r = http.post("/v1/jobs", data={"occluder": OCCLUDER}, files=raw_upload(raw_files))
+        assert r.status_code == 202, r.text
+        assert wait_final(http, r.json()["id"])["state"] == "succeeded"
+
+
+def test_raw_over_the_pixel_limit_is_413(shared_server: Server, tmp_path: Path) -> None:
+    """``--max-pixels`` reaches ingestion's decoder: it refuses from the header."""
+    sites = SHARED_LIMITS["max_pixels"] + 2 * 1024
+    width = 1024
+    big = write_dng(tmp_path / "big.dng", np.full((sites // width, width), 600, np.uint16))
+    upload = [
+        ("captures", ("huge.dng", big.read_bytes(), "image/x-adobe-dng")),
+        ("setup", ("small.toml", SMALL_TOML.encode(), "application/toml")),
+    ]
+    with shared_server.client() as http:
+        r = http.post("/v1/jobs", data={"occluder": OCCLUDER}, files=upload)
+        assert r.status_code == 413, r.text
+        body = r.json()
+        assert body["code"] == "too_many_pixels", body
+        assert body["message"].startswith("huge.dng: the header claims 1024x"), body
+        assert "0.5 MP limit" in body["message"], body
+        assert http.get("/healthz").status_code == 200
+
+
+def test_raw_names_never_become_paths(
+    shared_server: Server, raw_files: RawFiles, tmp_path: Path
+) -> None:
+    names = ["../../" + str(tmp_path / "a.DNG"), "..\\..\\b.Dng", "c.dng/../../d.dng"]
+    upload = [
+        ("captures", (n, f.read_bytes(), "image/x-adobe-dng"))
+        for n, f in zip(names, raw_files.frames, strict=True)
+    ]
+    upload.append(("setup", ("raw.toml", raw_files.setup.read_bytes(), "application/toml")))
+    with shared_server.client() as http:
+        r = http.post("/v1/jobs", data={"occluder": OCCLUDER}, files=upload)
+        assert r.status_code == 202, r.text
+        job = r.json()
+        assert job["captures"] == ["a.DNG", "b.Dng", "d.dng"]
+        assert wait_final(http, job["id"])["state"] == "succeeded"
+        result = http.get(f"/v1/jobs/{job['id']}/result").json()
+    assert result["measurement"]["sources"] == ["a.DNG", "b.Dng", "d.dng"]
+    assert not list(tmp_path.iterdir())
+    inputs = shared_server.data_dir / "jobs" / job["id"] / "inputs"
+    stored = sorted(p.name for p in inputs.iterdir())
+    assert stored == ["capture-0.dng", "capture-1.dng", "capture-2.dng", "setup.toml"]
+
+
 def test_other_bad_requests_are_4xx(shared_server: Server, job_files: JobFiles) -> None:
     with shared_server.client() as http:
         r = http.post("/v1/jobs", json={"captures": ["x"]})
@@ -384,3 +513,20 @@ def test_health_ready_docs_and_presets(shared_server: Server) -> None:
         # CORS is closed: no allow-origin header for a foreign origin
         r = http.get("/v1/jobs", headers={"Origin": "http://evil.example"})
         assert "access-control-allow-origin" not in r.headers
+
+
+def test_stored_names_are_replaced_by_the_clients_in_one_pass() -> None:
+    from periscope.server.uploads import capture_file_name, user_names
+
+    names = [f"IMG_{i}.DNG" for i in range(12)]
+    spec = {"captures": [{"file": capture_file_name(i, n), "name": n} for i, n in enumerate(names)]}
+    assert spec["captures"][10]["file"] == "capture-10.dng"
+    text = "capture-10.dng: a burst must come from one camera, unlike capture-1.dng's"
+    assert (
+        user_names(text, spec)
+        == "IMG_10.DNG: a burst must come from one camera, unlike IMG_1.DNG's"
+    )
+    odd = {
+        "captures": [{"file": "capture-0", "name": "capture-1"}, {"file": "capture-1", "name": "x"}]
+    }
+    assert user_names("capture-0 and capture-1", odd) == "capture-1 and x"

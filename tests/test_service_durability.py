@@ -106,7 +106,8 @@ def test_a_job_past_its_time_limit_fails_and_finished_jobs_expire(
         assert "time limit" in body["error"]["message"]
         server.wait_until(ready=True, timeout=60)  # the worker was replaced
         fast = _post(http, job_files, occluder=OCCLUDER)
-        assert wait_final(http, fast, timeout=60)["state"] == "succeeded"
+        fast_body = wait_final(http, fast, timeout=60)
+        assert fast_body["state"] == "succeeded", (fast_body["error"], fast_body["timings"])
         assert (server.data_dir / "jobs" / fast).is_dir()
         deadline = time.monotonic() + 20
         while http.get(f"/v1/jobs/{fast}").status_code != 404:

@@ -1,8 +1,10 @@
 """The web page at ``/`` in a real headless browser (Debian's chromium, driven by Playwright).
 
-Choose a setup file, drop a capture on the drop zone, submit, watch the job
-succeed and check that the reconstruction, the measurement and the report
-figure are shown as images, with the occluder's position.
+Choose a setup file, drop a capture on the drop zone (a simulated ``.npy``,
+and a generated DNG burst whose setup crops the wall out of the sensor),
+submit, watch the job succeed and check that the reconstruction, the
+measurement and the report figure are shown as images, with the occluder's
+position.
 
 Needs ``/usr/bin/chromium`` (``make test`` installs it when run as root). In
 CI (``CI`` set) a missing browser is a failure, elsewhere a skip.
@@ -18,8 +20,10 @@ import pytest
 from service_harness import (  # noqa: F401  (fixtures)
     OCCLUDER,
     JobFiles,
+    RawFiles,
     Server,
     job_files,
+    raw_files,
     shared_server,
 )
 
@@ -53,15 +57,19 @@ def page(tmp_path: Path):
             browser.close()
 
 
-def _drop(page, selector: str, name: str, data: bytes) -> None:
+def _drop(page, selector: str, name: str, data: bytes, *more: tuple[str, bytes]) -> None:
+    """Drop files (a name and its bytes each) on ``selector``, as a user drags them there."""
+    files = [(name, data), *more]
     transfer = page.evaluate_handle(
-        """([name, b64]) => {
-            const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
+        """(files) => {
             const dt = new DataTransfer();
-            dt.items.add(new File([bytes], name));
+            for (const [name, b64] of files) {
+                const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
+                dt.items.add(new File([bytes], name));
+            }
             return dt;
         }""",
-        [name, base64.b64encode(data).decode()],
+        [[n, base64.b64encode(d).decode()] for n, d in files],
     )
     page.dispatch_event(selector, "drop", {"dataTransfer": transfer})
 
@@ -108,12 +116,47 @@ def test_page_submits_a_job_and_shows_the_result(
     assert not errors, errors
 
 
-def test_page_shows_a_refused_submission(page, shared_server: Server, job_files: JobFiles) -> None:
+def test_page_submits_a_dng_burst_and_shows_the_result(
+    page, shared_server: Server, raw_files: RawFiles
+) -> None:
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.goto(shared_server.url + "/")
     page.wait_for_selector("#preset option[value=nature2019]", state="attached")
-    _drop(page, "#drop-zone", "wall.npy", b"definitely not an array")
+    page.check("input[name=setup-kind][value=file]")
+    page.set_input_files("#setup-file", str(raw_files.setup))
+    first, *rest = ((f.name, f.read_bytes()) for f in raw_files.frames)
+    _drop(page, "#drop-zone", *first, *rest)
+    listed = page.inner_text("#capture-list")
+    assert all(f.name in listed for f in raw_files.frames), listed
+    page.fill("#occluder", OCCLUDER)
+    page.click("#submit")
+
+    page.wait_for_function(
+        "document.getElementById('job-state').textContent === 'succeeded'", timeout=120_000
+    )
+    for img in ("#scene-img", "#measurement-img", "#report-img"):
+        page.wait_for_function(
+            f"document.querySelector('{img}').complete && "
+            f"document.querySelector('{img}').naturalWidth > 0",
+            timeout=30_000,
+        )
+    assert _natural_width(page, "#scene-img") == 7
+    assert _natural_width(page, "#measurement-img") == 20  # the crop, on the wall grid
+    assert page.is_visible("#scene-img") and page.is_visible("#measurement-img")
+    assert page.inner_text("#occluder-position") == "0.4700, 0.5700, 0.2040"
+    page.wait_for_selector("#jobs-body tr.job-row")
+    assert "frame0.dng" in page.inner_text("#jobs-body")
+    assert not errors, errors
+
+
+@pytest.mark.parametrize("name", ["wall.npy", "photo.dng"])
+def test_page_shows_a_refused_submission(page, shared_server: Server, name: str) -> None:
+    page.goto(shared_server.url + "/")
+    page.wait_for_selector("#preset option[value=nature2019]", state="attached")
+    _drop(page, "#drop-zone", name, b"definitely not an array, nor a raw photo")
     page.select_option("#preset", "nature2019")
     page.click("#submit")
     page.wait_for_function("document.getElementById('form-error').textContent.length > 0")
     message = page.inner_text("#form-error")
-    assert "wall.npy" in message and "invalid_capture" in message
+    assert message.startswith(name + ":") and "invalid_capture" in message, message
