@@ -42,6 +42,7 @@ from periscope.server.views import RESULT_FILES, job_view
 from periscope.server.workers import WorkerPool
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import FormData, UploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 router = APIRouter(prefix="/v1", dependencies=[Depends(require_key)])
 
@@ -59,7 +60,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
         401: "missing or wrong API key",
         404: "no such job",
         409: "the job has no files (yet)",
-        413: "over a limit: body bytes, pixels or frames",
+        413: "over a limit: body bytes, pixels, frames, files or form fields",
         415: "not multipart/form-data",
         422: "a bad setup, capture or option",
         429: "the queue is full (see Retry-After)",
@@ -233,6 +234,35 @@ def _build_job(form: FormData, config: ServiceConfig, inputs: Path) -> dict[str,
     return spec
 
 
+#: The multipart parser's refusals (its message's start) → our status and code.
+_FORM_LIMITS = {
+    "Too many files": "too_many_files",
+    "Too many fields": "too_many_fields",
+    "Part exceeded": "too_large",
+    "Field exceeded": "too_large",
+}
+
+
+async def _read_form(request: Request, config: ServiceConfig) -> FormData:
+    """The submission's form, parsed within the limits.
+
+    Starlette's parser answers every refusal ``400``; a limit is ``413``
+    here, like the others, and a malformed body ``422``.
+    """
+    try:
+        return await request.form(
+            max_files=config.max_frames + MAX_MESHES + 1,
+            max_fields=config.max_fields,
+            max_part_size=MAX_FIELD_BYTES,
+        )
+    except StarletteHTTPException as exc:
+        detail = str(exc.detail)
+        for start, code in _FORM_LIMITS.items():
+            if detail.startswith(start):
+                raise ApiError(413, code, detail) from None
+        raise ApiError(422, "invalid_request", f"malformed multipart body: {detail}") from None
+
+
 @router.post(
     "/jobs",
     status_code=202,
@@ -255,16 +285,14 @@ async def submit_job(request: Request) -> Response:
         raise _queue_full(config)
     job_id = uuid.uuid4().hex
     job_dir = config.jobs_dir / job_id
-    async with request.form(
-        max_files=config.max_frames + MAX_MESHES + 1,
-        max_fields=config.max_fields,
-        max_part_size=MAX_FIELD_BYTES,
-    ) as form:
-        try:
-            spec = await run_in_threadpool(_build_job, form, config, job_dir / "inputs")
-        except BaseException:
-            shutil.rmtree(job_dir, ignore_errors=True)
-            raise
+    form = await _read_form(request, config)
+    try:
+        spec = await run_in_threadpool(_build_job, form, config, job_dir / "inputs")
+    except BaseException:
+        shutil.rmtree(job_dir, ignore_errors=True)
+        raise
+    finally:
+        await form.close()
     if not store.insert(job_id, spec, max_unfinished=config.max_queued):
         shutil.rmtree(job_dir, ignore_errors=True)
         raise _queue_full(config)

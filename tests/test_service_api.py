@@ -440,7 +440,15 @@ def test_other_bad_requests_are_4xx(shared_server: Server, job_files: JobFiles) 
         assert r.status_code == 415 and r.json()["code"] == "unsupported_media_type"
         fields = {f"f{i}": "x" for i in range(10_000)}
         r = http.post("/v1/jobs", data=fields, files={"captures": ("a.npy", b"x")})
-        assert 400 <= r.status_code < 500 and r.json()["code"], r.text
+        assert r.status_code == 413 and r.json()["code"] == "too_many_fields", r.text
+        many = [
+            ("captures", (f"{i}.dng", b"x", "x")) for i in range(SHARED_LIMITS["max_frames"] + 30)
+        ]
+        r = http.post("/v1/jobs", files=many)
+        assert r.status_code == 413 and r.json()["code"] == "too_many_files", r.text
+        headers = {"content-type": "multipart/form-data; boundary=b"}
+        r = http.post("/v1/jobs", content=b"--b\r\nnot a part\r\n--b--\r\n", headers=headers)
+        assert r.status_code == 422 and r.json()["code"] == "invalid_request", r.text
         r = http.get("/v1/jobs/../../etc/passwd")
         assert r.status_code == 404
         r = http.get("/v1/jobs/" + "0" * 32)
