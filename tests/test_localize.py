@@ -17,7 +17,9 @@ few seconds per search:
 * stage 2 on the setup's own grids: the valley scan (3 cm depth steps,
   (x, z) re-minimized over ± 1.5, ± 0.5, ± 0.15 cm at each, 2 × 2 cells),
   then two polish rounds over (± 0.5, ± 1.2, ± 0.5) and (± 0.15, ± 0.4,
-  ± 0.15) cm in (x, y, z).
+  ± 0.15) cm in (x, y, z);
+* stage 3 (the data fit of the TV-regularized, non-negative scene) with the
+  default rounds: x scanned at 1 mm over ± 2 cm, then two local rounds.
 
 The issue's targets (≤ 1 cm at 1e6 photo-electrons with 20 % ambient light
 for four scenes, ≤ 2 cm at 1e5, 50 % tilted ambient light, a box and a
@@ -258,6 +260,7 @@ def test_estimate_structure_progress_and_search_box() -> None:
         valley_step=0.1,
         valley_rounds=((0.01, 3),),
         polish_rounds=(((0.01, 0.01, 0.01), 3, "xzy"),),
+        tv_rounds=(((0.01, 0.0, 0.0), 5, "x"), ((0.002, 0.002, 0.002), 3, "xzy")),
     )
     est = localize_occluder(setup, y, schedule=tiny, progress=lambda s, f: calls.append((s, f)))
     assert len(est.per_channel) == 3
@@ -265,15 +268,17 @@ def test_estimate_structure_progress_and_search_box() -> None:
     for p in [est.position, est.subspace_position, *est.per_channel]:
         assert all(lo <= v <= hi for v, (lo, hi) in zip(p, box, strict=True))
     np.testing.assert_allclose(est.subspace_position, np.mean(est.per_channel, axis=0))
-    assert {"coarse", "rounds", "valley", "polish"} <= set(est.landscape)
+    assert {"coarse", "rounds", "valley", "polish", "tv"} <= set(est.landscape)
+    assert [t["axis"] for t in est.landscape["tv"]] == ["x", "x", "z", "y"]
     depths = [t["depth"] for t in est.landscape["valley"]]
     assert len(depths) >= 3 and depths == sorted(depths)
     assert len(est.landscape["rounds"]) == 3 * 1 * 3  # channels × rounds × axes
     assert est.evaluations > 27
     stages = [s for s, _ in calls]
-    assert stages[0] == "coarse" and "refine" in stages and stages[-1] == "polish"
+    assert stages[0] == "coarse" and "refine" in stages and stages[-1] == "tv"
     assert stages.index("valley") > max(i for i, s in enumerate(stages) if s == "refine")
-    for stage in ("coarse", "refine", "valley", "polish"):
+    assert stages.index("tv") > max(i for i, s in enumerate(stages) if s == "polish")
+    for stage in ("coarse", "refine", "valley", "polish", "tv"):
         fractions = [f for s, f in calls if s == stage]
         assert fractions == sorted(fractions) and fractions[-1] == pytest.approx(1.0)
 
@@ -293,15 +298,13 @@ def test_search_box_without_a_valid_position_is_an_input_error() -> None:
 
 #: Cases that miss the issue's target on this small configuration, with the
 #: error measured when the test was written (seed 0). The plate cases meet
-#: it (0.06–0.28 cm) since the exact-area visibility kernel and the valley
-#: scan, except letters, whose x stays 2 cm off: on an 8 × 10 scene grid one
-#: patch seen from the occluder is 1.8 cm, and the residual along x has a
-#: local minimum there. The box and the chair go through the ray-casting
+#: it (0.06–0.28 cm; letters 0.20 cm since the TV-fit stage, 2 cm before)
+#: since the exact-area visibility kernel and the valley scan. The box and the
+#: chair go through the ray-casting
 #: kernel (here with the paper's L = 64 samples per patch, the simulator 256),
 #: whose point-sampled visibility makes A(p) piecewise constant in p and the
 #: residual jagged: the chair lands 0.8–1.8 cm off, the box 1.75 cm.
 MISSES: dict[str, str] = {
-    "letters-1e6": "2.02 cm (dx +1.98 cm): a local minimum one scene patch away in x",
     "box-1e6": "1.75 cm (dx -1.73 cm): point-sampled visibility, jagged residual",
     "chair-1e6": "on the edge: 1.84 cm (dz -1.69 cm) in the suite, 0.79 cm in a standalone "
     "run of the same case: the jagged residual amplifies last-bit differences",
