@@ -49,6 +49,7 @@ coordinates locally.
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -398,15 +399,23 @@ def _tuple3(p: NDArray | Sequence[float]) -> tuple[float, float, float]:
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
-class _Criterion:
-    """A misfit to minimize over anchor positions (lower is better)."""
+class _Criterion(abc.ABC):
+    """A misfit to minimize over anchor positions (lower is better).
 
-    setup: Setup
-    model: TransportModel
-    evaluations: int
+    Holds what every criterion needs: the stage's setup and transport model,
+    the measurement area-resized to the stage's wall grid, (rows, cols, C),
+    and the count of transport evaluations.
+    """
+
+    def __init__(self, setup: Setup, y: NDArray, difference: bool) -> None:
+        self.setup = setup
+        self.model = TransportModel(setup)
+        self.y = block_resize(y, setup.wall.shape)
+        self.difference = difference
+        self.evaluations = 0
 
     def values(self, positions: NDArray) -> NDArray[np.float64]:
-        """The misfit of each position (C, 3); +inf where the occluder is invalid."""
+        """The misfit at each anchor position (C, 3); +inf where the occluder is invalid."""
         out = np.full(len(positions), np.inf)
         ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
         for start in range(0, len(ok), 8):
@@ -416,8 +425,9 @@ class _Criterion:
         self.evaluations += len(ok)
         return out
 
+    @abc.abstractmethod
     def _value(self, a: NDArray) -> float:
-        raise TypeError(f"{type(self).__name__} does not define _value")
+        """The misfit for one transport matrix A (M, N) on the stage's grids."""
 
 
 class _TVFitCriterion(_Criterion):
@@ -428,13 +438,9 @@ class _TVFitCriterion(_Criterion):
     """
 
     def __init__(self, setup: Setup, y: NDArray, lam: float, difference: bool) -> None:
-        self.setup = setup
-        self.model = TransportModel(setup)
-        self.y = block_resize(y, setup.wall.shape)
+        super().__init__(setup, y, difference)
         self.lam = float(lam)
-        self.difference = difference
         self.warm: NDArray | None = None
-        self.evaluations = 0
 
     def _value(self, a: NDArray) -> float:
         system = NormalSystem.build(
@@ -465,16 +471,13 @@ class _ResidualCriterion(_Criterion):
     """R(p) of stage 2: regularized least-squares misfit, summed over channels."""
 
     def __init__(self, setup: Setup, y: NDArray, mu: float, difference: bool) -> None:
-        self.setup = setup
-        self.model = TransportModel(setup)
-        yr = block_resize(y, setup.wall.shape).reshape(-1, y.shape[2])
-        self.difference = difference
+        super().__init__(setup, y, difference)
+        yr = self.y.reshape(-1, self.y.shape[2])
         self.d = background_model(yr, setup.wall.shape, difference=difference)
         self.dd = np.maximum((self.d**2).sum(axis=0), 1e-300)
         rows, cols = setup.scene.shape
         g = gradient(np.eye(setup.scene.size).reshape(rows, cols, -1)).reshape(-1, rows * cols)
         self.penalty = mu * (g.T @ g)
-        self.evaluations = 0
 
     def _value(self, a: NDArray) -> float:
         b = background_model(a, self.setup.wall.shape, difference=self.difference)

@@ -74,6 +74,19 @@ def _drop(page, selector: str, name: str, data: bytes, *more: tuple[str, bytes])
     page.dispatch_event(selector, "drop", {"dataTransfer": transfer})
 
 
+def _wait_for_success_and_images(page) -> None:
+    """Until the job shows ``succeeded`` and the three result images have loaded."""
+    page.wait_for_function(
+        "document.getElementById('job-state').textContent === 'succeeded'", timeout=120_000
+    )
+    for img in ("#scene-img", "#measurement-img", "#report-img"):
+        page.wait_for_function(
+            f"document.querySelector('{img}').complete && "
+            f"document.querySelector('{img}').naturalWidth > 0",
+            timeout=30_000,
+        )
+
+
 def _natural_width(page, selector: str) -> int:
     return int(page.eval_on_selector(selector, "img => img.complete ? img.naturalWidth : 0"))
 
@@ -96,15 +109,7 @@ def test_page_submits_a_job_and_shows_the_result(
     page.fill("#occluder", OCCLUDER)
     page.click("#submit")
 
-    page.wait_for_function(
-        "document.getElementById('job-state').textContent === 'succeeded'", timeout=120_000
-    )
-    for img in ("#scene-img", "#measurement-img", "#report-img"):
-        page.wait_for_function(
-            f"document.querySelector('{img}').complete && "
-            f"document.querySelector('{img}').naturalWidth > 0",
-            timeout=30_000,
-        )
+    _wait_for_success_and_images(page)
     assert _natural_width(page, "#scene-img") == 7  # the small setup's scene: 6 x 7
     assert _natural_width(page, "#measurement-img") == 20  # its wall: 16 x 20
     assert _natural_width(page, "#report-img") > 400
@@ -132,15 +137,7 @@ def test_page_submits_a_dng_burst_and_shows_the_result(
     page.fill("#occluder", OCCLUDER)
     page.click("#submit")
 
-    page.wait_for_function(
-        "document.getElementById('job-state').textContent === 'succeeded'", timeout=120_000
-    )
-    for img in ("#scene-img", "#measurement-img", "#report-img"):
-        page.wait_for_function(
-            f"document.querySelector('{img}').complete && "
-            f"document.querySelector('{img}').naturalWidth > 0",
-            timeout=30_000,
-        )
+    _wait_for_success_and_images(page)
     assert _natural_width(page, "#scene-img") == 7
     assert _natural_width(page, "#measurement-img") == 20  # the crop, on the wall grid
     assert page.is_visible("#scene-img") and page.is_visible("#measurement-img")
