@@ -28,8 +28,13 @@ Both converge to the same integral as the number of cells grows; ``auto``
 (the default) takes ``area`` whenever the occluder allows it.
 
 :class:`TransportModel` uploads the static geometry (grids, fall-off tables)
-once and then evaluates A for batches of candidate occluder positions in one
-kernel launch each; only the occluder's triangles travel per batch.
+once, computes the occluder-independent sums W (``transport_unoccluded.cl``:
+A with V ≡ 1, unscaled) once on the device, and then evaluates A for batches
+of candidate occluder positions in one kernel launch each; only the
+occluder's primitives travel per batch. Both visibility kernels copy W for
+every (m, n) whose patch no primitive's projection reaches — most pairs, the
+shadow being a small part of the wall — and evaluate the cells only for the
+rest.
 """
 
 from __future__ import annotations
@@ -153,6 +158,31 @@ class TransportModel:
         )
         patch_area = setup.scene.patch_width * setup.scene.patch_height
         self._scale = np.float32(setup.wall.distance**2 * patch_area / s**2)
+        self._unoccluded = self._unoccluded_sums(s)
+
+    def _unoccluded_sums(self, subsamples: int) -> cl.Buffer:
+        """W[m][n] on the device: the sample sums with nothing in the way (unscaled).
+
+        Computed once per setup (``transport_unoccluded.cl``); the visibility
+        kernels copy it wherever no occluder primitive reaches the patch.
+        """
+        state = self._state
+        m, n = self.shape
+        program = build_program(
+            "transport_unoccluded", {"S": subsamples, "GEOM_DOUBLE": int(state.has_fp64)}
+        )
+        kernel = cl.Kernel(program, "transport_unoccluded")
+        buf = cl.Buffer(state.context, cl.mem_flags.READ_WRITE, size=4 * m * n)
+        kernel.set_args(
+            np.int32(self.setup.wall.shape[1]),
+            np.int32(self.setup.scene.shape[1]),
+            self._real(self.setup.wall.distance),
+            *self._static,
+            buf,
+        )
+        cl.enqueue_nd_range_kernel(state.queue, kernel, (n, m), None)
+        state.queue.finish()
+        return buf
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -227,6 +257,7 @@ class TransportModel:
             self._scale,
             *self._static,
             tris,
+            self._unoccluded,
             result,
         )
         cl.enqueue_nd_range_kernel(state.queue, self._kernel, (n, m, c), None)

@@ -28,6 +28,12 @@
  * coordinates relative to the patch centre, so that classification agrees
  * with a float64 ray-triangle test except within ~1e-12 m of an edge.
  *
+ * Fast path.  When no triangle's projection reaches the patch's bounding box
+ * (most (m, n) pairs: the shadow covers a small part of the wall) every
+ * sample is visible and the entry is the occluder-independent sum that the
+ * host computed once per setup with transport_unoccluded.cl, in the same
+ * arithmetic; it is copied instead of summed again.
+ *
  * Inputs (__global, read-only):
  *   wall_x  [wall_cols]              geom_t  wall-pixel centre x, metres
  *   wall_z  [wall_rows]              geom_t  wall-pixel centre z
@@ -37,6 +43,8 @@
  *   mu_h    [wall_cols][scene_cols*S] float  horizontal fall-off per sample column
  *   mu_v    [wall_rows][scene_rows*S] float  vertical fall-off per sample row
  *   proj    [C][n_tris][3][3]        geom_t  (s x, s z, 1 - s) per vertex
+ *   unoccluded [M][N]                float   the sum without visibility
+ *                                            (transport_unoccluded.cl)
  * Scalars: distance D, half patch extents (half_w, half_h), scale = D^2 W H / L.
  * Output:
  *   out     [C][M][N]                float   row-major, M = wall_rows*wall_cols
@@ -61,7 +69,8 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
                         __global const geom_t *patch_x, __global const geom_t *patch_z,
                         __global const geom_t *offset_x, __global const geom_t *offset_z,
                         __global const float *mu_h, __global const float *mu_v,
-                        __global const geom_t *proj, __global float *out)
+                        __global const geom_t *proj, __global const float *unoccluded,
+                        __global float *out)
 {
     const int n = get_global_id(0);
     const int m = get_global_id(1);
@@ -79,6 +88,7 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
         shadow[i] = 0u;
 
     __global const geom_t *tri = proj + (size_t)c * n_tris * 9;
+    int touched = 0;
     for (int t0 = 0; t0 < n_tris; t0 += CHUNK) {
         /* edge functions e(p) = e0 + ex * pz - ez * px, >= 0 inside */
         geom_t e0[CHUNK][3], ex[CHUNK][3], ez[CHUNK][3];
@@ -112,6 +122,7 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
         }
         if (k == 0)
             continue;
+        touched = 1;
         for (int iz = 0; iz < S; ++iz) {
             const geom_t pz = offset_z[iz];
             for (int ix = 0; ix < S; ++ix) {
@@ -129,6 +140,12 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
                 }
             }
         }
+    }
+
+    const size_t at = ((size_t)c * n_wall + m) * n_scene + n;
+    if (!touched) {
+        out[at] = unoccluded[(size_t)m * n_scene + n] * scale;
+        return;
     }
 
     const float d2 = (float)(distance * distance);
@@ -150,5 +167,5 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
         }
         acc += mv[iz] * row;
     }
-    out[((size_t)c * n_wall + m) * n_scene + n] = acc * scale;
+    out[at] = acc * scale;
 }

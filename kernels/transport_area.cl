@@ -36,6 +36,10 @@
  *   mu_h    [wall_cols][scene_cols*S] float  horizontal fall-off per cell column
  *   mu_v    [wall_rows][scene_rows*S] float  vertical fall-off per cell row
  *   rects   [C][n_rects][5]          geom_t  (s x0, s x1, s z0, s z1, 1 - s)
+ *   unoccluded [M][N]                float   the sum without visibility
+ *                                            (transport_unoccluded.cl), which
+ *                                            the shadowed fractions are
+ *                                            subtracted from
  * Scalars: distance D, half cell extents (half_cw, half_ch),
  *          scale = D^2 W H / L.
  * Output:
@@ -63,7 +67,8 @@ __kernel void transport_area(const int wall_cols, const int scene_cols, const in
                              __global const geom_t *patch_x, __global const geom_t *patch_z,
                              __global const geom_t *offset_x, __global const geom_t *offset_z,
                              __global const float *mu_h, __global const float *mu_v,
-                             __global const geom_t *rects, __global float *out)
+                             __global const geom_t *rects, __global const float *unoccluded,
+                             __global float *out)
 {
     const int n = get_global_id(0);
     const int m = get_global_id(1);
@@ -76,25 +81,18 @@ __kernel void transport_area(const int wall_cols, const int scene_cols, const in
     const geom_t wx = wall_x[wc], wz = wall_z[wr];
     const geom_t cx = patch_x[jc], cz = patch_z[jr];
 
-    /* Radiometric weight per cell, D^2 factored out: mu_h mu_v / r^4. */
+    /* The unshadowed sum (transport_unoccluded.cl), minus the shadowed
+     * fraction of each cell, rectangle by rectangle.  The per-cell weights
+     * mu_h / r^4 (mu_v applied per row) are computed only when some
+     * rectangle reaches the patch: for most (m, n) none does. */
+    float acc = unoccluded[(size_t)m * n_scene + n];
     const float d2 = (float)(distance * distance);
     const float dxc = (float)(cx - wx), dzc = (float)(cz - wz);
     __global const float *mh = mu_h + (size_t)wc * scene_cols * S + jc * S;
     __global const float *mv = mu_v + (size_t)wr * (n_scene / scene_cols) * S + jr * S;
     float weight[S][S];
-    float acc = 0.0f;
-    for (int iz = 0; iz < S; ++iz) {
-        const float dz = dzc + (float)offset_z[iz];
-        const float base = d2 + dz * dz;
-        for (int ix = 0; ix < S; ++ix) {
-            const float dx = dxc + (float)offset_x[ix];
-            const float r2 = base + dx * dx;
-            weight[iz][ix] = mv[iz] * mh[ix] / (r2 * r2);
-            acc += weight[iz][ix];
-        }
-    }
+    int have_weights = 0;
 
-    /* Subtract the shadowed fraction of each cell, rectangle by rectangle. */
     const geom_t half_w = half_cw * S, half_h = half_ch * S;
     const geom_t inv_w = 1 / (2 * half_cw), inv_h = 1 / (2 * half_ch);
     __global const geom_t *rect = rects + (size_t)c * n_rects * 5;
@@ -104,6 +102,18 @@ __kernel void transport_area(const int wall_cols, const int scene_cols, const in
         const geom_t z0 = q[2] + q[4] * wz - cz, z1 = q[3] + q[4] * wz - cz;
         if (x1 <= -half_w || x0 >= half_w || z1 <= -half_h || z0 >= half_h)
             continue;
+        if (!have_weights) {
+            for (int iz = 0; iz < S; ++iz) {
+                const float dz = dzc + (float)offset_z[iz];
+                const float base = d2 + dz * dz;
+                for (int ix = 0; ix < S; ++ix) {
+                    const float dx = dxc + (float)offset_x[ix];
+                    const float r2 = base + dx * dx;
+                    weight[iz][ix] = mh[ix] / (r2 * r2);
+                }
+            }
+            have_weights = 1;
+        }
         float ovx[S], ovz[S];
         for (int i = 0; i < S; ++i) {
             ovx[i] = (float)(overlap(x0, x1, offset_x[i] - half_cw, offset_x[i] + half_cw) * inv_w);
@@ -115,7 +125,7 @@ __kernel void transport_area(const int wall_cols, const int scene_cols, const in
             float row = 0.0f;
             for (int ix = 0; ix < S; ++ix)
                 row += weight[iz][ix] * ovx[ix];
-            acc -= ovz[iz] * row;
+            acc -= mv[iz] * ovz[iz] * row;
         }
     }
     out[((size_t)c * n_wall + m) * n_scene + n] = fmax(acc, 0.0f) * scale;
