@@ -98,8 +98,9 @@ class TransportBench:
     position : (float, float, float)
         Occluder anchor, metres.
     build_s : float
-        Creating the model: program build (or load from PoCL's and pyopencl's
-        on-disk caches) and upload of the static geometry.
+        Creating the model, once per setup: program build (or load from
+        PoCL's and pyopencl's on-disk caches), upload of the static geometry
+        and the occluder-independent sums W (``transport_unoccluded.cl``).
     warmup_s : float
         The first, untimed-for-the-median kernel run.
     kernel_runs_s : list of float
@@ -108,6 +109,21 @@ class TransportBench:
         Median of ``kernel_runs_s``.
     rays_per_s : float
         M·N·L / ``kernel_s``.
+    flop_per_ray : float
+        Floating-point operations per ray of the direct evaluation: 5 for the
+        radiometric weight (add, multiply-add, square, divide, accumulate) plus
+        6 per triangle (three edge functions of two multiply-adds) for ray
+        casting, or 4 per rectangle (two interval overlaps and a product) for
+        the exact cell coverage.
+    gflops : float
+        ``rays_per_s · flop_per_ray`` / 1e9: the arithmetic rate the direct
+        evaluation would need to match the kernel (the kernel itself skips
+        most of it where nothing is shadowed).
+    peak_gflops : float
+        The device's peak single-precision rate assumed for ``peak_fraction``
+        (default 160: two AVX2/FMA cores at ~2.5 GHz).
+    peak_fraction : float
+        ``gflops / peak_gflops``.
     oracle_s, ratio : float or None
         Oracle time and oracle_s / kernel_s (None when the oracle was skipped).
     comparison : Comparison or None
@@ -134,6 +150,10 @@ class TransportBench:
     kernel_runs_s: list[float] = field(default_factory=list)
     kernel_s: float = 0.0
     rays_per_s: float = 0.0
+    flop_per_ray: float = 0.0
+    gflops: float = 0.0
+    peak_gflops: float = 160.0
+    peak_fraction: float = 0.0
     oracle_s: float | None = None
     ratio: float | None = None
     comparison: Comparison | None = None
@@ -161,6 +181,7 @@ def bench_transport(
     oracle: bool = True,
     oracle_progress: Callable[[int, int], None] | None = None,
     visibility: str = "auto",
+    peak_gflops: float = 160.0,
 ) -> TransportBench:
     """Time A(p_o) by the OpenCL kernel and by the NumPy oracle.
 
@@ -180,6 +201,8 @@ def bench_transport(
     visibility : {"auto", "rays", "area"}
         The kernel (:class:`TransportModel`); compared with
         :func:`oracle_transport` (rays) or :func:`oracle_area_transport` (area).
+    peak_gflops : float
+        The device's peak single-precision GFLOP/s, for ``peak_fraction``.
 
     Returns
     -------
@@ -232,6 +255,14 @@ def bench_transport(
         rays_per_s=m * n * l_samples / kernel_s if kernel_s > 0 else float("inf"),
         peak_rss_kernel_bytes=peak_rss_bytes(),
     )
+    if model.visibility == "area":
+        prims = len(setup.occluder.rectangles(pos))
+        result.flop_per_ray = 5.0 + 4.0 * prims
+    else:
+        result.flop_per_ray = 5.0 + 6.0 * setup.occluder.triangle_count
+    result.gflops = result.rays_per_s * result.flop_per_ray / 1e9
+    result.peak_gflops = float(peak_gflops)
+    result.peak_fraction = result.gflops / result.peak_gflops
 
     if oracle:
         t0 = time.perf_counter()
@@ -240,5 +271,117 @@ def bench_transport(
         result.oracle_s = time.perf_counter() - t0
         result.ratio = result.oracle_s / kernel_s if kernel_s > 0 else float("inf")
         result.comparison = compare(a_kernel, a_oracle)
+    result.peak_rss_bytes = peak_rss_bytes()
+    return result
+
+
+@dataclass
+class ScalingPoint:
+    """One grid of :func:`bench_scaling`: M wall pixels, N scene patches, L samples."""
+
+    wall_shape: tuple[int, int]
+    scene_shape: tuple[int, int]
+    subsamples: int
+    m: int
+    n: int
+    l_samples: int
+    setup_s: float
+    kernel_s: float
+
+    @property
+    def rays(self) -> int:
+        """M·N·L."""
+        return self.m * self.n * self.l_samples
+
+
+@dataclass
+class ScalingBench:
+    """Result of :func:`bench_scaling`: the base grid and each one-factor variation."""
+
+    setup: str
+    device: str
+    visibility: str
+    base: ScalingPoint
+    points: list[ScalingPoint] = field(default_factory=list)
+    peak_rss_bytes: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly figures."""
+        out = asdict(self)
+        out["benchmark"] = "scaling"
+        return out
+
+
+#: The sweep of issue "Make it fast": each factor around the full-size grid.
+SCALING_WALLS = ((63, 63), (126, 126), (252, 252))
+SCALING_SCENES = ((15, 18), (29, 36), (58, 72))
+SCALING_SUBSAMPLES = (4, 8, 16)
+
+
+def bench_scaling(
+    setup: Setup,
+    *,
+    walls: Sequence[tuple[int, int]] = SCALING_WALLS,
+    scenes: Sequence[tuple[int, int]] = SCALING_SCENES,
+    subsamples: Sequence[int] = SCALING_SUBSAMPLES,
+    visibility: str = "auto",
+    repeats: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> ScalingBench:
+    """Time one A(p_o) on grids varied one factor at a time around ``setup``'s.
+
+    Each point builds its own :class:`TransportModel` (``setup_s``: program,
+    upload and the unoccluded sums W) and reports the median of ``repeats``
+    kernel runs after a warm-up (``kernel_s``); the cost model is
+    ``kernel_s ∝ M·N·L`` for ray casting and ``∝ M·N·(1 + f·L)`` with the
+    fast path, f the fraction of (m, n) pairs the shadow reaches.
+    """
+    if setup.occluder.position is None:
+        from periscope.engine.errors import InputError
+
+        raise InputError("the setup has no [occluder] position")
+    pos = setup.occluder.position
+
+    def measure(s: Setup) -> ScalingPoint:
+        t0 = time.perf_counter()
+        model = TransportModel(s, visibility=visibility)
+        setup_s = time.perf_counter() - t0
+        model.matrix(pos)
+        runs = []
+        for _ in range(max(repeats, 1)):
+            t0 = time.perf_counter()
+            model.matrix(pos)
+            runs.append(time.perf_counter() - t0)
+        m, n = model.shape
+        return ScalingPoint(
+            s.wall.shape,
+            s.scene.shape,
+            s.scene.subsamples,
+            m,
+            n,
+            s.scene.subsamples**2,
+            setup_s,
+            statistics.median(runs),
+        )
+
+    variants = (
+        [setup.with_wall_shape(w) for w in walls if w != setup.wall.shape]
+        + [setup.with_scene_shape(g) for g in scenes if g != setup.scene.shape]
+        + [setup.with_subsamples(k) for k in subsamples if k != setup.scene.subsamples]
+    )
+    total = len(variants) + 1
+    base = measure(setup)
+    if progress is not None:
+        progress(1, total)
+    result = ScalingBench(
+        setup=setup.name,
+        device=get_state().describe(),
+        visibility=TransportModel(setup, visibility=visibility).visibility,
+        base=base,
+    )
+    for i, s in enumerate(variants):
+        result.points.append(measure(s))
+        if progress is not None:
+            progress(i + 2, total)
     result.peak_rss_bytes = peak_rss_bytes()
     return result

@@ -19,11 +19,11 @@ spans with κ falling; each colour channel is searched separately and the
 estimates are combined (mean by default). These stages run on a reduced
 wall grid, scene grid and sampling (``SearchSchedule``).
 
-Stage 2 — polish by the criterion that matters in the end (optional, on by
-default). On real photos the subspace peak is biased by centimetres
-(``shared/real-photos.md``): K ≤ 10 singular vectors see only the coarsest
-shadow structure. Around the stage-1 estimate we minimize the residual of
-the full model fitted to all three channels,
+Stage 2 — follow the residual's valley (optional, on by default). On real
+photos the subspace peak is biased by centimetres (``shared/real-photos.md``):
+K ≤ 10 singular vectors see only the coarsest shadow structure. Around the
+stage-1 estimate we minimize the residual of the full model fitted to all
+three channels,
 
 .. math::
 
@@ -31,8 +31,8 @@ the full model fitted to all three channels,
            \\,/\\, \\lVert d_c \\rVert^2,
 
 (regularized least squares on the differenced data, normalized so that
-σ₁(B) = 1 and μ is dimensionless), on the full scene grid, with the exact-area
-visibility kernel for a flat plate (there R is continuous in p).
+σ₁(B) = 1 and μ is dimensionless), with the exact-area visibility kernel for
+a flat plate (there R is continuous in p).
 
 R is globally right (lowest at the truth) but, starting centimetres away, a
 local search stalls: R is sharply determined across the ray from the
@@ -40,11 +40,17 @@ middle of the scene through the occluder and weak, with local minima, along
 it — the depth ambiguity (moving along that ray keeps the shadow in place
 and only rescales it). Measured on the full-size bars capture: a plain
 coordinate search from the subspace estimate stopped 24 cm off, in a local
-minimum with R = 0.072 against 0.042 at the truth. So stage 2 first scans
-that valley (:func:`scan_valley`): step the depth across the search box,
-carry the point along the ray, re-minimize over (x, z) at each depth, and
-keep the lowest R; then :func:`polish_position` refines all three
-coordinates locally.
+minimum with R = 0.072 against 0.042 at the truth. So :func:`scan_valley`
+steps the depth across the search box, carries the point along the ray,
+re-minimizes (x, z) at each depth and keeps the lowest R — first on a
+reduced scene grid (15 × 18: ~10× cheaper, and its minimum stays at the
+true depth), then again on the setup's scene grid at 1 cm steps over ± 3 cm
+around that depth (the re-scan).
+
+Stage 3 — :func:`polish_by_tv_fit`: the data fit F of the TV-regularized,
+non-negative reconstruction, first at the valley floor of each re-scanned
+depth (F ranks depths that R barely separates), then by coordinate rounds
+from the lowest.
 """
 
 from __future__ import annotations
@@ -87,7 +93,8 @@ class SearchSchedule:
         Half-widths (m) and κ of each coordinate-wise round (published
         ±0.1, ±0.05, ±0.025 m with κ falling from 0.5 to 0.05).
     refine_points : int
-        Points per axis and round (published 30).
+        Points per axis and round (published 30; 15 here: stage 1 only has
+        to land in the valley, which stage 2 follows).
     axis_order : str
         Order of the coordinate-wise updates (published "xzy").
     max_rank : int
@@ -106,11 +113,20 @@ class SearchSchedule:
     valley_rounds : sequence of (span, points)
         The (x, z) refinement at each depth: half-width (m) and points per
         axis of each round (x, then z; parabolic steps).
-    valley_wall_shape, valley_subsamples :
-        Grids of the scan (the scene grid is the setup's).
+    valley_wall_shape, valley_scene_shape, valley_subsamples :
+        Grids of the scan (``None``: the setup's). A reduced scene grid makes
+        the scan ~10× cheaper and still ranks the depths (its minimum stays
+        at the true depth), but its (x, z) and its choice among nearby
+        depths are coarser; hence the re-scan.
+    valley_fine_step, valley_fine_span, valley_fine_rounds :
+        The re-scan on the setup's scene grid around the scan's lowest point:
+        depth step and half-width (m; span 0 skips it) and the (x, z) rounds.
     polish_rounds : sequence of ((span_x, span_y, span_z), points, order)
-        Final coordinate rounds: half-widths (m), points per axis (odd),
-        axis order.
+        Coordinate rounds of R after the valley: half-widths (m), points per
+        axis (odd), axis order. None by default: on scenes drawn on the
+        reconstruction grid R ripples with a period of about 5 mm in z and
+        a 2.5 mm step could jump a ripple (mushroom, full size: 0.08 → 0.72
+        cm); stage 3 refines instead.
     polish_wall_shape, polish_subsamples :
         Grids of the polish (the scene grid is the setup's).
     polish_mu : float
@@ -122,6 +138,9 @@ class SearchSchedule:
         round scans x alone at 1 mm over ± 2 cm: x is the weakest axis there
         and F ripples with a period of one scene patch seen from the
         occluder (about 5 mm), so a local step can stop a ripple away.
+    tv_iterations, tv_inner_iterations : int
+        FISTA iterations per evaluation of F (warm-started from the previous
+        position's images) and FGP iterations per proximal step.
     difference : bool
         Apply the vertical difference (background cancellation).
     """
@@ -130,10 +149,10 @@ class SearchSchedule:
     coarse_kappa: float = 0.75
     refine_spans: tuple[float, ...] = (0.1, 0.05, 0.025)
     refine_kappas: tuple[float, ...] = (0.5, 0.2, 0.05)
-    refine_points: int = 30
+    refine_points: int = 15
     axis_order: str = "xzy"
     max_rank: int = 10
-    wall_shape: tuple[int, int] | None = (63, 63)
+    wall_shape: tuple[int, int] | None = (42, 42)
     scene_shape: tuple[int, int] | None = (15, 18)
     subsamples: int | None = 2
     combine: str = "mean"
@@ -142,11 +161,12 @@ class SearchSchedule:
     valley_step: float = 0.03
     valley_rounds: tuple[tuple[float, int], ...] = ((0.015, 7), (0.005, 5), (0.0015, 5))
     valley_wall_shape: tuple[int, int] | None = (42, 42)
+    valley_scene_shape: tuple[int, int] | None = (15, 18)
     valley_subsamples: int | None = 2
-    polish_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = (
-        ((0.005, 0.012, 0.005), 5, "xzy"),
-        ((0.0015, 0.004, 0.0015), 5, "xzy"),
-    )
+    valley_fine_step: float = 0.01
+    valley_fine_span: float = 0.03
+    valley_fine_rounds: tuple[tuple[float, int], ...] = ((0.008, 5), (0.0025, 5), (0.0008, 5))
+    polish_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = ()
     polish_wall_shape: tuple[int, int] | None = (63, 63)
     polish_subsamples: int | None = 4
     polish_mu: float = 1e-3
@@ -159,6 +179,8 @@ class SearchSchedule:
     tv_wall_shape: tuple[int, int] | None = (63, 63)
     tv_subsamples: int | None = 4
     tv_lambda: float = 1e-3
+    tv_iterations: int = 100
+    tv_inner_iterations: int = 3
     difference: bool = True
 
 
@@ -237,20 +259,21 @@ class _Scorer:
             idx = ok[start : start + 16]
             mats = self.model.matrices(positions[idx])
             for i, a in zip(idx, mats, strict=True):
-                out[i] = self._score(a.astype(np.float64), kappa)
+                out[i] = self._score(a, kappa)
         self.evaluations += len(ok)
         return out
 
     def _score(self, a: NDArray, kappa: float) -> NDArray:
         b = background_model(a, self.setup.wall.shape, difference=self.difference)
-        gram = b.T @ b
+        gram = gram_matrix(b)
         n = gram.shape[0]
         k = min(self.schedule.max_rank, n)
         w, v = scipy.linalg.eigh(gram, subset_by_index=[n - k, n - 1])
         w, v = w[::-1], v[:, ::-1]
         sv = np.sqrt(np.maximum(w, 0.0))
         keep = sv >= kappa * sv[0]
-        proj = v[:, keep].T @ (b.T @ self.d) / sv[keep, None]  # U_Kᵀ d, (K, channels)
+        bd = (b.T @ self.d.astype(b.dtype)).astype(np.float64)
+        proj = v[:, keep].T @ bd / sv[keep, None]  # U_Kᵀ d, (K, channels)
         return (proj**2).sum(axis=0) / self.d_norm2
 
 
@@ -363,13 +386,42 @@ def _localize(
     position = combined
     if schedule.polish and schedule.valley:
         valley_setup = _stage_setup(
-            setup, schedule.valley_wall_shape, None, schedule.valley_subsamples
+            setup,
+            schedule.valley_wall_shape,
+            schedule.valley_scene_shape,
+            schedule.valley_subsamples,
         )
+        rescan = schedule.valley_fine_span > 0 and valley_setup.scene.shape != setup.scene.shape
+        share = 0.6 if rescan else 1.0
         position, valley_trace, n_eval = scan_valley(
-            valley_setup, y, position, schedule=schedule, progress=report
+            valley_setup,
+            y,
+            position,
+            schedule=schedule,
+            progress=lambda name, f: report(name, share * f),
         )
         landscape["valley"] = valley_trace
         evaluations += n_eval
+        if rescan:
+            fine_setup = _stage_setup(
+                setup, schedule.valley_wall_shape, None, schedule.valley_subsamples
+            )
+            depth = float(position[1])
+            position, rescan_trace, n_eval = scan_valley(
+                fine_setup,
+                y,
+                position,
+                schedule=schedule,
+                step=schedule.valley_fine_step,
+                depth_range=(
+                    depth - schedule.valley_fine_span - 1e-9,
+                    depth + schedule.valley_fine_span + 1e-9,
+                ),
+                rounds=schedule.valley_fine_rounds,
+                progress=lambda name, f: report(name, share + (1 - share) * f),
+            )
+            landscape["valley_rescan"] = rescan_trace
+            evaluations += n_eval
     if schedule.polish:
         polish_setup = _stage_setup(
             setup, schedule.polish_wall_shape, None, schedule.polish_subsamples
@@ -381,8 +433,13 @@ def _localize(
         evaluations += n_eval
     if schedule.polish and schedule.tv_polish:
         tv_setup = _stage_setup(setup, schedule.tv_wall_shape, None, schedule.tv_subsamples)
+        alternatives = [
+            np.asarray(t["position"])
+            for t in landscape.get("valley_rescan", [])
+            if np.isfinite(t["residual"])
+        ]
         position, tv_trace, n_eval = polish_by_tv_fit(
-            tv_setup, y, position, schedule=schedule, progress=report
+            tv_setup, y, position, schedule=schedule, progress=report, alternatives=alternatives
         )
         landscape["tv"] = tv_trace
         evaluations += n_eval
@@ -421,7 +478,7 @@ class _Criterion(abc.ABC):
         for start in range(0, len(ok), 8):
             idx = ok[start : start + 8]
             for i, a in zip(idx, self.model.matrices(positions[idx]), strict=True):
-                out[i] = self._value(a.astype(np.float64))
+                out[i] = self._value(a)
         self.evaluations += len(ok)
         return out
 
@@ -437,9 +494,20 @@ class _TVFitCriterion(_Criterion):
     positions of a line search are millimetres apart).
     """
 
-    def __init__(self, setup: Setup, y: NDArray, lam: float, difference: bool) -> None:
+    def __init__(
+        self,
+        setup: Setup,
+        y: NDArray,
+        lam: float,
+        difference: bool,
+        *,
+        iterations: int = 300,
+        inner_iterations: int = 10,
+    ) -> None:
         super().__init__(setup, y, difference)
         self.lam = float(lam)
+        self.iterations = int(iterations)
+        self.inner_iterations = int(inner_iterations)
         self.warm: NDArray | None = None
 
     def _value(self, a: NDArray) -> float:
@@ -457,8 +525,9 @@ class _TVFitCriterion(_Criterion):
             lipschitz=2.0,
             x0=self.warm,
             nonneg=True,
-            max_iter=300,
+            max_iter=self.iterations,
             tol=1e-6,
+            inner_iter=self.inner_iterations,
         )
         self.warm = result.images.reshape(-1, len(data))
         total = 0.0
@@ -483,7 +552,7 @@ class _ResidualCriterion(_Criterion):
         b = background_model(a, self.setup.wall.shape, difference=self.difference)
         gram = gram_matrix(b)
         s2 = largest_eigenvalue(gram)
-        h = b.T @ self.d / np.sqrt(s2)
+        h = (b.T @ self.d.astype(b.dtype)).astype(np.float64) / np.sqrt(s2)
         lhs = gram / s2 + self.penalty
         sol = scipy.linalg.solve(lhs, h, assume_a="pos")
         fit = np.einsum("nc,nc->c", h, sol)
@@ -511,6 +580,9 @@ def scan_valley(
     start: NDArray | Sequence[float],
     *,
     schedule: SearchSchedule | None = None,
+    step: float | None = None,
+    depth_range: tuple[float, float] | None = None,
+    rounds: Sequence[tuple[float, int]] | None = None,
     progress: ProgressFn | None = None,
 ) -> tuple[NDArray, list[dict], int]:
     """Follow the residual's valley along depth and return its lowest point.
@@ -518,9 +590,11 @@ def scan_valley(
     The residual R(p) (stage 2, module docstring) is sharply determined
     across the ray from the scene's centre through the occluder and weakly,
     with local minima, along it. From ``start`` the scan steps the depth y
-    by ``valley_step`` towards both ends of the ``[search]`` box, carrying
+    by ``step`` (default ``valley_step``) towards both ends of
+    ``depth_range`` (default: the ``[search]`` box's y), carrying
     the current point along the ray to the new depth and re-minimizing R
-    over (x, z) there (``valley_rounds``, parabolic steps); the point with
+    over (x, z) there (``rounds``, default ``valley_rounds``; parabolic
+    steps); the point with
     the lowest R over all depths is returned, with the trace of
     (depth, position, residual) and the number of evaluations.
     """
@@ -528,13 +602,17 @@ def scan_valley(
     crit = _ResidualCriterion(setup, measurement, schedule.polish_mu, schedule.difference)
     box = (setup.search.x, setup.search.y, setup.search.z)
     centre = scene_centre(setup)
+    step = schedule.valley_step if step is None else float(step)
     lo, hi = box[1]
-    n_steps = int(np.floor((hi - lo) / schedule.valley_step)) + 2
+    if depth_range is not None:
+        lo, hi = max(lo, depth_range[0]), min(hi, depth_range[1])
+    xz_rounds = tuple(schedule.valley_rounds if rounds is None else rounds)
+    n_steps = int(np.floor((hi - lo) / step)) + 2
     done = 0
 
     def refine(p: NDArray) -> tuple[NDArray, float]:
         p = p.copy()
-        for span, points in schedule.valley_rounds:
+        for span, points in xz_rounds:
             for axis in (0, 2):
                 p[axis] = _line_minimum(crit, p, axis, span, points, box)[0]
         return p, float(crit.values(p[None, :])[0])
@@ -555,7 +633,7 @@ def scan_valley(
     for direction in (1.0, -1.0):
         p = origin
         while True:
-            depth = float(p[1]) + direction * schedule.valley_step
+            depth = float(p[1]) + direction * step
             if depth < lo - 1e-9 or depth > hi + 1e-9:
                 break
             q = along_ray(p, centre, depth)
@@ -597,6 +675,7 @@ def polish_by_tv_fit(
     *,
     schedule: SearchSchedule | None = None,
     progress: ProgressFn | None = None,
+    alternatives: Sequence[NDArray] = (),
 ) -> tuple[NDArray, list[dict], int]:
     """Stage 3: coordinate search of the data fit of the TV-regularized, non-negative scene.
 
@@ -612,12 +691,46 @@ def polish_by_tv_fit(
     off on some scenes (letters, full size: 1.45 cm); non-negativity and TV
     remove that freedom, and F is lowest at the truth there. Only the data
     term counts: the objective with λ·TV added prefers positions whose
-    reconstruction is blurrier (letters: 1 cm off). Returns the position,
-    the trace and the number of evaluations.
+    reconstruction is blurrier (letters: 1 cm off).
+
+    ``alternatives`` are other starting points, typically the valley's
+    floor at each re-scanned depth: where R barely separates the depths
+    (smooth scenes, few photons: blobs at 1e5 varies by 1.5 % over 6 cm),
+    F ranks them, and the search starts from the lowest of ``start`` and
+    those. Returns the position, the trace (its first entry, axis
+    ``"start"``, holds F at the starting points) and the number of
+    evaluations.
     """
     schedule = schedule or SearchSchedule()
-    crit = _TVFitCriterion(setup, measurement, schedule.tv_lambda, schedule.difference)
-    return _coordinate_search(crit, setup, start, schedule.tv_rounds, "tv", progress)
+    crit = _TVFitCriterion(
+        setup,
+        measurement,
+        schedule.tv_lambda,
+        schedule.difference,
+        iterations=schedule.tv_iterations,
+        inner_iterations=schedule.tv_inner_iterations,
+    )
+    first = np.asarray(start, dtype=np.float64)
+    trace: list[dict] = []
+    if len(alternatives):
+        starts = np.array([first, *[np.asarray(a, dtype=np.float64) for a in alternatives]])
+        order = np.argsort(starts[:, 1])
+        starts = starts[order]
+        values = crit.values(starts)
+        trace.append(
+            {
+                "round": -1,
+                "axis": "start",
+                "values": starts.tolist(),
+                "residual": np.where(np.isfinite(values), values, np.nan).tolist(),
+            }
+        )
+        if np.isfinite(values).any():
+            first = starts[int(np.nanargmin(np.where(np.isfinite(values), values, np.nan)))]
+    position, more, n_eval = _coordinate_search(
+        crit, setup, first, schedule.tv_rounds, "tv", progress
+    )
+    return position, trace + more, n_eval
 
 
 def _coordinate_search(

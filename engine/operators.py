@@ -99,8 +99,9 @@ class BackgroundProjector(LinearOperator):
         return self._matvec(y)
 
     def apply_rows(self, a: NDArray) -> NDArray:
-        """P applied to every column of a matrix: a − Q(Qᵀa)."""
-        return a - self.basis @ (self.basis.T @ a)
+        """P applied to every column of a matrix: a − Q(Qᵀa), in ``a``'s precision."""
+        q = self.basis.astype(np.result_type(a.dtype, np.float32), copy=False)
+        return a - q @ (q.T @ a)
 
 
 class Gradient2D(LinearOperator):

@@ -134,7 +134,7 @@ def run_job(
 
     t1 = time.perf_counter()
     report("reconstruct", 0.0)
-    a = TransportModel(setup).matrix(position).astype(np.float64)
+    a = TransportModel(setup).matrix(position)
     timings["transport"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     if options.ensemble:

@@ -75,7 +75,7 @@ class NormalSystem:
     eigendecomposition gives the exact least-squares residual.
     """
 
-    transport: NDArray[np.float64]
+    transport: NDArray  # Â (M, N), float32 as the kernels give it, or float64
     wall_shape: tuple[int, int]
     difference: bool
     gram: NDArray[np.float64]
@@ -99,9 +99,13 @@ class NormalSystem:
         differenced grid (the background the difference leaves, a plane).
         With ``spectrum=False`` the eigendecomposition (O(N³)) is skipped: σ₁
         comes from power iteration and :meth:`least_squares` is unavailable
-        (what a search that only runs the TV solver needs).
+        (what a search that only runs the TV solver needs). A float32 Â
+        (the kernels' output) stays in single precision, BᵀB formed by
+        ssyrk (:func:`gram_matrix`); the normal system itself is float64.
         """
-        a = np.asarray(a, dtype=np.float64)
+        a = np.asarray(a)
+        if a.dtype != np.float32:
+            a = a.astype(np.float64)
         b = background_model(a, wall_shape, difference=difference)
         gram = gram_matrix(b)
         if spectrum:
@@ -117,7 +121,7 @@ class NormalSystem:
             sigma1,
             w / sigma1**2,
             v,
-            float(a.sum(axis=1).mean()),
+            float(a.sum(axis=1, dtype=np.float64).mean()),
         )
 
     @property
@@ -140,9 +144,8 @@ class NormalSystem:
         norm = self.sigma1 * scale
         # Bᵀd = Âᵀ D_vᵀ P d and P d = d, so B itself is not needed here
         back = VerticalDifference(self.wall_shape).rmatvec(d) if self.difference else d
-        return ChannelData(
-            (self.transport.T @ back) / (self.sigma1 * norm), float(d @ d) / norm**2, scale
-        )
+        rhs = (self.transport.T @ back.astype(self.transport.dtype)).astype(np.float64)
+        return ChannelData(rhs / (self.sigma1 * norm), float(d @ d) / norm**2, scale)
 
     def residual(self, g: NDArray, data: ChannelData) -> float:
         """‖B g − d‖² = gᵀGg − 2hᵀg + dᵀd for one channel."""
@@ -160,11 +163,19 @@ class NormalSystem:
 
 
 def gram_matrix(b: NDArray) -> NDArray[np.float64]:
-    """BᵀB by a symmetric rank-k update (half the work of a general product)."""
+    """BᵀB by a symmetric rank-k update (half the work of a general product).
+
+    A float32 ``b`` (the kernels' output precision) is multiplied in single
+    precision (ssyrk, twice the rate of dsyrk) and the result returned in
+    float64: the relative error of an entry is about √M·2⁻²⁴ (< 1e-5 for
+    M ≤ 16,000 wall pixels), far below the noise and the model error.
+    """
     import scipy.linalg.blas
 
-    bf = np.asfortranarray(b, dtype=np.float64)
-    upper = scipy.linalg.blas.dsyrk(1.0, bf, trans=1)
+    if np.asarray(b).dtype == np.float32:
+        upper = scipy.linalg.blas.ssyrk(1.0, np.asfortranarray(b), trans=1).astype(np.float64)
+    else:
+        upper = scipy.linalg.blas.dsyrk(1.0, np.asfortranarray(b, dtype=np.float64), trans=1)
     return np.triu(upper) + np.triu(upper, 1).T
 
 

@@ -104,7 +104,7 @@ def write_result(result: JobResult, out_dir: Path) -> dict[str, Any]:
     summary = result_summary(result)
     (out_dir / "result.json").write_text(json.dumps(summary, indent=2, default=_json_default))
     np.save(out_dir / "scene.npy", result.reconstruction.image.astype(np.float32))
-    _save_png(out_dir / "scene.png", to_display(result.reconstruction.image))
+    save_png(out_dir / "scene.png", to_display(result.reconstruction.image))
     plot_report(result, out_dir / "report.png")
     return summary
 
@@ -117,7 +117,8 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"not JSON serializable: {type(obj).__name__}")
 
 
-def _save_png(path: Path, image: NDArray[np.uint8]) -> None:
+def save_png(path: Path, image: NDArray[np.uint8]) -> None:
+    """Write an 8-bit RGB image (rows, cols, 3) as PNG (Pillow)."""
     from PIL import Image
 
     Image.fromarray(image).save(path)
@@ -217,4 +218,4 @@ def _plot_landscape(ax: Any, result: JobResult) -> None:
 
 def write_measurement_png(measurement: Measurement, path: Path) -> None:
     """The measurement as an 8-bit image (the same display scaling as ``scene.png``)."""
-    _save_png(path, to_display(measurement.data))
+    save_png(path, to_display(measurement.data))

@@ -12,7 +12,11 @@ normal-equation space: the solver receives G = BᵀB (N × N) and h = Bᵀd, so 
 iteration costs O(N²) whatever the number of measurements. The proximal step
 of λ/L·TV plus the non-negativity constraint is solved by FGP, the fast
 gradient projection on the dual (Beck & Teboulle, IEEE TIP 18:2419, 2009),
-warm-started from the previous outer iteration.
+warm-started from the previous outer iteration. FISTA's momentum is
+restarted per problem whenever it points against the proximal-gradient step
+(the gradient scheme of O'Donoghue & Candès, Found. Comput. Math. 15:715,
+2015), which removes the oscillations that otherwise keep the relative
+change above 1e-4 for hundreds of iterations.
 
 Why our own code: scikit-image's ``denoise_tv_chambolle`` has neither the
 bound constraint nor a warm start, and PyProximal (LGPL) would add a licence
@@ -122,7 +126,7 @@ def solve_tv_normal(
     if nonneg:
         np.maximum(x, 0.0, out=x)
     yk = x.copy()
-    t = 1.0
+    t = np.ones(nb)
     dual = dual0
     converged = False
     iterations = 0
@@ -133,9 +137,14 @@ def solve_tv_normal(
             z, lam_b / lipschitz, n_iter=inner_iter, dual=dual, nonneg=nonneg
         )
         x_new = x_img.reshape(n, nb)
+        step = x_new - x
+        # adaptive restart (O'Donoghue & Candès 2015): drop the momentum of a
+        # problem whose last step went against its proximal-gradient step
+        restart = np.einsum("nb,nb->b", yk - x_new, step) > 0
+        t = np.where(restart, 1.0, t)
         t_new = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * t * t))
-        yk = x_new + ((t - 1.0) / t_new) * (x_new - x)
-        change = np.linalg.norm(x_new - x, axis=0)
+        yk = x_new + ((t - 1.0) / t_new)[None, :] * step
+        change = np.linalg.norm(step, axis=0)
         x, t = x_new, t_new
         if np.all(change <= tol * np.maximum(np.linalg.norm(x, axis=0), 1e-30)):
             converged = True

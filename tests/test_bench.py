@@ -51,6 +51,11 @@ def test_bench_transport_structure_and_agreement(tiny_setup, visibility):
     assert 0 <= r.comparison.worst_entry[0] < m and 0 <= r.comparison.worst_entry[1] < n
     assert r.peak_rss_bytes >= r.peak_rss_kernel_bytes > 0
     assert r.visibility == visibility
+    prims = 4 * len(tiny_setup.occluder.rectangles(r.position)) if visibility == "area" else 0
+    expected_flop = 5 + (prims if visibility == "area" else 6 * r.triangles)
+    assert r.flop_per_ray == expected_flop
+    assert r.gflops == pytest.approx(r.rays_per_s * expected_flop / 1e9)
+    assert r.peak_fraction == pytest.approx(r.gflops / 160.0)
     if visibility == "rays":  # the ray oracle reports per patch, the area oracle per 64 rows
         assert calls == [(k, n) for k in range(1, n + 1)]
     else:
@@ -60,6 +65,20 @@ def test_bench_transport_structure_and_agreement(tiny_setup, visibility):
     assert data["benchmark"] == "transport"
     assert data["rays"] == r.rays
     assert data["comparison"]["max_rel_diff"] == r.comparison.max_rel_diff
+
+
+def test_bench_scaling_varies_one_factor_at_a_time(tiny_setup):
+    from periscope.engine.bench import bench_scaling
+
+    r = bench_scaling(
+        tiny_setup, walls=[(6, 6), WALL], scenes=[(2, 3)], subsamples=[2, SUBSAMPLES], repeats=1
+    )
+    assert (r.base.wall_shape, r.base.scene_shape, r.base.subsamples) == (WALL, SCENE, SUBSAMPLES)
+    grids = [(p.wall_shape, p.scene_shape, p.subsamples) for p in r.points]
+    assert grids == [((6, 6), SCENE, SUBSAMPLES), (WALL, (2, 3), SUBSAMPLES), (WALL, SCENE, 2)]
+    for p in [r.base, *r.points]:
+        assert p.rays == p.m * p.n * p.l_samples and p.kernel_s > 0 and p.setup_s > 0
+    assert json.loads(json.dumps(r.to_dict()))["benchmark"] == "scaling"
 
 
 def test_bench_transport_without_oracle(tiny_setup):

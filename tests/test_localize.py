@@ -61,11 +61,8 @@ SCHEDULE = SearchSchedule(
     valley_step=0.03,
     valley_rounds=((0.015, 7), (0.005, 5), (0.0015, 5)),
     valley_wall_shape=None,
+    valley_scene_shape=(6, 7),  # a reduced scene grid, as 15 x 18 of 29 x 36 by default
     valley_subsamples=2,
-    polish_rounds=(
-        ((0.005, 0.012, 0.005), 5, "xzy"),
-        ((0.0015, 0.004, 0.0015), 5, "xzy"),
-    ),
     polish_wall_shape=None,
     polish_subsamples=None,
 )
@@ -268,8 +265,10 @@ def test_estimate_structure_progress_and_search_box() -> None:
     for p in [est.position, est.subspace_position, *est.per_channel]:
         assert all(lo <= v <= hi for v, (lo, hi) in zip(p, box, strict=True))
     np.testing.assert_allclose(est.subspace_position, np.mean(est.per_channel, axis=0))
-    assert {"coarse", "rounds", "valley", "polish", "tv"} <= set(est.landscape)
-    assert [t["axis"] for t in est.landscape["tv"]] == ["x", "x", "z", "y"]
+    assert {"coarse", "rounds", "valley", "valley_rescan", "polish", "tv"} <= set(est.landscape)
+    # stage 3 first ranks the re-scanned depths' valley floors (and the start) by F
+    assert [t["axis"] for t in est.landscape["tv"]] == ["start", "x", "x", "z", "y"]
+    assert len(est.landscape["tv"][0]["values"]) == len(est.landscape["valley_rescan"]) + 1
     depths = [t["depth"] for t in est.landscape["valley"]]
     assert len(depths) >= 3 and depths == sorted(depths)
     assert len(est.landscape["rounds"]) == 3 * 1 * 3  # channels × rounds × axes
@@ -305,7 +304,8 @@ def test_search_box_without_a_valid_position_is_an_input_error() -> None:
 #: whose point-sampled visibility makes A(p) piecewise constant in p and the
 #: residual jagged: the chair lands 0.8–1.8 cm off, the box 1.75 cm.
 MISSES: dict[str, str] = {
-    "box-1e6": "1.75 cm (dx -1.73 cm): point-sampled visibility, jagged residual",
+    "box-1e6": "3.52 cm (dy +2.97 cm; 1.75 cm before the two-level valley scan): "
+    "point-sampled visibility, jagged residual",
     "chair-1e6": "on the edge: 1.84 cm (dz -1.69 cm) in the suite, 0.79 cm in a standalone "
     "run of the same case: the jagged residual amplifies last-bit differences",
 }

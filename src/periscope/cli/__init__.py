@@ -24,6 +24,7 @@ from periscope.cli import (
     simulate,
     submit,
     transport,
+    video,
 )
 from periscope.engine.errors import InputError
 
@@ -34,6 +35,7 @@ COMMANDS = (
     transport,
     localize,
     reconstruct,
+    video,
     demo,
     bench,
     serve,

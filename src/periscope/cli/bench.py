@@ -87,6 +87,14 @@ def _add_transport(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--no-oracle", action="store_true", help="time the kernel only (no ratio, no comparison)"
     )
+    p.add_argument(
+        "--peak-gflops",
+        type=float,
+        default=160.0,
+        metavar="G",
+        help="the device's peak single-precision GFLOP/s for the fraction of peak "
+        "(default 160: two AVX2/FMA cores)",
+    )
     p.add_argument("--json", type=Path, metavar="OUT", help="also write the figures as JSON")
     add_device_argument(p)
     p.set_defaults(func=run_transport)
@@ -188,11 +196,63 @@ def _add_mismatch(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_mismatch)
 
 
+def _add_video(sub: argparse._SubParsersAction) -> None:
+    from periscope.engine.scenes import BUILTIN_SCENES
+
+    p = sub.add_parser(
+        "video",
+        help="frames per second with the occluder known, against per-frame from scratch",
+        description="Simulate a built-in scene drifting by half a patch per frame (finer "
+        "model, photon noise, ambient light), reconstruct the sequence with the cached "
+        "transport matrix and normal system (periscope video) and, for the first frames, "
+        "from scratch per frame (transport, normal system, automatic lambda, cold solve); "
+        "print the seconds per RGB frame, frames per second, the ratio and the PSNR of both.",
+    )
+    p.add_argument("--setup", default="nature2019", metavar="S", help="default: nature2019")
+    p.add_argument(
+        "--scene", default="mushroom", choices=list(BUILTIN_SCENES), help="default: mushroom"
+    )
+    p.add_argument("--frames", type=int, default=16, help="frames of the sequence (default 16)")
+    p.add_argument(
+        "--baseline-frames", type=int, default=2, help="frames done from scratch (default 2)"
+    )
+    p.add_argument("--photons", type=float, default=1e6, help="default 1e6")
+    p.add_argument("--ambient", type=float, default=0.2, help="default 0.2")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of the first frame")
+    p.add_argument("--json", type=Path, metavar="OUT", help="also write the figures as JSON")
+    add_device_argument(p)
+    p.set_defaults(func=run_video)
+
+
+def _add_scaling(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "scaling",
+        help="how the transport kernel's time grows with M, N and L",
+        description="Time one A(p_o) on the setup's grids and on grids varied one factor at "
+        "a time: wall 63x63, 126x126, 252x252; scene 15x18, 29x36, 58x72; L = 16, 64, 256 "
+        "samples per patch. Prints seconds, nanoseconds per M*N*L and each time as a ratio "
+        "to the base grid's beside the ratio of M*N*L.",
+    )
+    p.add_argument("--setup", default="nature2019", metavar="S", help="default: nature2019")
+    p.add_argument(
+        "--visibility",
+        choices=["auto", "rays", "area"],
+        default="auto",
+        help="kernel (default auto: area for a plate)",
+    )
+    p.add_argument("--repeats", type=int, default=2, help="timed runs per grid (default 2)")
+    p.add_argument("--json", type=Path, metavar="OUT", help="also write the figures as JSON")
+    add_device_argument(p)
+    p.set_defaults(func=run_scaling)
+
+
 #: name -> function adding that benchmark's parser.
 BENCHMARKS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
     "transport": _add_transport,
     "pipeline": _add_pipeline,
     "mismatch": _add_mismatch,
+    "video": _add_video,
+    "scaling": _add_scaling,
 }
 
 
@@ -233,6 +293,8 @@ def run_transport(args: argparse.Namespace) -> int:
         setup = setup.with_subsamples(args.subsamples)
     if args.repeats < 1:
         raise InputError(f"--repeats: expected at least 1, got {args.repeats}")
+    if not args.peak_gflops > 0:
+        raise InputError(f"--peak-gflops: expected a positive number, got {args.peak_gflops}")
     if args.occluder:
         position = parse_xyz(args.occluder)
         setup = setup.with_occluder_position(position)
@@ -267,16 +329,24 @@ def run_transport(args: argparse.Namespace) -> int:
             oracle=not args.no_oracle,
             oracle_progress=progress,
             visibility=args.visibility,
+            peak_gflops=args.peak_gflops,
         )
     finally:
         bar.close()
 
     runs = ", ".join(f"{t:.3f}" for t in r.kernel_runs_s)
     rows = [
-        ("kernel build", f"{r.build_s:.3f}", "s", "program build + upload (on-disk caches count)"),
+        ("model set-up", f"{r.build_s:.3f}", "s", "once per setup: build, upload, sums W"),
         ("kernel warm-up", f"{r.warmup_s:.3f}", "s", "first run, not in the median"),
         ("kernel", f"{r.kernel_s:.3f}", "s", f"median of {len(r.kernel_runs_s)} ({runs})"),
         ("throughput", f"{r.rays_per_s:.3g}", "rays/s", "M*N*L / kernel time"),
+        (
+            "arithmetic",
+            f"{r.gflops:.1f}",
+            "GFLOP/s",
+            f"{r.flop_per_ray:.0f} flop/ray of the direct evaluation; "
+            f"{100 * r.peak_fraction:.0f} % of {r.peak_gflops:.0f} GFLOP/s peak",
+        ),
     ]
     if r.oracle_s is not None and r.ratio is not None and r.comparison is not None:
         c = r.comparison
@@ -618,4 +688,104 @@ def run_mismatch(args: argparse.Namespace) -> int:
         print(f"  note: moved by more than 1 cm: {', '.join(moved)}")
     print(f"  benchmark {r.total_s:.0f} s, peak memory {r.peak_rss_bytes / 1024**2:.0f} MiB")
     _write_json(args.json, r.to_dict())
+    return 0
+
+
+def run_video(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from periscope.engine.bench_video import bench_video
+
+    setup = setup_from_args(args)
+    apply_device(args)
+    r = bench_video(
+        setup,
+        scene=args.scene,
+        frames=args.frames,
+        photons=args.photons,
+        ambient=args.ambient,
+        seed=args.seed,
+        baseline_frames=args.baseline_frames,
+    )
+    (wr, wc), (sr, sc) = r.wall_shape, r.scene_shape
+    print(
+        f"bench video: {r.setup}, wall {wr}x{wc}, scene {sr}x{sc}, {r.frames} frames of "
+        f"'{r.scene}' drifting, {r.photons:.0e} photo-electrons, {100 * r.ambient:.0f} % ambient"
+    )
+    print(f"  device: {r.device}")
+    iters = f"{int(np.median(r.iterations))}" if r.iterations else "-"
+    rows = [
+        ("set-up", f"{r.setup_s:.2f}", "s", "A(p) and the normal system, once"),
+        ("first frame", f"{r.first_frame_s:.2f}", "s", "with the automatic lambda"),
+        ("per frame", f"{1e3 * r.seconds_per_frame:.0f}", "ms", f"median; {iters} iterations"),
+        ("frame rate", f"{r.frames_per_second:.1f}", "fps", "1 / per frame"),
+        ("baseline", f"{r.baseline_s_per_frame:.2f}", "s", "per frame from scratch"),
+        ("ratio", f"{r.ratio:.0f}", "x", "baseline / cached per frame"),
+        (
+            "PSNR",
+            f"{np.mean(r.psnr_db):.2f}",
+            "dB",
+            f"cached, mean over frames (baseline {np.mean(r.psnr_baseline_db):.2f} dB "
+            f"on its {len(r.psnr_baseline_db)})",
+        ),
+        ("peak memory", f"{r.peak_rss_bytes / 1024**2:.0f}", "MiB", "ru_maxrss"),
+    ]
+    for label, value, unit, note in rows:
+        print(f"  {label:<15}{value:>10} {unit:<7} {note}")
+    if args.json:
+        data = r.to_dict()
+        data["machine"] = _machine()
+        args.json.write_text(json.dumps(data, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def run_scaling(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from periscope.engine.bench import bench_scaling
+
+    setup = setup_from_args(args)
+    if args.visibility == "area" and not setup.occluder.is_flat_plate:
+        raise InputError("--visibility area needs an occluder made of one flat plate")
+    if args.repeats < 1:
+        raise InputError(f"--repeats: expected at least 1, got {args.repeats}")
+    apply_device(args)
+    bar = tqdm(total=None, desc="grids", leave=False, disable=None)
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        r = bench_scaling(
+            setup, visibility=args.visibility, repeats=args.repeats, progress=progress
+        )
+    finally:
+        bar.close()
+    print(f"bench scaling: {r.setup}, visibility {r.visibility}; device: {r.device}")
+    rows = []
+    for pt in [r.base, *r.points]:
+        (wr, wc), (sr, sc) = pt.wall_shape, pt.scene_shape
+        rows.append(
+            [
+                f"{wr}x{wc}",
+                f"{sr}x{sc}",
+                f"{pt.l_samples}",
+                f"{pt.rays:.3g}",
+                f"{pt.setup_s:.2f}",
+                f"{pt.kernel_s:.3f}",
+                f"{1e9 * pt.kernel_s / pt.rays:.2f}",
+                f"{pt.kernel_s / r.base.kernel_s:.2f}",
+                f"{pt.rays / r.base.rays:.2f}",
+            ]
+        )
+    headers = ["wall", "scene", "L", "M*N*L", "set-up s", "kernel s", "ns/ray", "time x", "MNL x"]
+    print(_table(headers, rows))
+    print(f"  peak memory {r.peak_rss_bytes / 1024**2:.0f} MiB (ru_maxrss)")
+    if args.json:
+        data = r.to_dict()
+        data["machine"] = _machine()
+        args.json.write_text(json.dumps(data, indent=2) + "\n")
+        print(f"wrote {args.json}")
     return 0
