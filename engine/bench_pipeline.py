@@ -139,7 +139,7 @@ class _TruePosition:
 
     def __init__(self, setup: Setup, position: Vec3) -> None:
         t0 = time.perf_counter()
-        a = TransportModel(setup).matrix(position).astype(np.float64)
+        a = TransportModel(setup).matrix(position)
         self.system = NormalSystem.build(a, setup.wall.shape)
         self.build_s = time.perf_counter() - t0
 
@@ -178,7 +178,7 @@ def _run(
     assert est is not None
     rec = result.reconstruction
     # the pipeline's own A at the estimate, for the λ sweep
-    a = TransportModel(setup).matrix(result.position).astype(np.float64)
+    a = TransportModel(setup).matrix(result.position)
     return _Run(
         estimate=_vec(result.position),
         subspace=_vec(est.subspace_position),

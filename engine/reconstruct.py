@@ -236,49 +236,73 @@ def choose_lambda(
 ) -> tuple[list[float], NDArray, list[dict]]:
     """The automatic λ per channel (see module docstring) and its solutions.
 
-    All (channel, λ) problems of the sweep are solved as one batch.
+    The rule picks the largest λ of ``grid`` whose residual R(λ) meets the
+    target. R grows with λ, so that λ is found by bisection over the grid:
+    ⌈log₂(len(grid) + 1)⌉ rounds (5 for the default 23 values) instead of
+    a solve per value, each round one batch with the three channels' middle
+    λ, warm-started from the solution at the nearest λ already solved.
 
     Returns
     -------
     lams : list of float, one per channel
     images : ndarray (rows, cols, channels), normalized solutions at those λ
-    info : list of dict per channel: the sweep's λ, residuals, target
+    info : list of dict per channel: the λ tried, their residuals, the target
     """
     grid_arr = np.asarray(sorted(grid), dtype=np.float64)
     nl, nc = grid_arr.size, len(data)
-    rhs = np.repeat(np.stack([d.rhs for d in data], axis=1), nl, axis=1)  # (N, nc*nl)
-    lam = np.tile(grid_arr, nc)
-    start = np.maximum(rhs.sum(axis=0) / system.gram.sum(), 0.0)
-    x0 = np.broadcast_to(start, rhs.shape)
-    result = solve_tv_normal(
-        system.gram,
-        rhs,
-        lam,
-        shape,
-        lipschitz=2.0,
-        x0=x0,
-        nonneg=nonneg,
-        max_iter=max_iter,
-        tol=1e-4,
-        inner_iter=5,
-    )
-    images = result.images.reshape(*shape, nc, nl)
-    lams, picks, infos = [], [], []
-    for c, d in enumerate(data):
-        res = np.array([system.residual(images[:, :, c, i], d) for i in range(nl)])
+    targets = []
+    for d in data:
         _, r_ls = system.least_squares(d)
         sigma2 = r_ls / max(system.m - system.n, 1)
-        target = r_ls + alpha * system.n * sigma2
-        ok = np.nonzero(res <= target)[0]
-        i = int(ok[-1]) if ok.size else int(np.argmin(res))
+        targets.append((r_ls, r_ls + alpha * system.n * sigma2))
+    lo = np.full(nc, -1)  # largest index known to meet the target
+    hi = np.full(nc, nl)  # smallest index known to miss it
+    tried: list[dict[int, tuple[float, NDArray]]] = [{} for _ in range(nc)]
+    uniform = [max(float(d.rhs.sum() / system.gram.sum()), 0.0) for d in data]
+    while np.any(hi - lo > 1):
+        active = [c for c in range(nc) if hi[c] - lo[c] > 1]
+        mids = [(lo[c] + hi[c]) // 2 for c in active]
+        rhs = np.stack([data[c].rhs for c in active], axis=1)
+        x0 = np.empty_like(rhs)
+        for j, (c, i) in enumerate(zip(active, mids, strict=True)):
+            if tried[c]:
+                near = min(tried[c], key=lambda k: abs(k - i))
+                x0[:, j] = tried[c][near][1]
+            else:
+                x0[:, j] = uniform[c]
+        result = solve_tv_normal(
+            system.gram,
+            rhs,
+            grid_arr[mids],
+            shape,
+            lipschitz=2.0,
+            x0=x0,
+            nonneg=nonneg,
+            max_iter=max_iter,
+            tol=1e-4,
+            inner_iter=5,
+        )
+        for j, (c, i) in enumerate(zip(active, mids, strict=True)):
+            g = result.images[:, :, j].ravel()
+            res = system.residual(g, data[c])
+            tried[c][i] = (res, g)
+            if res <= targets[c][1]:
+                lo[c] = i
+            else:
+                hi[c] = i
+    lams, picks, infos = [], [], []
+    for c in range(nc):
+        # none meets the target: the smallest λ (the lowest residual)
+        i = int(lo[c]) if lo[c] >= 0 else min(tried[c])
         lams.append(float(grid_arr[i]))
-        picks.append(images[:, :, c, i])
+        picks.append(tried[c][i][1].reshape(shape))
+        order = sorted(tried[c])
         infos.append(
             {
-                "lambda": grid_arr.tolist(),
-                "residual": res.tolist(),
-                "least_squares_residual": r_ls,
-                "target": float(target),
+                "lambda": [float(grid_arr[k]) for k in order],
+                "residual": [tried[c][k][0] for k in order],
+                "least_squares_residual": targets[c][0],
+                "target": float(targets[c][1]),
             }
         )
     return lams, np.stack(picks, axis=-1), infos

@@ -282,6 +282,36 @@ def _sweep_psnr(bench: Bench, name: str) -> tuple[np.ndarray, np.ndarray]:
 #: blobs (auto λ 0.0056 → 19.4 dB, best 0.018 → 21.1 dB); with the exact-area
 #: visibility kernel the model error that pushed it too small is gone and all
 #: four scenes are within 1 dB (seed 0: blobs 28.71 vs 28.97 dB).
+@pytest.mark.parametrize("name", ["letters", "blobs"])
+def test_lambda_bisection_picks_what_the_full_sweep_picks(bench: Bench, name: str) -> None:
+    """The largest grid λ meeting the target, found by bisection = found by solving all."""
+    from periscope.engine.reconstruct import LAMBDA_GRID, choose_lambda
+
+    y = bench.capture(name)
+    data = [bench.system.channel(y[:, :, c]) for c in range(3)]
+    shape = bench.setup.scene.shape
+    lams, _, infos = choose_lambda(bench.system, data, shape)
+    assert all(len(info["lambda"]) <= 5 for info in infos)  # ⌈log2(24)⌉ solves, not 23
+    grid = np.sort(LAMBDA_GRID)
+    rhs = np.stack([d.rhs for d in data], axis=1)
+    for c, d in enumerate(data):
+        full = solve_tv_normal(
+            bench.system.gram,
+            np.repeat(rhs[:, c : c + 1], grid.size, axis=1),
+            grid,
+            shape,
+            lipschitz=2.0,
+            nonneg=True,
+            max_iter=2000,
+            tol=1e-7,
+        )
+        res = np.array([bench.system.residual(full.images[:, :, i], d) for i in range(grid.size)])
+        ok = np.nonzero(res <= infos[c]["target"])[0]
+        expected = grid[ok[-1]] if ok.size else grid[0]
+        # the bisection's residuals are from looser solves: allow one grid step
+        assert abs(np.log10(lams[c] / expected)) <= 0.26, (c, lams[c], expected)
+
+
 @pytest.mark.parametrize("name", SCENES)
 def test_automatic_lambda_within_1_db_of_the_best_of_a_sweep(bench: Bench, name: str) -> None:
     rec = bench.reconstruct(name)

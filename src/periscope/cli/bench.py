@@ -601,8 +601,21 @@ def run_pipeline(args: argparse.Namespace) -> int:
         f"system at the true position {r.true_system_s:.1f} s; benchmark {r.total_s:.0f} s, "
         f"peak memory {r.peak_rss_bytes / 1024**2:.0f} MiB (ru_maxrss)"
     )
+    jobs = [c.timings.get("total", 0.0) for c in r.cases]
+    if jobs:
+        median = float(sorted(jobs)[len(jobs) // 2])
+        print(
+            f"  job (localize + reconstruct) median {median:.1f} s: "
+            f"{PUBLISHED_JOB_S / max(median, 1e-9):.0f}x the published "
+            f"{PUBLISHED_JOB_S // 60:.0f} min {PUBLISHED_JOB_S % 60:.0f} s "
+            "(MATLAB, 18 min + 48 s; a constant from the paper, not run here)"
+        )
     _write_json(args.json, r.to_dict())
     return 0
+
+
+#: The paper's time to localize (18 min) and reconstruct (48 s), seconds.
+PUBLISHED_JOB_S = 18 * 60 + 48
 
 
 def run_mismatch(args: argparse.Namespace) -> int:
