@@ -115,6 +115,7 @@ def bench_video(
     ambient: float = 0.2,
     seed: int = 0,
     baseline_frames: int = 2,
+    max_iter: int = 100,
     progress: Callable[[str, float], None] | None = None,
 ) -> VideoBench:
     """Simulate a drifting scene and time its reconstruction, cached and from scratch.
@@ -133,6 +134,8 @@ def bench_video(
         Noise seed of the first frame (frame k uses ``seed + k``).
     baseline_frames : int
         Frames reconstructed from scratch for the baseline (at least 1).
+    max_iter : int
+        FISTA iterations per cached frame at most.
     progress : callable, optional
         ``progress(label, fraction)``.
     """
@@ -177,6 +180,7 @@ def bench_video(
         ys,
         scene_shape=setup.scene.shape,
         setup_s=setup_s,
+        max_iter=max_iter,
         progress=lambda done: report("cached", done / frames),
     )
     bench.setup_s = setup_s

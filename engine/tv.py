@@ -98,7 +98,7 @@ def solve_tv_normal(
     Parameters
     ----------
     gram : ndarray, (N, N)
-        G = BᵀB.
+        G = BᵀB, float64 or float32 (then G·X is formed in single precision).
     rhs : ndarray, (N,) or (N, B)
         h = Bᵀd per problem.
     lam : float or ndarray (B,)
@@ -126,12 +126,19 @@ def solve_tv_normal(
     if nonneg:
         np.maximum(x, 0.0, out=x)
     yk = x.copy()
+    # a float32 G (video frames) is multiplied in single precision: a mixed
+    # product would convert G to float64 on every iteration (3.5x slower)
+    single_precision = gram.dtype == np.float32
     t = np.ones(nb)
     dual = dual0
     converged = False
     iterations = 0
     for iterations in range(1, max_iter + 1):  # noqa: B007 (reported below)
-        grad = 2.0 * (gram @ yk - h)
+        if single_precision:
+            product = (gram @ yk.astype(np.float32)).astype(np.float64)
+        else:
+            product = gram @ yk
+        grad = 2.0 * (product - h)
         z = (yk - grad / lipschitz).reshape(*shape, nb)
         x_img, dual = prox_tv_nonneg(
             z, lam_b / lipschitz, n_iter=inner_iter, dual=dual, nonneg=nonneg

@@ -219,6 +219,9 @@ def _add_video(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--photons", type=float, default=1e6, help="default 1e6")
     p.add_argument("--ambient", type=float, default=0.2, help="default 0.2")
     p.add_argument("--seed", type=int, default=0, help="noise seed of the first frame")
+    p.add_argument(
+        "--iterations", type=int, default=100, help="FISTA iterations per frame at most (100)"
+    )
     p.add_argument("--json", type=Path, metavar="OUT", help="also write the figures as JSON")
     add_device_argument(p)
     p.set_defaults(func=run_video)
@@ -710,6 +713,8 @@ def run_video(args: argparse.Namespace) -> int:
     from periscope.engine.bench_video import bench_video
 
     setup = setup_from_args(args)
+    if args.iterations < 1 or args.frames < 2 or args.baseline_frames < 1:
+        raise InputError("--iterations and --baseline-frames must be at least 1, --frames 2")
     apply_device(args)
     r = bench_video(
         setup,
@@ -719,6 +724,7 @@ def run_video(args: argparse.Namespace) -> int:
         ambient=args.ambient,
         seed=args.seed,
         baseline_frames=args.baseline_frames,
+        max_iter=args.iterations,
     )
     (wr, wc), (sr, sc) = r.wall_shape, r.scene_shape
     print(
