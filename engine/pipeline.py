@@ -27,12 +27,14 @@ ProgressFn = Callable[[str, float], None]
 #: Share of a whole job's progress per stage, as (start, end) fractions:
 #: what progress bars and the service's progress field report.
 STAGE_SHARES: dict[str, tuple[float, float]] = {
-    "localize:coarse": (0.0, 0.08),
-    "localize:refine": (0.08, 0.3),
-    "localize:valley": (0.3, 0.65),
-    "localize:polish": (0.65, 0.75),
-    "localize:tv": (0.75, 0.95),
-    "reconstruct": (0.95, 1.0),
+    # measured on the full-size demo (2 cores): 2, 6, 30, 0 and 33 s of
+    # localization, then 6 s of reconstruction
+    "localize:coarse": (0.0, 0.03),
+    "localize:refine": (0.03, 0.1),
+    "localize:valley": (0.1, 0.49),
+    "localize:polish": (0.49, 0.5),
+    "localize:tv": (0.5, 0.92),
+    "reconstruct": (0.92, 1.0),
 }
 
 

@@ -203,8 +203,10 @@ def _plot_landscape(ax: Any, result: JobResult) -> None:
         norm = (sc - np.nanmin(sc)) / (rng if rng > 0 else 1.0)
         style = {"x": "-", "y": ":", "z": "--"}[r["axis"]]
         ax.plot(100 * vals, norm, style, color=colours[r["channel"] % 3], lw=1)
-    for trace in est.landscape.get("polish", []):
-        if trace["round"] != 0:
+    fits = est.landscape.get("polish", []) + est.landscape.get("tv", [])
+    for trace in fits:
+        # the first coordinate round of each model-fit stage (R, then the TV fit F)
+        if trace["round"] != 0 or trace["axis"] not in ("x", "y", "z"):
             continue
         vals = np.asarray(trace["values"]) - est.position["xyz".index(trace["axis"])]
         res = np.asarray(trace["residual"], dtype=np.float64)
@@ -212,7 +214,7 @@ def _plot_landscape(ax: Any, result: JobResult) -> None:
         norm = 1 - (res - np.nanmin(res)) / (rng if rng > 0 else 1.0)
         ax.plot(100 * vals, norm, "o-", color="k", ms=2, lw=0.8, label=f"fit {trace['axis']}")
     ax.set_xlabel("offset from estimate (cm)")
-    ax.set_title("score per axis (x — , z --, y ··)\nblack: model-fit polish", fontsize=9)
+    ax.set_title("score per axis (x — , z --, y ··)\nblack: model fit (inverted)", fontsize=9)
     ax.set_ylim(-0.05, 1.05)
 
 
