@@ -330,9 +330,10 @@ def bench_scaling(
 ) -> ScalingBench:
     """Time one A(p_o) on grids varied one factor at a time around ``setup``'s.
 
-    Each point builds its own :class:`TransportModel` (``setup_s``: program,
-    upload and the unoccluded sums W) and reports the median of ``repeats``
-    kernel runs after a warm-up (``kernel_s``); the cost model is
+    Each point is :func:`bench_transport` without the oracle: its own
+    :class:`TransportModel` (``setup_s``: program, upload and the unoccluded
+    sums W) and the median of ``repeats`` kernel runs after a warm-up
+    (``kernel_s``); the cost model is
     ``kernel_s ∝ M·N·L`` for ray casting and ``∝ M·N·(1 + f·L)`` with the
     fast path, f the fraction of (m, n) pairs the shadow reaches.
     """
@@ -343,25 +344,9 @@ def bench_scaling(
     pos = setup.occluder.position
 
     def measure(s: Setup) -> ScalingPoint:
-        t0 = time.perf_counter()
-        model = TransportModel(s, visibility=visibility)
-        setup_s = time.perf_counter() - t0
-        model.matrix(pos)
-        runs = []
-        for _ in range(max(repeats, 1)):
-            t0 = time.perf_counter()
-            model.matrix(pos)
-            runs.append(time.perf_counter() - t0)
-        m, n = model.shape
+        r = bench_transport(s, pos, repeats=max(repeats, 1), oracle=False, visibility=visibility)
         return ScalingPoint(
-            s.wall.shape,
-            s.scene.shape,
-            s.scene.subsamples,
-            m,
-            n,
-            s.scene.subsamples**2,
-            setup_s,
-            statistics.median(runs),
+            r.wall_shape, r.scene_shape, r.subsamples, r.m, r.n, r.l_samples, r.build_s, r.kernel_s
         )
 
     variants = (
@@ -370,14 +355,23 @@ def bench_scaling(
         + [setup.with_subsamples(k) for k in subsamples if k != setup.scene.subsamples]
     )
     total = len(variants) + 1
-    base = measure(setup)
+    base = bench_transport(setup, pos, repeats=max(repeats, 1), oracle=False, visibility=visibility)
     if progress is not None:
         progress(1, total)
     result = ScalingBench(
         setup=setup.name,
-        device=get_state().describe(),
-        visibility=TransportModel(setup, visibility=visibility).visibility,
-        base=base,
+        device=base.device,
+        visibility=base.visibility,
+        base=ScalingPoint(
+            base.wall_shape,
+            base.scene_shape,
+            base.subsamples,
+            base.m,
+            base.n,
+            base.l_samples,
+            base.build_s,
+            base.kernel_s,
+        ),
     )
     for i, s in enumerate(variants):
         result.points.append(measure(s))

@@ -308,6 +308,14 @@ def choose_lambda(
     return lams, np.stack(picks, axis=-1), infos
 
 
+def channel_lambdas(lam: float | Sequence[float]) -> list[float]:
+    """λ per colour channel from one value or three; InputError unless all are ≥ 0."""
+    values = [float(lam)] * 3 if np.ndim(lam) == 0 else [float(v) for v in lam]  # type: ignore[arg-type, union-attr]
+    if len(values) != 3 or any(not np.isfinite(v) or v < 0 for v in values):
+        raise InputError("lambda must be one or three non-negative numbers")
+    return values
+
+
 def reconstruct_scene(
     a: NDArray | NormalSystem,
     y: NDArray,
@@ -356,9 +364,7 @@ def reconstruct_scene(
         lams, g0, infos = choose_lambda(system, data, scene_shape, nonneg=nonneg)
         x0 = g0.reshape(-1, 3)
     else:
-        lams = [float(lam)] * 3 if np.ndim(lam) == 0 else [float(v) for v in lam]  # type: ignore[arg-type, union-attr]
-        if len(lams) != 3 or any(not np.isfinite(v) or v < 0 for v in lams):
-            raise InputError("lambda must be one or three non-negative numbers")
+        lams = channel_lambdas(lam)
         x0 = np.maximum(np.stack([system.least_squares(d)[0] for d in data], axis=1), 0.0)
     rhs = np.stack([d.rhs for d in data], axis=1)
     result = solve_tv_normal(

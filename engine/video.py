@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
-from periscope.engine.reconstruct import NormalSystem, reconstruct_scene
+from periscope.engine.reconstruct import NormalSystem, channel_lambdas, reconstruct_scene
 from periscope.engine.tv import solve_tv_normal
 
 
@@ -82,7 +82,7 @@ class FrameReconstructor:
             raise InputError(f"scene shape {scene_shape} does not match the system's N={system.n}")
         self.system = system
         self.scene_shape = (int(scene_shape[0]), int(scene_shape[1]))
-        self.lam: list[float] | None = None if lam is None else _three(lam)
+        self.lam: list[float] | None = None if lam is None else channel_lambdas(lam)
         self.max_iter = int(max_iter)
         self.tol = float(tol)
         self.warm_start = bool(warm_start)
@@ -139,13 +139,6 @@ class FrameReconstructor:
         self._dual = result.dual
         image = np.maximum(g * scales[None, :], 0.0).reshape(*self.scene_shape, 3)
         return image, FrameTiming(t1 - t0, time.perf_counter() - t1, result.iterations)
-
-
-def _three(lam: float | Sequence[float]) -> list[float]:
-    values = [float(lam)] * 3 if np.ndim(lam) == 0 else [float(v) for v in lam]  # type: ignore[arg-type, union-attr]
-    if len(values) != 3 or any(not np.isfinite(v) or v < 0 for v in values):
-        raise InputError("lambda must be one or three non-negative numbers")
-    return values
 
 
 @dataclass

@@ -271,6 +271,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         add(benches)
 
 
+def _count_bar(desc: str) -> tuple[Any, Callable[[int, int], None]]:
+    """A tqdm bar on stderr (off when not a terminal) and its ``progress(done, total)``."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=None, desc=desc, leave=False, disable=None)
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    return bar, progress
+
+
 def _machine() -> dict[str, Any]:
     return {
         "platform": platform.platform(),
@@ -281,7 +294,6 @@ def _machine() -> dict[str, Any]:
 
 
 def run_transport(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
 
     from periscope.engine.bench import bench_transport
 
@@ -318,11 +330,7 @@ def run_transport(args: argparse.Namespace) -> int:
     sys.stdout.flush()
 
     # The oracle takes minutes at full size: a bar on stderr (off when not a terminal).
-    bar = tqdm(total=None, desc="oracle", leave=False, disable=None)
-
-    def progress(done: int, total: int) -> None:
-        bar.total = total
-        bar.update(done - bar.n)
+    bar, progress = _count_bar("oracle")
 
     try:
         r = bench_transport(
@@ -760,8 +768,6 @@ def run_video(args: argparse.Namespace) -> int:
 
 
 def run_scaling(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from periscope.engine.bench import bench_scaling
 
     setup = setup_from_args(args)
@@ -770,11 +776,7 @@ def run_scaling(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         raise InputError(f"--repeats: expected at least 1, got {args.repeats}")
     apply_device(args)
-    bar = tqdm(total=None, desc="grids", leave=False, disable=None)
-
-    def progress(done: int, total: int) -> None:
-        bar.total = total
-        bar.update(done - bar.n)
+    bar, progress = _count_bar("grids")
 
     try:
         r = bench_scaling(
