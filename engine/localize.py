@@ -255,11 +255,8 @@ class _Scorer:
         """Scores (C, channels) of anchor positions (C, 3); −inf where invalid."""
         out = np.full((len(positions), self.d.shape[1]), -np.inf)
         ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
-        for start in range(0, len(ok), 16):
-            idx = ok[start : start + 16]
-            mats = self.model.matrices(positions[idx])
-            for i, a in zip(idx, mats, strict=True):
-                out[i] = self._score(a, kappa)
+        for i, a in zip(ok, self.model.iter_matrices(positions[ok]), strict=True):
+            out[i] = self._score(a, kappa)
         self.evaluations += len(ok)
         return out
 
@@ -475,10 +472,9 @@ class _Criterion(abc.ABC):
         """The misfit at each anchor position (C, 3); +inf where the occluder is invalid."""
         out = np.full(len(positions), np.inf)
         ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
-        for start in range(0, len(ok), 8):
-            idx = ok[start : start + 8]
-            for i, a in zip(idx, self.model.matrices(positions[idx]), strict=True):
-                out[i] = self._value(a)
+        # the device computes the next matrices while the host evaluates these
+        for i, a in zip(ok, self.model.iter_matrices(positions[ok]), strict=True):
+            out[i] = self._value(a)
         self.evaluations += len(ok)
         return out
 
@@ -518,7 +514,7 @@ class _TVFitCriterion(_Criterion):
         rhs = np.stack([d.rhs for d in data], axis=1)
         shape = self.setup.scene.shape
         result = solve_tv_normal(
-            system.gram,
+            system.gram.astype(np.float32),  # G·X in single precision, as in video
             rhs,
             np.full(len(data), self.lam),
             shape,
@@ -547,14 +543,18 @@ class _ResidualCriterion(_Criterion):
         rows, cols = setup.scene.shape
         g = gradient(np.eye(setup.scene.size).reshape(rows, cols, -1)).reshape(-1, rows * cols)
         self.penalty = mu * (g.T @ g)
+        # top eigenvector of the last Gram: successive positions are close,
+        # so each power iteration starts from the previous one's vector
+        self.top = np.ones(setup.scene.size)
 
     def _value(self, a: NDArray) -> float:
         b = background_model(a, self.setup.wall.shape, difference=self.difference)
         gram = gram_matrix(b)
-        s2 = largest_eigenvalue(gram)
+        s2 = largest_eigenvalue(gram, start=self.top, rtol=1e-9)
         h = (b.T @ self.d.astype(b.dtype)).astype(np.float64) / np.sqrt(s2)
         lhs = gram / s2 + self.penalty
-        sol = scipy.linalg.solve(lhs, h, assume_a="pos")
+        factor = scipy.linalg.cho_factor(lhs, overwrite_a=True, check_finite=False)
+        sol = scipy.linalg.cho_solve(factor, h, check_finite=False)
         fit = np.einsum("nc,nc->c", h, sol)
         return float(np.sum((self.dd - fit) / self.dd))
 

@@ -98,9 +98,16 @@ class BackgroundProjector(LinearOperator):
     def _rmatvec(self, y: NDArray) -> NDArray:
         return self._matvec(y)
 
-    def apply_rows(self, a: NDArray) -> NDArray:
-        """P applied to every column of a matrix: a − Q(Qᵀa), in ``a``'s precision."""
+    def apply_rows(self, a: NDArray, *, overwrite: bool = False) -> NDArray:
+        """P applied to every column of a matrix: a − Q(Qᵀa), in ``a``'s precision.
+
+        With ``overwrite`` the result is written into ``a`` (which must then
+        be a writable floating-point array) and returned.
+        """
         q = self.basis.astype(np.result_type(a.dtype, np.float32), copy=False)
+        if overwrite:
+            a -= q @ (q.T @ a)
+            return a
         return a - q @ (q.T @ a)
 
 

@@ -62,8 +62,8 @@ def background_model(a: NDArray, wall_shape: tuple[int, int], *, difference: boo
     """
     rows, cols = wall_shape
     if difference:
-        a = VerticalDifference(wall_shape).apply_rows(a)
-        rows -= 1
+        a = VerticalDifference(wall_shape).apply_rows(a)  # a new array: P may overwrite it
+        return BackgroundProjector((rows - 1, cols)).apply_rows(a, overwrite=True)
     return BackgroundProjector((rows, cols)).apply_rows(a)
 
 
@@ -168,31 +168,55 @@ def gram_matrix(b: NDArray) -> NDArray[np.float64]:
     A float32 ``b`` (the kernels' output precision) is multiplied in single
     precision (ssyrk, twice the rate of dsyrk) and the result returned in
     float64: the relative error of an entry is about √M·2⁻²⁴ (< 1e-5 for
-    M ≤ 16,000 wall pixels), far below the noise and the model error.
+    M ≤ 16,000 wall pixels), far below the noise and the model error. A
+    C-ordered ``b`` is passed to BLAS as its Fortran-ordered transpose (no
+    copy), and the upper triangle BLAS fills is mirrored in one pass.
     """
     import scipy.linalg.blas
 
-    if np.asarray(b).dtype == np.float32:
-        upper = scipy.linalg.blas.ssyrk(1.0, np.asfortranarray(b), trans=1).astype(np.float64)
+    b = np.asarray(b)
+    single = b.dtype == np.float32
+    syrk = scipy.linalg.blas.ssyrk if single else scipy.linalg.blas.dsyrk
+    if not single:
+        b = b.astype(np.float64, copy=False)
+    if b.flags.c_contiguous:
+        upper = syrk(1.0, b.T, trans=0)  # (bᵀ)(bᵀ)ᵀ, bᵀ Fortran-ordered
     else:
-        upper = scipy.linalg.blas.dsyrk(1.0, np.asfortranarray(b, dtype=np.float64), trans=1)
-    return np.triu(upper) + np.triu(upper, 1).T
+        upper = syrk(1.0, np.asfortranarray(b), trans=1)
+    # syrk writes the upper triangle into a zero-initialized output
+    gram = (upper + upper.T).astype(np.float64)
+    np.fill_diagonal(gram, np.diagonal(upper))
+    return gram
 
 
-def largest_eigenvalue(gram: NDArray, iterations: int = 30) -> float:
+def largest_eigenvalue(
+    gram: NDArray,
+    iterations: int = 30,
+    *,
+    start: NDArray | None = None,
+    rtol: float = 0.0,
+) -> float:
     """λ_max of a symmetric positive semi-definite matrix by power iteration.
 
     A few digits are enough where only the scale of a regularization
     depends on it; a full eigensolver costs O(N³), an iteration O(N²).
+    ``start`` (N,) is the starting vector (default: the row sums), updated
+    in place with the last iterate, so a sequence of nearby matrices can be
+    warm-started; the iteration stops early once the estimate changes by
+    less than ``rtol`` relatively.
     """
-    v = np.asarray(gram).sum(axis=1)
+    v = np.asarray(gram).sum(axis=1) if start is None else np.array(start, dtype=np.float64)
     lam = 0.0
     for _ in range(iterations):
         norm = float(np.linalg.norm(v))
         if norm == 0.0:
             return 1e-300
         v = gram @ (v / norm)
-        lam = norm
+        previous, lam = lam, norm
+        if rtol > 0 and abs(lam - previous) <= rtol * lam:
+            break
+    if start is not None:
+        start[...] = v / max(float(np.linalg.norm(v)), 1e-300)
     return max(float(np.linalg.norm(v)), lam, 1e-300)
 
 

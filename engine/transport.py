@@ -39,7 +39,7 @@ rest.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 import pyopencl as cl
@@ -224,19 +224,51 @@ class TransportModel:
         per_launch = max(1, MAX_LAUNCH_BYTES // (4 * m * n))
         for start in range(0, pos.shape[0], per_launch):
             stop = min(start + per_launch, pos.shape[0])
-            self._launch(pos[start:stop], out[start:stop])
+            self.enqueue(pos[start:stop], out=out[start:stop]).result()
             if progress is not None:
                 progress(stop, pos.shape[0])
         return out
+
+    def iter_matrices(
+        self, positions: Sequence[Sequence[float]] | NDArray, *, chunk: int = 2
+    ) -> Iterator[NDArray[np.float32]]:
+        """A for each position in turn, the next ``chunk`` computed while the caller works.
+
+        The device (on PoCL: its worker threads) computes chunk k + 1 while
+        the caller's code, typically single-threaded linear algebra on the
+        matrices of chunk k, runs on the host thread; the matrices are
+        the same as :meth:`matrices` gives, in the same order. Each yielded
+        array is a view of that chunk's buffer, valid until the generator
+        is advanced ``chunk`` more times.
+        """
+        pos = np.atleast_2d(np.asarray(positions, dtype=np.float64))
+        chunk = max(1, int(chunk))
+        jobs = [pos[s : s + chunk] for s in range(0, pos.shape[0], chunk)]
+        pending = self.enqueue(jobs[0]) if jobs else None
+        for k in range(len(jobs)):
+            assert pending is not None
+            mats = pending.result()
+            pending = self.enqueue(jobs[k + 1]) if k + 1 < len(jobs) else None
+            yield from mats
 
     def matrix(self, position: Sequence[float] | NDArray) -> NDArray[np.float32]:
         """A(p_o) for one anchor position, shape (M, N), float32."""
         return self.matrices(np.asarray(position, dtype=np.float64)[None, :])[0]
 
-    def _launch(self, positions: NDArray[np.float64], out: NDArray[np.float32]) -> None:
+    def enqueue(
+        self, positions: NDArray[np.float64], *, out: NDArray[np.float32] | None = None
+    ) -> PendingMatrices:
+        """Start computing A for ``positions`` (C, 3) without waiting for it.
+
+        Returns a :class:`PendingMatrices`; its ``result()`` waits and gives
+        ``out`` (a new (C, M, N) float32 array by default).
+        """
         state = self._state
         m, n = self.shape
+        positions = np.atleast_2d(np.asarray(positions, dtype=np.float64))
         c = positions.shape[0]
+        if out is None:
+            out = np.empty((c, m, n), dtype=np.float32)
         tris = cl.Buffer(
             state.context,
             cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
@@ -261,8 +293,25 @@ class TransportModel:
             result,
         )
         cl.enqueue_nd_range_kernel(state.queue, self._kernel, (n, m, c), None)
-        cl.enqueue_copy(state.queue, out, result)
-        state.queue.finish()
+        event = cl.enqueue_copy(state.queue, out, result, is_blocking=False)
+        state.queue.flush()
+        return PendingMatrices(out, event, (tris, result))
+
+
+class PendingMatrices:
+    """Transport matrices being computed on the device (:meth:`TransportModel.enqueue`)."""
+
+    def __init__(self, out: NDArray[np.float32], event: cl.Event, buffers: tuple) -> None:
+        self._out = out
+        self._event: cl.Event | None = event
+        self._buffers: tuple | None = buffers  # kept alive until the copy is done
+
+    def result(self) -> NDArray[np.float32]:
+        """Wait for the device and return the matrices, (C, M, N) float32."""
+        if self._event is not None:
+            self._event.wait()
+            self._event, self._buffers = None, None
+        return self._out
 
 
 def compute_transport(

@@ -18,6 +18,8 @@ from periscope.engine.errors import InputError
 from periscope.engine.operators import total_variation
 from periscope.engine.reconstruct import (
     NormalSystem,
+    gram_matrix,
+    largest_eigenvalue,
     reconstruct_scene,
     to_display,
 )
@@ -138,6 +140,35 @@ def test_tv_without_regularization_is_least_squares_and_nnls() -> None:
     reference, _ = nnls(b, d)
     assert np.any(reference == 0.0), "the test problem should have active bounds"
     np.testing.assert_allclose(bounded.images.ravel(), reference, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("layout", ["C", "F", "strided"])
+def test_gram_matrix_is_the_symmetric_product(dtype: type, layout: str) -> None:
+    rng = np.random.default_rng(11)
+    b = rng.standard_normal((300, 40)).astype(dtype)
+    b = {"C": b, "F": np.asfortranarray(b), "strided": b[::2, ::2]}[layout]
+    gram = gram_matrix(b)
+    reference = b.astype(np.float64).T @ b.astype(np.float64)
+    assert gram.dtype == np.float64 and gram.shape == reference.shape
+    np.testing.assert_array_equal(gram, gram.T)
+    tol = 1e-5 if dtype == np.float32 else 1e-12
+    np.testing.assert_allclose(gram, reference, rtol=0, atol=tol * np.abs(reference).max())
+
+
+def test_largest_eigenvalue_warm_start_agrees_with_eigh() -> None:
+    rng = np.random.default_rng(12)
+    b = rng.standard_normal((200, 30))
+    gram = b.T @ b
+    exact = float(np.linalg.eigvalsh(gram)[-1])
+    assert largest_eigenvalue(gram, 300) == pytest.approx(exact, rel=1e-8)
+    start = np.ones(30)
+    cold = largest_eigenvalue(gram, 300, start=start, rtol=1e-12)
+    assert cold == pytest.approx(exact, rel=1e-8)
+    # a nearby matrix, warm-started from the last vector, converges in a few steps
+    near = gram + 1e-3 * np.diag(rng.random(30))
+    warm = largest_eigenvalue(near, 6, start=start)
+    assert warm == pytest.approx(float(np.linalg.eigvalsh(near)[-1]), rel=1e-6)
 
 
 def test_tv_batched_columns_equal_separate_solves() -> None:
