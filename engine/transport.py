@@ -90,6 +90,33 @@ def projection_coefficients(triangles: NDArray[np.float64], distance: float) -> 
     return np.stack([s * triangles[..., 0], s * triangles[..., 2], 1.0 - s], axis=-1)
 
 
+#: Triangles per culling chunk (``CHUNK`` in kernels/transport.cl).
+TRIANGLE_CHUNK = 8
+
+
+def chunk_bounds(triangles: NDArray[np.float64], distance: float) -> NDArray:
+    """Bounding boxes of each chunk of triangles and of them all, as the ray kernel takes them.
+
+    For chunk k (triangles k·8 … k·8 + 7) and, last, for all triangles, the
+    axis-aligned box [x0, x1] × [y0, y1] × [z0, z1] of their vertices as
+    (s0·x0, s0·x1, s0·z0, s0·z1, 1 − s0, s1·x0, s1·x1, s1·z0, s1·z1, 1 − s1)
+    with s_i = D / (D − y_i): the box's projection from a wall point is
+    spanned by its four (x, y) corners. Shape (⌈T / 8⌉ + 1, 10).
+    """
+    t = triangles.shape[0]
+    groups = [triangles[k : k + TRIANGLE_CHUNK] for k in range(0, t, TRIANGLE_CHUNK)]
+    rows = []
+    for g in [*groups, triangles]:
+        v = g.reshape(-1, 3)
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        row = []
+        for y in (lo[1], hi[1]):
+            s = distance / (distance - y)
+            row += [s * lo[0], s * hi[0], s * lo[2], s * hi[2], 1.0 - s]
+        rows.append(row)
+    return np.asarray(rows, dtype=np.float64)
+
+
 def rectangle_coefficients(rects: NDArray[np.float64], distance: float) -> NDArray:
     """Per rectangle (s·x0, s·x1, s·z0, s·z1, 1 − s) with s = D / (D − y), shape (R, 5).
 
@@ -199,6 +226,12 @@ class TransportModel:
             proj = [projection_coefficients(occ.triangles(p), d) for p in positions]
         return np.ascontiguousarray(np.stack(proj), dtype=self._real)
 
+    def _bounds(self, positions: NDArray[np.float64]) -> NDArray:
+        """Per candidate: the ray kernel's culling boxes (:func:`chunk_bounds`)."""
+        d, occ = self.setup.wall.distance, self.setup.occluder
+        boxes = [chunk_bounds(occ.triangles(p), d) for p in positions]
+        return np.ascontiguousarray(np.stack(boxes), dtype=self._real)
+
     def matrices(
         self,
         positions: Sequence[Sequence[float]] | NDArray,
@@ -274,6 +307,15 @@ class TransportModel:
             cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
             hostbuf=self._primitives(positions),
         )
+        culling: list[cl.Buffer] = []
+        if self.visibility == "rays":
+            culling.append(
+                cl.Buffer(
+                    state.context,
+                    cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                    hostbuf=self._bounds(positions),
+                )
+            )
         result = cl.Buffer(state.context, cl.mem_flags.WRITE_ONLY, size=out.nbytes)
         scene, wall = self.setup.scene, self.setup.wall
         r = self._real
@@ -289,13 +331,14 @@ class TransportModel:
             self._scale,
             *self._static,
             tris,
+            *culling,
             self._unoccluded,
             result,
         )
         cl.enqueue_nd_range_kernel(state.queue, self._kernel, (n, m, c), None)
         event = cl.enqueue_copy(state.queue, out, result, is_blocking=False)
         state.queue.flush()
-        return PendingMatrices(out, event, (tris, result))
+        return PendingMatrices(out, event, (tris, *culling, result))
 
 
 class PendingMatrices:

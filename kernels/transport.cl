@@ -28,6 +28,14 @@
  * coordinates relative to the patch centre, so that classification agrees
  * with a float64 ray-triangle test except within ~1e-12 m of an edge.
  *
+ * Culling.  Triangles come in chunks of CHUNK; the host also passes the
+ * axis-aligned bounding box of each chunk and of the whole occluder.  A box
+ * [x0, x1] x [y0, y1] x [z0, z1] projects from W into the rectangle spanned
+ * by its four (x, y) corners (x' = W_x + s(y) (x - W_x) is monotone in x and
+ * in y), so one test per box, with a margin of BOX_MARGIN metres, skips
+ * every triangle that cannot reach the patch; it only decides which
+ * triangles are tested, never the result.
+ *
  * Fast path.  When no triangle's projection reaches the patch's bounding box
  * (most (m, n) pairs: the shadow covers a small part of the wall) every
  * sample is visible and the entry is the occluder-independent sum that the
@@ -43,6 +51,10 @@
  *   mu_h    [wall_cols][scene_cols*S] float  horizontal fall-off per sample column
  *   mu_v    [wall_rows][scene_rows*S] float  vertical fall-off per sample row
  *   proj    [C][n_tris][3][3]        geom_t  (s x, s z, 1 - s) per vertex
+ *   bounds  [C][n_chunks + 1][10]    geom_t  per chunk of CHUNK triangles, then
+ *                                            the whole occluder: (s0 x0, s0 x1,
+ *                                            s0 z0, s0 z1, 1 - s0, s1 x0, s1 x1,
+ *                                            s1 z0, s1 z1, 1 - s1), s0, s1 of y0, y1
  *   unoccluded [M][N]                float   the sum without visibility
  *                                            (transport_unoccluded.cl)
  * Scalars: distance D, half patch extents (half_w, half_h), scale = D^2 W H / L.
@@ -61,6 +73,20 @@ typedef float geom_t;
 #define L_SAMPLES (S * S)
 #define MASK_WORDS ((L_SAMPLES + 31) / 32)
 #define CHUNK 8
+#define BOX_MARGIN ((geom_t)1e-6)
+
+/* 1 when the projection of box b from wall point (wx, wz) cannot reach the
+ * patch [cx - hw, cx + hw] x [cz - hh, cz + hh] */
+static int box_misses(__global const geom_t *b, const geom_t wx, const geom_t wz,
+                      const geom_t cx, const geom_t cz, const geom_t hw, const geom_t hh)
+{
+    const geom_t xlo = fmin(b[0] + b[4] * wx, b[5] + b[9] * wx) - cx;
+    const geom_t xhi = fmax(b[1] + b[4] * wx, b[6] + b[9] * wx) - cx;
+    const geom_t zlo = fmin(b[2] + b[4] * wz, b[7] + b[9] * wz) - cz;
+    const geom_t zhi = fmax(b[3] + b[4] * wz, b[8] + b[9] * wz) - cz;
+    return xhi < -hw - BOX_MARGIN || xlo > hw + BOX_MARGIN || zhi < -hh - BOX_MARGIN ||
+           zlo > hh + BOX_MARGIN;
+}
 
 __kernel void transport(const int wall_cols, const int scene_cols, const int n_tris,
                         const geom_t distance, const geom_t half_w, const geom_t half_h,
@@ -69,7 +95,8 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
                         __global const geom_t *patch_x, __global const geom_t *patch_z,
                         __global const geom_t *offset_x, __global const geom_t *offset_z,
                         __global const float *mu_h, __global const float *mu_v,
-                        __global const geom_t *proj, __global const float *unoccluded,
+                        __global const geom_t *proj, __global const geom_t *bounds,
+                        __global const float *unoccluded,
                         __global float *out)
 {
     const int n = get_global_id(0);
@@ -88,8 +115,13 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
         shadow[i] = 0u;
 
     __global const geom_t *tri = proj + (size_t)c * n_tris * 9;
+    const int n_chunks = (n_tris + CHUNK - 1) / CHUNK;
+    __global const geom_t *box = bounds + (size_t)c * (n_chunks + 1) * 10;
     int touched = 0;
-    for (int t0 = 0; t0 < n_tris; t0 += CHUNK) {
+    const int whole_misses = box_misses(box + n_chunks * 10, wx, wz, cx, cz, half_w, half_h);
+    for (int t0 = 0; t0 < (whole_misses ? 0 : n_tris); t0 += CHUNK) {
+        if (box_misses(box + (t0 / CHUNK) * 10, wx, wz, cx, cz, half_w, half_h))
+            continue;
         /* edge functions e(p) = e0 + ex * pz - ez * px, >= 0 inside */
         geom_t e0[CHUNK][3], ex[CHUNK][3], ez[CHUNK][3];
         int k = 0;
