@@ -90,18 +90,18 @@ def projection_coefficients(triangles: NDArray[np.float64], distance: float) -> 
     return np.stack([s * triangles[..., 0], s * triangles[..., 2], 1.0 - s], axis=-1)
 
 
-#: Triangles per culling chunk (``CHUNK`` in kernels/transport.cl).
-TRIANGLE_CHUNK = 8
+#: Triangles per culling box (``BOX_GROUP`` in kernels/transport.cl).
+TRIANGLE_CHUNK = 4
 
 
 def chunk_bounds(triangles: NDArray[np.float64], distance: float) -> NDArray:
     """Bounding boxes of each chunk of triangles and of them all, as the ray kernel takes them.
 
-    For chunk k (triangles k·8 … k·8 + 7) and, last, for all triangles, the
+    For chunk k (triangles 4k … 4k + 3) and, last, for all triangles, the
     axis-aligned box [x0, x1] × [y0, y1] × [z0, z1] of their vertices as
     (s0·x0, s0·x1, s0·z0, s0·z1, 1 − s0, s1·x0, s1·x1, s1·z0, s1·z1, 1 − s1)
     with s_i = D / (D − y_i): the box's projection from a wall point is
-    spanned by its four (x, y) corners. Shape (⌈T / 8⌉ + 1, 10).
+    spanned by its four (x, y) corners. Shape (⌈T / 4⌉ + 1, 10).
     """
     t = triangles.shape[0]
     groups = [triangles[k : k + TRIANGLE_CHUNK] for k in range(0, t, TRIANGLE_CHUNK)]

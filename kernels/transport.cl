@@ -28,8 +28,8 @@
  * coordinates relative to the patch centre, so that classification agrees
  * with a float64 ray-triangle test except within ~1e-12 m of an edge.
  *
- * Culling.  Triangles come in chunks of CHUNK; the host also passes the
- * axis-aligned bounding box of each chunk and of the whole occluder.  A box
+ * Culling.  The host passes the axis-aligned bounding box of each group of
+ * BOX_GROUP triangles and of the whole occluder.  A box
  * [x0, x1] x [y0, y1] x [z0, z1] projects from W into the rectangle spanned
  * by its four (x, y) corners (x' = W_x + s(y) (x - W_x) is monotone in x and
  * in y), so one test per box, with a margin of BOX_MARGIN metres, skips
@@ -51,7 +51,7 @@
  *   mu_h    [wall_cols][scene_cols*S] float  horizontal fall-off per sample column
  *   mu_v    [wall_rows][scene_rows*S] float  vertical fall-off per sample row
  *   proj    [C][n_tris][3][3]        geom_t  (s x, s z, 1 - s) per vertex
- *   bounds  [C][n_chunks + 1][10]    geom_t  per chunk of CHUNK triangles, then
+ *   bounds  [C][n_groups + 1][10]    geom_t  per group of BOX_GROUP triangles, then
  *                                            the whole occluder: (s0 x0, s0 x1,
  *                                            s0 z0, s0 z1, 1 - s0, s1 x0, s1 x1,
  *                                            s1 z0, s1 z1, 1 - s1), s0, s1 of y0, y1
@@ -72,7 +72,8 @@ typedef float geom_t;
 
 #define L_SAMPLES (S * S)
 #define MASK_WORDS ((L_SAMPLES + 31) / 32)
-#define CHUNK 8
+#define CHUNK 8     /* triangles whose edge functions are held at once */
+#define BOX_GROUP 4 /* triangles per culling box; divides CHUNK */
 #define BOX_MARGIN ((geom_t)1e-6)
 
 /* 1 when the projection of box b from wall point (wx, wz) cannot reach the
@@ -115,18 +116,21 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
         shadow[i] = 0u;
 
     __global const geom_t *tri = proj + (size_t)c * n_tris * 9;
-    const int n_chunks = (n_tris + CHUNK - 1) / CHUNK;
-    __global const geom_t *box = bounds + (size_t)c * (n_chunks + 1) * 10;
+    const int n_groups = (n_tris + BOX_GROUP - 1) / BOX_GROUP;
+    __global const geom_t *box = bounds + (size_t)c * (n_groups + 1) * 10;
     int touched = 0;
-    const int whole_misses = box_misses(box + n_chunks * 10, wx, wz, cx, cz, half_w, half_h);
+    const int whole_misses = box_misses(box + n_groups * 10, wx, wz, cx, cz, half_w, half_h);
     for (int t0 = 0; t0 < (whole_misses ? 0 : n_tris); t0 += CHUNK) {
-        if (box_misses(box + (t0 / CHUNK) * 10, wx, wz, cx, cz, half_w, half_h))
-            continue;
         /* edge functions e(p) = e0 + ex * pz - ez * px, >= 0 inside */
         geom_t e0[CHUNK][3], ex[CHUNK][3], ez[CHUNK][3];
         int k = 0;
         const int t1 = min(t0 + CHUNK, n_tris);
         for (int t = t0; t < t1; ++t) {
+            if (t % BOX_GROUP == 0 &&
+                box_misses(box + (t / BOX_GROUP) * 10, wx, wz, cx, cz, half_w, half_h)) {
+                t += BOX_GROUP - 1; /* the loop's ++t moves to the next group */
+                continue;
+            }
             __global const geom_t *p = tri + t * 9;
             geom_t qx[3], qz[3];
             for (int v = 0; v < 3; ++v) {

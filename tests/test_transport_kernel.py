@@ -114,13 +114,13 @@ def test_chunk_boxes_contain_every_projected_triangle(seed: int) -> None:
     d = 1.03
     tris = random_mesh(rng, 21, 0.1) + np.array([0.3, 0.5, 0.2])
     boxes = chunk_bounds(tris, d)
-    assert boxes.shape == (4, 10)  # 3 chunks of 8 triangles, then all of them
+    assert boxes.shape == (7, 10)  # 6 groups of 4 triangles, then all of them
     coef = projection_coefficients(tris, d)
     for wx, wz in rng.uniform(-0.5, 1.5, size=(50, 2)):
         px = coef[..., 0] + coef[..., 2] * wx  # projected vertices (T, 3)
         pz = coef[..., 1] + coef[..., 2] * wz
         for k, b in enumerate(boxes):
-            sel = slice(8 * k, 8 * k + 8) if k < len(boxes) - 1 else slice(None)
+            sel = slice(4 * k, 4 * k + 4) if k < len(boxes) - 1 else slice(None)
             xlo = min(b[0] + b[4] * wx, b[5] + b[9] * wx)
             xhi = max(b[1] + b[4] * wx, b[6] + b[9] * wx)
             zlo = min(b[2] + b[4] * wz, b[7] + b[9] * wz)
