@@ -58,6 +58,19 @@ def test_preset_occluder_geometry() -> None:
     np.testing.assert_allclose(stand.max(0), (0.5085 + 0.0035, 0.570, 0.204))
 
 
+def test_example_chair_setup_loads() -> None:
+    """examples/chair: the nature2019 grids with the 32-triangle chair mesh (8 × 8 × 24 cm)."""
+    path = Path(__file__).resolve().parents[1] / "examples" / "chair" / "chair.toml"
+    setup = load_setup(str(path))
+    reference = load_setup("nature2019")
+    assert setup.occluder.triangle_count == 32 and not setup.occluder.is_flat_plate
+    assert setup.wall == reference.wall and setup.scene == reference.scene
+    tris = setup.occluder.triangles(np.zeros(3))
+    extent = tris.reshape(-1, 3).max(axis=0) - tris.reshape(-1, 3).min(axis=0)
+    np.testing.assert_allclose(extent, [0.08, 0.08, 0.24], atol=1e-9)
+    assert setup.occluder.position == pytest.approx((0.47, 0.53, 0.08))
+
+
 def test_small_toml_loads() -> None:
     s = load_setup_text(SMALL_TOML)
     assert s.wall.shape == (16, 20) and s.scene.shape == (6, 7) and s.scene.subsamples == 3

@@ -117,7 +117,7 @@ def _add_common_job_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="a fast look, not the reported figures: 63 x 63 wall grid and 10 instead of 30 "
+        help="a fast look, not the reported figures: 63 x 63 wall grid and 10 instead of 15 "
         "points per refinement axis of the search",
     )
     p.add_argument("--json", type=Path, metavar="OUT", help="also write the figures as JSON")
