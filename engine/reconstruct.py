@@ -32,8 +32,9 @@ sweep. The L-curve corner and quasi-optimality were tried on the same data
 and picked λ 1–2 decades off; Mallows' C_p and generalized cross-validation,
 with the degrees of freedom of the TV solution estimated by a Monte-Carlo
 divergence (one perturbed solve per λ), picked λ 3–10× too large on the
-eight full-size captures (1.1–4.6 dB below the best of the sweep). The value of α that would have given the best PSNR
-differs between scenes (0.23 for letters to 0.36 for blobs at full size),
+eight full-size captures (1.1–4.6 dB below the best of the sweep). The α
+that would have given the best PSNR differs between scenes (0.23 for
+letters to 0.36 for blobs at full size),
 so a single α cannot be within 1 dB of the best everywhere: with α = 0.3 the
 gap is 0.0–0.9 dB on bars, letters and mushroom at 1e6 and letters at 1e5,
 and 1.6–8 dB on blobs and at 1e5 on bars and mushroom (smooth or noisy
