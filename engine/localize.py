@@ -120,10 +120,11 @@ class SearchSchedule:
         depths are coarser; hence the re-scan.
     valley_fine_step, valley_fine_span, valley_fine_rounds :
         The re-scan on the setup's scene grid around the scan's lowest point:
-        depth step and half-width (m; span 0 skips it) and the (x, z) rounds
-        (two, to 2.5 mm: stage 3 refines further; a third round to 0.8 mm
-        cost 70 evaluations per job and moved no full-size estimate by more
-        than 0.01 cm).
+        depth step and half-width (m; span 0 skips it) and the (x, z) rounds.
+        The third round (to 0.8 mm, 70 evaluations per job) moves no
+        full-size plate estimate by more than 0.01 cm, but without it the
+        chair (examples/chair) lands 0.64 cm off instead of 0.34 cm and its
+        reconstruction loses 9.7 dB.
     polish_rounds : sequence of ((span_x, span_y, span_z), points, order)
         Coordinate rounds of R after the valley: half-widths (m), points per
         axis (odd), axis order. None by default: on scenes drawn on the
@@ -168,7 +169,7 @@ class SearchSchedule:
     valley_subsamples: int | None = 2
     valley_fine_step: float = 0.01
     valley_fine_span: float = 0.03
-    valley_fine_rounds: tuple[tuple[float, int], ...] = ((0.008, 5), (0.0025, 5))
+    valley_fine_rounds: tuple[tuple[float, int], ...] = ((0.008, 5), (0.0025, 5), (0.0008, 5))
     polish_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = ()
     polish_wall_shape: tuple[int, int] | None = (63, 63)
     polish_subsamples: int | None = 4
