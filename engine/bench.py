@@ -343,8 +343,10 @@ def bench_scaling(
         raise InputError("the setup has no [occluder] position")
     pos = setup.occluder.position
 
-    def measure(s: Setup) -> ScalingPoint:
-        r = bench_transport(s, pos, repeats=max(repeats, 1), oracle=False, visibility=visibility)
+    def measure(s: Setup) -> TransportBench:
+        return bench_transport(s, pos, repeats=max(repeats, 1), oracle=False, visibility=visibility)
+
+    def point(r: TransportBench) -> ScalingPoint:
         return ScalingPoint(
             r.wall_shape, r.scene_shape, r.subsamples, r.m, r.n, r.l_samples, r.build_s, r.kernel_s
         )
@@ -355,26 +357,14 @@ def bench_scaling(
         + [setup.with_subsamples(k) for k in subsamples if k != setup.scene.subsamples]
     )
     total = len(variants) + 1
-    base = bench_transport(setup, pos, repeats=max(repeats, 1), oracle=False, visibility=visibility)
+    base = measure(setup)
     if progress is not None:
         progress(1, total)
     result = ScalingBench(
-        setup=setup.name,
-        device=base.device,
-        visibility=base.visibility,
-        base=ScalingPoint(
-            base.wall_shape,
-            base.scene_shape,
-            base.subsamples,
-            base.m,
-            base.n,
-            base.l_samples,
-            base.build_s,
-            base.kernel_s,
-        ),
+        setup=setup.name, device=base.device, visibility=base.visibility, base=point(base)
     )
     for i, s in enumerate(variants):
-        result.points.append(measure(s))
+        result.points.append(point(measure(s)))
         if progress is not None:
             progress(i + 2, total)
     result.peak_rss_bytes = peak_rss_bytes()

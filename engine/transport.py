@@ -91,20 +91,20 @@ def projection_coefficients(triangles: NDArray[np.float64], distance: float) -> 
 
 
 #: Triangles per culling box (``BOX_GROUP`` in kernels/transport.cl).
-TRIANGLE_CHUNK = 4
+BOX_GROUP = 4
 
 
-def chunk_bounds(triangles: NDArray[np.float64], distance: float) -> NDArray:
-    """Bounding boxes of each chunk of triangles and of them all, as the ray kernel takes them.
+def group_bounds(triangles: NDArray[np.float64], distance: float) -> NDArray:
+    """Bounding boxes of each group of triangles and of them all, as the ray kernel takes them.
 
-    For chunk k (triangles 4k … 4k + 3) and, last, for all triangles, the
+    For group k (triangles 4k … 4k + 3) and, last, for all triangles, the
     axis-aligned box [x0, x1] × [y0, y1] × [z0, z1] of their vertices as
     (s0·x0, s0·x1, s0·z0, s0·z1, 1 − s0, s1·x0, s1·x1, s1·z0, s1·z1, 1 − s1)
     with s_i = D / (D − y_i): the box's projection from a wall point is
     spanned by its four (x, y) corners. Shape (⌈T / 4⌉ + 1, 10).
     """
     t = triangles.shape[0]
-    groups = [triangles[k : k + TRIANGLE_CHUNK] for k in range(0, t, TRIANGLE_CHUNK)]
+    groups = [triangles[k : k + BOX_GROUP] for k in range(0, t, BOX_GROUP)]
     rows = []
     for g in [*groups, triangles]:
         v = g.reshape(-1, 3)
@@ -216,21 +216,26 @@ class TransportModel:
         """(M, N): wall pixels × scene pixels."""
         return (self.setup.wall.size, self.setup.scene.size)
 
-    def _primitives(self, positions: NDArray[np.float64]) -> NDArray:
-        """Per candidate: projected triangles (rays) or rectangles (area)."""
+    def _primitives(self, positions: NDArray[np.float64]) -> list[NDArray]:
+        """Per candidate, what the kernel takes of the occluder, as device arrays.
+
+        Area kernel: the projected rectangles. Ray kernel: the projected
+        triangles, then the culling boxes (:func:`group_bounds`), both from
+        one evaluation of the triangles per candidate.
+        """
         d = self.setup.wall.distance
         occ = self.setup.occluder
-        if self.visibility == "area":
-            proj = [rectangle_coefficients(occ.rectangles(p), d) for p in positions]
-        else:
-            proj = [projection_coefficients(occ.triangles(p), d) for p in positions]
-        return np.ascontiguousarray(np.stack(proj), dtype=self._real)
 
-    def _bounds(self, positions: NDArray[np.float64]) -> NDArray:
-        """Per candidate: the ray kernel's culling boxes (:func:`chunk_bounds`)."""
-        d, occ = self.setup.wall.distance, self.setup.occluder
-        boxes = [chunk_bounds(occ.triangles(p), d) for p in positions]
-        return np.ascontiguousarray(np.stack(boxes), dtype=self._real)
+        def stack(arrays: list[NDArray]) -> NDArray:
+            return np.ascontiguousarray(np.stack(arrays), dtype=self._real)
+
+        if self.visibility == "area":
+            return [stack([rectangle_coefficients(occ.rectangles(p), d) for p in positions])]
+        tris = [occ.triangles(p) for p in positions]
+        return [
+            stack([projection_coefficients(t, d) for t in tris]),
+            stack([group_bounds(t, d) for t in tris]),
+        ]
 
     def matrices(
         self,
@@ -302,20 +307,10 @@ class TransportModel:
         c = positions.shape[0]
         if out is None:
             out = np.empty((c, m, n), dtype=np.float32)
-        tris = cl.Buffer(
-            state.context,
-            cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-            hostbuf=self._primitives(positions),
-        )
-        culling: list[cl.Buffer] = []
-        if self.visibility == "rays":
-            culling.append(
-                cl.Buffer(
-                    state.context,
-                    cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                    hostbuf=self._bounds(positions),
-                )
-            )
+        primitives = [
+            cl.Buffer(state.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a)
+            for a in self._primitives(positions)
+        ]
         result = cl.Buffer(state.context, cl.mem_flags.WRITE_ONLY, size=out.nbytes)
         scene, wall = self.setup.scene, self.setup.wall
         r = self._real
@@ -330,15 +325,14 @@ class TransportModel:
             r(0.5 * scene.patch_height / cells),
             self._scale,
             *self._static,
-            tris,
-            *culling,
+            *primitives,
             self._unoccluded,
             result,
         )
         cl.enqueue_nd_range_kernel(state.queue, self._kernel, (n, m, c), None)
         event = cl.enqueue_copy(state.queue, out, result, is_blocking=False)
         state.queue.flush()
-        return PendingMatrices(out, event, (tris, *culling, result))
+        return PendingMatrices(out, event, (*primitives, result))
 
 
 class PendingMatrices:

@@ -25,7 +25,7 @@ from periscope.engine import transport as transport_module
 from periscope.engine.geometry import OccluderPart
 from periscope.engine.oracle import oracle_area_transport, oracle_transport
 from periscope.engine.setup import SceneGrid, Setup, WallGrid
-from periscope.engine.transport import TransportModel, chunk_bounds, projection_coefficients
+from periscope.engine.transport import TransportModel, group_bounds, projection_coefficients
 
 TOL = 1e-4
 
@@ -107,13 +107,13 @@ def test_random_boxes(seed: int) -> None:
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_chunk_boxes_contain_every_projected_triangle(seed: int) -> None:
-    """The ray kernel skips a chunk when its box's projection misses the patch;
+def test_culling_boxes_contain_every_projected_triangle(seed: int) -> None:
+    """The ray kernel skips a group when its box's projection misses the patch;
     that must never skip a triangle whose own projection reaches it."""
     rng = np.random.default_rng(seed)
     d = 1.03
     tris = random_mesh(rng, 21, 0.1) + np.array([0.3, 0.5, 0.2])
-    boxes = chunk_bounds(tris, d)
+    boxes = group_bounds(tris, d)
     assert boxes.shape == (7, 10)  # 6 groups of 4 triangles, then all of them
     coef = projection_coefficients(tris, d)
     for wx, wz in rng.uniform(-0.5, 1.5, size=(50, 2)):

@@ -271,6 +271,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         add(benches)
 
 
+#: The paper's time to localize (18 min) and reconstruct (48 s), seconds.
+PUBLISHED_JOB_S = 18 * 60 + 48
+
+
 def _count_bar(desc: str) -> tuple[Any, Callable[[int, int], None]]:
     """A tqdm bar on stderr (off when not a terminal) and its ``progress(done, total)``."""
     from tqdm import tqdm
@@ -623,10 +627,6 @@ def run_pipeline(args: argparse.Namespace) -> int:
         )
     _write_json(args.json, r.to_dict())
     return 0
-
-
-#: The paper's time to localize (18 min) and reconstruct (48 s), seconds.
-PUBLISHED_JOB_S = 18 * 60 + 48
 
 
 def run_mismatch(args: argparse.Namespace) -> int:
