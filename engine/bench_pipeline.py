@@ -13,6 +13,9 @@ and photon noise (no inverse crime) and inverted with the nominal setup:
   the estimate lands, how far it moves from the no-mismatch estimate and
   from the truth (cm, per axis), and the reconstruction's PSNR.
 
+Scenes are drawn at ``SCENE_OVERSAMPLE`` × the scene grid (2 × 2 pixels of
+their own per reconstruction patch) and rendered with the simulator's finer
+model; PSNR and SSIM compare with their area average on the scene grid.
 Every case runs :func:`periscope.engine.pipeline.run_job` with the default
 search, exactly as ``periscope run`` does. PSNR and SSIM are
 :func:`periscope.engine.report.psnr` / :func:`~periscope.engine.report.ssim`
@@ -41,7 +44,12 @@ from periscope.engine.reconstruct import NormalSystem, reconstruct_scene
 from periscope.engine.report import psnr, ssim
 from periscope.engine.scenes import BUILTIN_SCENES, builtin_scene
 from periscope.engine.setup import Setup
-from periscope.engine.simulate import CaptureModel, fine_transport
+from periscope.engine.simulate import (
+    CaptureModel,
+    fine_transport,
+    oversampled_shape,
+    reference_scene,
+)
 from periscope.engine.transport import TransportModel
 
 #: λ values of the benchmark's sweep: the automatic rule's grid
@@ -406,7 +414,8 @@ def bench_pipeline(
     )
     report("fine transport", 0.0)
     t0 = time.perf_counter()
-    a_fine = fine_transport(setup, truth_pos, base)
+    fine_shape = oversampled_shape(setup)
+    a_fine = fine_transport(setup, truth_pos, base, scene_shape=fine_shape)
     bench.fine_transport_s = time.perf_counter() - t0
     true_rec = _TruePosition(setup, truth_pos)
     bench.true_system_s = true_rec.build_s
@@ -417,11 +426,12 @@ def bench_pipeline(
         def stage(name: str, fraction: float, k: int = k, label: str = label) -> None:
             report(f"{label} {name}", (k + min(max(fraction, 0.0), 1.0)) / len(cases))
 
-        truth = builtin_scene(scene_name, setup.scene.shape)
+        drawn = builtin_scene(scene_name, fine_shape)
+        truth = reference_scene(drawn, setup)
         model = dataclasses.replace(base, photons=n_photons, ambient=ambient)
         t0 = time.perf_counter()
         y = simulate_mismatched(
-            setup, truth, truth_pos, "none", model=model, seed=seed, transport=a_fine
+            setup, drawn, truth_pos, "none", model=model, seed=seed, transport=a_fine
         ).astype(np.float64)
         timings = {"simulate": time.perf_counter() - t0}
         run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.9 * job_fraction(s, f)))
@@ -640,7 +650,9 @@ def bench_mismatch(
     base = capture or CaptureModel()
     model = dataclasses.replace(base, photons=float(photons), ambient=float(ambient))
     report = progress or (lambda label, fraction: None)
-    truth = builtin_scene(scene, setup.scene.shape)
+    fine_shape = oversampled_shape(setup)
+    drawn = builtin_scene(scene, fine_shape)
+    truth = reference_scene(drawn, setup)
     bench = MismatchBench(
         setup=setup.name,
         wall_shape=setup.wall.shape,
@@ -666,11 +678,13 @@ def bench_mismatch(
         timings: dict[str, float] = {"fine_transport": 0.0}
         if key not in transports:
             t0 = time.perf_counter()
-            transports[key] = fine_transport(mismatched_setup(setup, kind), truth_pos, model)
+            transports[key] = fine_transport(
+                mismatched_setup(setup, kind), truth_pos, model, scene_shape=fine_shape
+            )
             timings["fine_transport"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         y = simulate_mismatched(
-            setup, truth, truth_pos, kind, model=model, seed=seed, transport=transports[key]
+            setup, drawn, truth_pos, kind, model=model, seed=seed, transport=transports[key]
         ).astype(np.float64)
         timings["simulate"] = time.perf_counter() - t0
         run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.95 * job_fraction(s, f)))

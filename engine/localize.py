@@ -127,10 +127,9 @@ class SearchSchedule:
         reconstruction loses 9.7 dB.
     polish_rounds : sequence of ((span_x, span_y, span_z), points, order)
         Coordinate rounds of R after the valley: half-widths (m), points per
-        axis (odd), axis order. None by default: on scenes drawn on the
-        reconstruction grid R ripples with a period of about 5 mm in z and
-        a 2.5 mm step could jump a ripple (mushroom, full size: 0.08 → 0.72
-        cm); stage 3 refines instead.
+        axis (odd), axis order. None by default: R ripples with a period of
+        about 5 mm in z and a 2.5 mm step could jump a ripple (mushroom, full
+        size: 0.08 → 0.72 cm); stage 3 refines instead.
     polish_wall_shape, polish_subsamples :
         Grids of the polish (the scene grid is the setup's).
     polish_mu : float
@@ -141,7 +140,12 @@ class SearchSchedule:
         Its coordinate rounds (as ``polish_rounds``), grids and λ. The first
         round scans x alone at 1 mm over ± 2 cm: x is the weakest axis there
         and F ripples with a period of one scene patch seen from the
-        occluder (about 5 mm), so a local step can stop a ripple away.
+        occluder (about 5 mm), so a local step can stop a ripple away. The
+        ripple belongs to the inversion's piecewise-constant patches sliding
+        across the scene's edges as p moves, not to how a test scene is
+        drawn: bars rendered with 2 × 2 pixels per patch ripple as on the
+        grid, and shifted by a fraction of a patch they move F's x minimum
+        by 1–3 mm.
     tv_iterations, tv_inner_iterations : int
         FISTA iterations per evaluation of F (warm-started from the previous
         position's images) and FGP iterations per proximal step.

@@ -2,9 +2,17 @@
 
 The simulator uses a *finer and different* discretization than the
 reconstruction (no inverse crime): ``fine`` times more samples (cells) per
-patch axis and ``wall_oversample``² points per wall pixel averaged (the
+patch axis, ``wall_oversample``² points per wall pixel averaged (the
 camera integrates over each block of sensor pixels, the reconstruction
-takes the pixel centre).
+takes the pixel centre) and, when the scene is given at k times the
+setup's scene shape, a scene with k × k pixels of its own in every patch
+of the reconstruction grid (the benchmarks, the demo and the tests draw
+their scenes at k = ``SCENE_OVERSAMPLE``; their ground truth is the area
+average onto the reconstruction grid, :func:`reference_scene`). A scene
+drawn on the reconstruction grid itself fits the inversion's piecewise-
+constant patches exactly; a real one does not: with the bars drawn at 4×
+and shifted by a quarter or half of a patch, the data fit of stage 3 put
+its x minimum 1–3 mm off the true position (0 mm on the grid).
 
 Measurement model, per colour channel c and wall pixel m::
 
@@ -26,14 +34,20 @@ Without them the capture is exactly the one above.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
-from periscope.engine.setup import Setup, check_occluder_position
+from periscope.engine.scene_io import resize_area
+from periscope.engine.setup import Setup, WallGrid, check_occluder_position
 from periscope.engine.transport import TransportModel
+
+#: Scene pixels per reconstruction-patch axis of the built-in scenes that the
+#: benchmarks, ``periscope demo``, ``periscope simulate`` and the tests render.
+SCENE_OVERSAMPLE = 2
 
 
 @dataclass(frozen=True)
@@ -67,18 +81,88 @@ class CaptureModel:
     visibility: str = "auto"
 
 
-def fine_transport(setup: Setup, position: Sequence[float], model: CaptureModel) -> NDArray:
-    """A at the simulator's finer sampling, shape (M, N), float64."""
-    fine_setup = setup.with_subsamples(setup.scene.subsamples * model.fine)
+def scene_factor(setup: Setup, scene_shape: tuple[int, ...]) -> int:
+    """k with ``scene_shape`` = k × the setup's scene shape (k ≥ 1), else InputError."""
+    rows, cols = setup.scene.shape
+    k = scene_shape[0] // rows if len(scene_shape) >= 2 else 0
+    if k < 1 or tuple(scene_shape[:2]) != (k * rows, k * cols):
+        raise InputError(
+            f"scene has shape {tuple(scene_shape)}, expected {(rows, cols, 3)} "
+            f"or an integer multiple of it such as {(2 * rows, 2 * cols, 3)}"
+        )
+    return k
+
+
+def oversampled_shape(setup: Setup, factor: int = SCENE_OVERSAMPLE) -> tuple[int, int]:
+    """The scene shape with ``factor`` × ``factor`` pixels per reconstruction patch."""
+    return (setup.scene.shape[0] * factor, setup.scene.shape[1] * factor)
+
+
+def reference_scene(scene: NDArray, setup: Setup) -> NDArray[np.float64]:
+    """The ground truth a reconstruction is compared with: ``scene`` area-averaged
+    onto the setup's scene grid, (rows, cols, 3) (the scene itself when already there)."""
+    scene = np.asarray(scene, dtype=np.float64)
+    if scene.shape[:2] == setup.scene.shape:
+        return scene
+    return resize_area(scene, setup.scene.shape)
+
+
+def fine_setup(setup: Setup, model: CaptureModel, scene_shape: tuple[int, int]) -> Setup:
+    """The setup the simulator renders with: the scene grid ``scene_shape`` (k × the
+    setup's) with ``subsamples·fine/k`` samples per pixel axis, the same density per
+    metre as ``fine`` × the setup's subsamples per patch."""
+    k = scene_factor(setup, scene_shape)
+    per_patch = setup.scene.subsamples * model.fine
+    if per_patch % k:
+        raise InputError(
+            f"the scene's {k} pixels per patch axis must divide the simulator's "
+            f"{per_patch} samples per patch axis (subsamples × fine)"
+        )
+    return setup.with_scene_shape(scene_shape).with_subsamples(per_patch // k)
+
+
+def fine_transport(
+    setup: Setup,
+    position: Sequence[float],
+    model: CaptureModel,
+    *,
+    scene_shape: tuple[int, int] | None = None,
+) -> NDArray:
+    """A at the simulator's finer sampling, shape (M, N'), float64.
+
+    N' is the pixel count of ``scene_shape`` (default: the setup's scene
+    shape). With ``wall_oversample`` k > 1 each row is the mean of k² point
+    measurements at the centres of the k × k sub-pixels of its wall pixel,
+    computed one sub-pixel offset at a time (memory: two (M, N') arrays).
+    """
+    shape = setup.scene.shape if scene_shape is None else tuple(scene_shape[:2])
+    render = fine_setup(setup, model, shape)  # type: ignore[arg-type]
     k = model.wall_oversample
+    wall = render.wall
+    width = (wall.x_range[1] - wall.x_range[0]) / wall.shape[1]
+    height = (wall.z_range[1] - wall.z_range[0]) / wall.shape[0]
+    total: NDArray | None = None
+    for i in range(k):
+        for j in range(k):
+            dx = ((i + 0.5) / k - 0.5) * width
+            dz = ((j + 0.5) / k - 0.5) * height
+            shifted = WallGrid(
+                wall.distance,
+                (wall.x_range[0] + dx, wall.x_range[1] + dx),
+                (wall.z_range[0] + dz, wall.z_range[1] + dz),
+                wall.shape,
+            )
+            a = TransportModel(
+                dataclasses.replace(render, wall=shifted), visibility=model.visibility
+            ).matrix(position)
+            if total is None:
+                total = a.astype(np.float64)
+            else:
+                total += a
+    assert total is not None
     if k > 1:
-        rows, cols = setup.wall.shape
-        big = fine_setup.with_wall_shape((rows * k, cols * k))
-        a = TransportModel(big, visibility=model.visibility).matrix(position)
-        a = a.reshape(rows, k, cols, k, -1).astype(np.float64).mean(axis=(1, 3))
-        return a.reshape(rows * cols, -1)
-    a = TransportModel(fine_setup, visibility=model.visibility).matrix(position)
-    return a.astype(np.float64)
+        total /= k * k
+    return total
 
 
 def ambient_pattern(setup: Setup, tilt: tuple[float, float]) -> NDArray[np.float64]:
@@ -105,15 +189,19 @@ def simulate_capture(
     Parameters
     ----------
     setup : Setup
-    scene : ndarray, shape (rows, cols, 3)
-        Linear scene radiance in scene-image orientation at the setup's scene shape.
+    scene : ndarray, shape (k·rows, k·cols, 3)
+        Linear scene radiance in scene-image orientation at the setup's scene
+        shape (k = 1) or at an integer multiple k of it (k × k pixels per
+        reconstruction patch; compare reconstructions with
+        :func:`reference_scene`).
     position : (x, y, z)
         Occluder anchor, metres.
     model : CaptureModel, optional
     seed : int, optional
         Seed of the noise generator.
     transport : ndarray, optional
-        A precomputed fine transport matrix (M, N) to reuse across captures.
+        A precomputed fine transport matrix (M, N') to reuse across captures
+        (:func:`fine_transport` with the scene's shape).
     wall_gain : ndarray, optional
         Dimensionless gain G, shape (wall_rows, wall_cols) or (wall_rows,
         wall_cols, 3), multiplying the noiseless signal (ambient included)
@@ -130,12 +218,21 @@ def simulate_capture(
     """
     model = model or CaptureModel()
     scene = np.asarray(scene, dtype=np.float64)
-    if scene.shape != (*setup.scene.shape, 3):
-        raise InputError(f"scene has shape {scene.shape}, expected {(*setup.scene.shape, 3)}")
+    scene_factor(setup, scene.shape)
+    if scene.ndim != 3 or scene.shape[2] != 3:
+        raise InputError(f"scene has shape {scene.shape}, expected (rows, cols, 3)")
     if model.photons <= 0 or model.read_noise < 0 or model.ambient < 0:
         raise InputError("photons must be positive; read noise and ambient non-negative")
     check_occluder_position(setup, position)
-    a = transport if transport is not None else fine_transport(setup, position, model)
+    if transport is None:
+        a = fine_transport(setup, position, model, scene_shape=scene.shape[:2])
+    else:
+        a = transport
+        if a.shape != (setup.wall.size, scene.shape[0] * scene.shape[1]):
+            raise InputError(
+                f"transport has shape {a.shape}, expected "
+                f"{(setup.wall.size, scene.shape[0] * scene.shape[1])} for this scene"
+            )
     signal = a @ scene.reshape(-1, 3)  # (M, 3)
     rows, cols = setup.wall.shape
     if model.ambient > 0:

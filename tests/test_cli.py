@@ -14,10 +14,16 @@ from conftest import (
     run_cli,
     small_setup,
 )
+from periscope.engine.errors import InputError
 from periscope.engine.oracle import oracle_area_transport
 from periscope.engine.scenes import BUILTIN_SCENES, builtin_scene
 from periscope.engine.setup import load_setup
-from periscope.engine.simulate import CaptureModel, simulate_capture
+from periscope.engine.simulate import (
+    CaptureModel,
+    oversampled_shape,
+    reference_scene,
+    simulate_capture,
+)
 from periscope.engine.transport import TransportModel
 
 from periscope.cli import build_parser, main
@@ -220,10 +226,14 @@ def test_simulate_png_and_npy_scenes(setup_file, tmp_path) -> None:
     np.testing.assert_allclose(ys[0], ys[1], rtol=1e-6)
     setup = load_setup(setup_file)
     # the simulator: 2x the samples per patch axis, 2 x 2 points per wall pixel averaged
+    # (the image is rendered at 2 x 2 pixels per patch: the dot fills its patch's four)
     fine = setup.with_subsamples(6).with_wall_shape((32, 40))
     a_fine = TransportModel(fine).matrix(TRUE_POSITION).astype(np.float64)
     a_fine = a_fine.reshape(16, 2, 20, 2, -1).mean(axis=(1, 3)).reshape(16 * 20, -1)
-    np.testing.assert_allclose(ys[1][:, :, 0].ravel(), a_fine[:, 0], rtol=1e-5)
+    expected = a_fine[:, 0]
+    np.testing.assert_allclose(
+        ys[1][:, :, 0].ravel(), expected, rtol=1e-5, atol=1e-7 * expected.max()
+    )
 
 
 @pytest.mark.parametrize(
@@ -264,6 +274,39 @@ def test_noiseless_simulation_equals_fine_transport_times_scene() -> None:
     # and it is the fine model, not the reconstruction's own sampling
     a_coarse = oracle_area_transport(setup, TRUE_POSITION)
     assert relative_error(y, (a_coarse @ scene.reshape(-1, 3)).reshape(16, 16, 3)) > 1e-3
+
+
+def test_oversampled_scene_is_rendered_on_its_own_finer_grid() -> None:
+    """A scene at 2x the scene shape: y = A_fine' f' with 2 x 2 scene pixels per patch.
+
+    A_fine' (oracle): the 2x scene grid sampled at the same density per metre
+    as the on-grid fine model; a scene that repeats each patch's value over its
+    four sub-pixels renders exactly as the on-grid scene; any other does not.
+    """
+    setup = small_setup(wall=(16, 16), scene=(6, 7), subsamples=2)
+    model = CaptureModel(photons=np.inf, ambient=0.0)
+    drawn = builtin_scene("mushroom", oversampled_shape(setup))
+    y = simulate_capture(setup, drawn, TRUE_POSITION, model=model)
+    fine = setup.with_scene_shape((12, 14)).with_subsamples(2).with_wall_shape((32, 32))
+    a_fine = oracle_area_transport(fine, TRUE_POSITION).reshape(16, 2, 16, 2, -1).mean(axis=(1, 3))
+    expected = (a_fine.reshape(256, -1) @ drawn.reshape(-1, 3)).reshape(16, 16, 3)
+    assert relative_error(y, expected) <= 1e-4
+    on_grid = builtin_scene("blobs", setup.scene.shape)
+    repeated = np.repeat(np.repeat(on_grid, 2, axis=0), 2, axis=1)
+    same = simulate_capture(setup, repeated, TRUE_POSITION, model=model)
+    plain = simulate_capture(setup, on_grid, TRUE_POSITION, model=model)
+    assert relative_error(same, plain) <= 1e-5
+    reference = reference_scene(drawn, setup)
+    assert reference.shape == (6, 7, 3)
+    assert np.allclose(reference, drawn.reshape(6, 2, 7, 2, 3).mean(axis=(1, 3)))
+
+
+def test_simulator_rejects_a_scene_shape_that_is_no_multiple_of_the_grid() -> None:
+    setup = small_setup(wall=(16, 16), scene=(6, 7), subsamples=2)
+    with pytest.raises(InputError, match="integer multiple"):
+        simulate_capture(setup, np.ones((12, 13, 3)), TRUE_POSITION)
+    with pytest.raises(InputError, match="must divide"):
+        simulate_capture(setup, np.ones((18, 21, 3)), TRUE_POSITION, model=CaptureModel(fine=1))
 
 
 def test_photon_noise_has_poisson_statistics() -> None:

@@ -25,7 +25,9 @@ The issue's targets (≤ 1 cm at 1e6 photo-electrons with 20 % ambient light
 for four scenes, ≤ 2 cm at 1e5, 50 % tilted ambient light, a box and a
 chair-like mesh) are asserted as they are; where this configuration misses
 them the test is marked xfail with the measured error (see
-:data:`MISSES`) instead of a looser threshold.
+:data:`MISSES`) instead of a looser threshold. These small captures draw
+their scenes on the 8 × 10 grid itself; the last test runs one full-size
+job on a scene rendered with 2 × 2 pixels per patch, as the benchmarks do.
 """
 
 from __future__ import annotations
@@ -42,9 +44,19 @@ from conftest import TRUE_POSITION, small_setup
 from periscope.engine.errors import InputError
 from periscope.engine.geometry import OccluderPart, load_obj
 from periscope.engine.localize import SearchSchedule, localize_occluder, polish_position
+from periscope.engine.measurement import Measurement
+from periscope.engine.pipeline import JobOptions, run_job
+from periscope.engine.reconstruct import NormalSystem, reconstruct_scene
+from periscope.engine.report import psnr
 from periscope.engine.scenes import builtin_scene
-from periscope.engine.setup import SearchBox, Setup
-from periscope.engine.simulate import CaptureModel, simulate_capture
+from periscope.engine.setup import SearchBox, Setup, load_setup
+from periscope.engine.simulate import (
+    CaptureModel,
+    oversampled_shape,
+    reference_scene,
+    simulate_capture,
+)
+from periscope.engine.transport import TransportModel
 
 SCHEDULE = SearchSchedule(
     coarse_points=(5, 5, 5),
@@ -131,7 +143,13 @@ def capture(
     fine: int = 2,
     seed: int = 0,
 ) -> np.ndarray:
-    """A simulated capture; ``fine=1`` is the inversion's own model (the inverse crime)."""
+    """A simulated capture; ``fine=1`` is the inversion's own model (the inverse crime).
+
+    The scene is drawn on the scene grid itself: on these 8 x 10 grids (5 cm
+    patches) a scene with 2 x 2 pixels of its own per patch is far beyond
+    what the inversion can represent (letters 4.5 cm off); the full-size
+    test below renders it that way, as the benchmarks do.
+    """
     model = CaptureModel(
         photons=photons,
         ambient=ambient,
@@ -351,3 +369,29 @@ def test_localization_accuracy(
         f"subspace stage {error_cm(est.subspace_position, truth):.2f} cm"
     )
     assert err <= limit, f"{err:.2f} cm > {limit} cm"
+
+
+def test_full_size_job_on_a_scene_finer_than_the_reconstruction_grid() -> None:
+    """The issue's targets at full size, on one capture rendered as the benchmark does.
+
+    ``nature2019`` (126 × 126 wall, 29 × 36 scene, L = 64), the bars drawn with
+    2 × 2 pixels of their own per reconstruction patch and rendered with the
+    simulator's finer model, 1e6 photo-electrons, 20 % tilted ambient light:
+    the whole job (``run_job``, the default search) lands within 1 cm of the
+    truth and its reconstruction is within 1 dB PSNR of the one at the true
+    position (``periscope bench pipeline``, seed 0: 0.03 cm, 18.94 against
+    18.99 dB).
+    """
+    setup = load_setup("nature2019")
+    drawn = builtin_scene("bars", oversampled_shape(setup))
+    truth = reference_scene(drawn, setup)
+    model = CaptureModel(photons=1e6, ambient=0.2)
+    y = simulate_capture(setup, drawn, TRUE_POSITION, model=model, seed=0).astype(np.float64)
+    result = run_job(setup, Measurement(y), JobOptions())
+    err = error_cm(result.position, TRUE_POSITION)
+    system = NormalSystem.build(TransportModel(setup).matrix(TRUE_POSITION), setup.wall.shape)
+    at_truth = reconstruct_scene(system, y, scene_shape=setup.scene.shape)
+    p_est, p_true = psnr(result.reconstruction.image, truth), psnr(at_truth.image, truth)
+    print(f"full size, bars 1e6: {err:.2f} cm, PSNR {p_est:.2f} dB (true position {p_true:.2f})")
+    assert err <= 1.0, f"{err:.2f} cm > 1 cm"
+    assert p_est >= p_true - 1.0, f"PSNR {p_est:.2f} dB at the estimate, {p_true:.2f} at the truth"

@@ -17,7 +17,7 @@ import pytest
 from conftest import SMALL_TOML, TRUE_POSITION, assert_one_line_error, run_cli
 from periscope.engine.scenes import builtin_scene
 from periscope.engine.setup import load_setup
-from periscope.engine.simulate import CaptureModel, simulate_capture
+from periscope.engine.simulate import CaptureModel, oversampled_shape, simulate_capture
 from PIL import Image
 
 from periscope import __version__
@@ -44,7 +44,7 @@ def workdir(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("job")
     setup_path = write_setup(folder)
     setup = load_setup(setup_path)
-    truth = builtin_scene("letters", setup.scene.shape)
+    truth = builtin_scene("letters", oversampled_shape(setup))
     y = simulate_capture(
         setup, truth, TRUE_POSITION, model=CaptureModel(photons=1e6, ambient=0.2), seed=0
     )

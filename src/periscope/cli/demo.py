@@ -49,11 +49,18 @@ def run(args: argparse.Namespace) -> int:
     from periscope.engine.report import write_result
     from periscope.engine.scenes import builtin_scene
     from periscope.engine.setup import load_setup
-    from periscope.engine.simulate import CaptureModel, simulate_capture
+    from periscope.engine.simulate import (
+        CaptureModel,
+        oversampled_shape,
+        reference_scene,
+        simulate_capture,
+    )
 
     apply_device(args)
     setup = load_setup("nature2019")
-    truth = builtin_scene(args.scene, setup.scene.shape)
+    # drawn with 2 x 2 pixels per reconstruction patch: no inverse crime in the scene grid
+    drawn = builtin_scene(args.scene, oversampled_shape(setup))
+    truth = reference_scene(drawn, setup)
     true_position = setup.occluder.position
     assert true_position is not None
     print(
@@ -62,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     )
     y = simulate_capture(
         setup,
-        truth,
+        drawn,
         true_position,
         model=CaptureModel(photons=args.photons, ambient=0.2),
         seed=args.seed,

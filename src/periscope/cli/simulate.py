@@ -17,7 +17,13 @@ from periscope.cli._common import (
 from periscope.engine.errors import InputError
 from periscope.engine.scene_io import load_scene
 from periscope.engine.scenes import BUILTIN_SCENES
-from periscope.engine.simulate import CaptureModel, simulate_capture
+from periscope.engine.simulate import (
+    SCENE_OVERSAMPLE,
+    CaptureModel,
+    oversampled_shape,
+    reference_scene,
+    simulate_capture,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -68,12 +74,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="points per wall-pixel axis averaged per measurement, as the camera integrates "
         "over each block of sensor pixels (default 2)",
     )
+    p.add_argument(
+        "--scene-oversample",
+        type=int,
+        default=SCENE_OVERSAMPLE,
+        help="scene pixels per reconstruction-patch axis that the scene is rendered with "
+        f"(default {SCENE_OVERSAMPLE}; 1 draws it on the reconstruction grid itself)",
+    )
     p.add_argument("--seed", type=int, default=None, help="noise seed")
     p.add_argument(
         "--save-scene",
         type=Path,
         default=None,
-        help="also save the resized ground-truth scene (.npy)",
+        help="also save the ground-truth scene (.npy): the rendered scene area-averaged "
+        "onto the setup's scene grid",
     )
     add_device_argument(p)
     p.set_defaults(func=run)
@@ -86,7 +100,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--fine must be 1..8 and --wall-oversample 1..4")
     if setup.scene.subsamples * args.fine > 32:
         raise InputError("--fine times the setup's subsamples must not exceed 32")
-    scene = load_scene(args.scene, setup.scene.shape)
+    if not 1 <= args.scene_oversample <= 4:
+        raise InputError("--scene-oversample must be 1..4")
+    scene = load_scene(args.scene, oversampled_shape(setup, args.scene_oversample))
     apply_device(args)
     model = CaptureModel(
         photons=args.photons,
@@ -98,6 +114,6 @@ def run(args: argparse.Namespace) -> int:
     y = simulate_capture(setup, scene, position, model=model, seed=args.seed)
     np.save(args.out, y)
     if args.save_scene is not None:
-        np.save(args.save_scene, scene.astype(np.float32))
+        np.save(args.save_scene, reference_scene(scene, setup).astype(np.float32))
     print(f"wrote {args.out}: capture {y.shape} float32, occluder at {position}")
     return 0
