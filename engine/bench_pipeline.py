@@ -686,6 +686,8 @@ def bench_mismatch(
         y = simulate_mismatched(
             setup, drawn, truth_pos, kind, model=model, seed=seed, transport=transports[key]
         ).astype(np.float64)
+        if key != "nominal":  # each geometric kind renders once; only the nominal A is shared
+            del transports[key]
         timings["simulate"] = time.perf_counter() - t0
         run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.95 * job_fraction(s, f)))
         timings.update(run.timings)

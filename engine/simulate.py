@@ -6,13 +6,16 @@ patch axis, ``wall_oversample``² points per wall pixel averaged (the
 camera integrates over each block of sensor pixels, the reconstruction
 takes the pixel centre) and, when the scene is given at k times the
 setup's scene shape, a scene with k × k pixels of its own in every patch
-of the reconstruction grid (the benchmarks, the demo and the tests draw
-their scenes at k = ``SCENE_OVERSAMPLE``; their ground truth is the area
-average onto the reconstruction grid, :func:`reference_scene`). A scene
-drawn on the reconstruction grid itself fits the inversion's piecewise-
-constant patches exactly; a real one does not: with the bars drawn at 4×
-and shifted by a quarter or half of a patch, the data fit of stage 3 put
-its x minimum 1–3 mm off the true position (0 mm on the grid).
+of the reconstruction grid (the benchmarks, the demo, ``periscope
+simulate`` and the full-size test draw their scenes at k =
+``SCENE_OVERSAMPLE``; their ground truth is the area average onto the
+reconstruction grid, :func:`reference_scene`; the small test grids, 5 cm
+patches, draw on the grid itself). A scene drawn on the reconstruction
+grid fits the inversion's piecewise-constant patches exactly; a real one
+does not: with the bars drawn at 4× and shifted by ¼, ½ or ¾ of a patch,
+the data fit of stage 3 put its x minimum 1–3 mm off the true position
+(0 mm unshifted), and at full size the benchmark's errors grew from
+0.03–0.56 to 0.03–2.38 cm.
 
 Measurement model, per colour channel c and wall pixel m::
 
@@ -45,8 +48,8 @@ from periscope.engine.scene_io import resize_area
 from periscope.engine.setup import Setup, WallGrid, check_occluder_position
 from periscope.engine.transport import TransportModel
 
-#: Scene pixels per reconstruction-patch axis of the built-in scenes that the
-#: benchmarks, ``periscope demo``, ``periscope simulate`` and the tests render.
+#: Scene pixels per reconstruction-patch axis of the scenes that the benchmarks,
+#: ``periscope demo`` and ``periscope simulate`` render.
 SCENE_OVERSAMPLE = 2
 
 
