@@ -182,6 +182,28 @@ def test_simulate_seed_reproducibility(setup_file, tmp_path) -> None:
     assert relative_error(c, a) < 0.1
 
 
+def test_simulate_scene_oversample_and_saved_truth(setup_file, tmp_path) -> None:
+    """The bars rendered at 2 x 2 pixels per patch (default) differ from the bars on the
+    grid (--scene-oversample 1); --save-scene writes their average on the scene grid."""
+    fine = simulate(
+        setup_file, tmp_path / "a.npy", "--photons", "inf", "--save-scene", str(tmp_path / "t.npy")
+    )
+    on_grid = simulate(
+        setup_file, tmp_path / "b.npy", "--photons", "inf", "--scene-oversample", "1"
+    )
+    assert relative_error(fine, on_grid) > 1e-3
+    truth = np.load(tmp_path / "t.npy")
+    setup = load_setup(setup_file)
+    expected = builtin_scene("bars", oversampled_shape(setup)).reshape(6, 2, 7, 2, 3)
+    np.testing.assert_allclose(truth, expected.mean(axis=(1, 3)), rtol=1e-6)
+    for bad in ("0", "5"):
+        proc = run_cli(
+            "simulate", "--setup", str(setup_file), "--scene", "bars",
+            "--out", str(tmp_path / "c.npy"), "--scene-oversample", bad,
+        )  # fmt: skip
+        assert_one_line_error(proc, "--scene-oversample")
+
+
 def test_simulate_ambient_adds_a_smooth_positive_background(setup_file, tmp_path) -> None:
     clean = simulate(setup_file, tmp_path / "a.npy", "--photons", "inf")
     lit = simulate(setup_file, tmp_path / "b.npy", "--photons", "inf", "--ambient", "0.3")
