@@ -42,13 +42,13 @@ from periscope.engine.mismatch import GEOMETRIC, MISMATCHES, mismatched_setup, s
 from periscope.engine.pipeline import JobOptions, job_fraction, run_job
 from periscope.engine.reconstruct import NormalSystem, reconstruct_scene
 from periscope.engine.report import psnr, ssim
-from periscope.engine.scenes import BUILTIN_SCENES, builtin_scene
+from periscope.engine.scenes import BUILTIN_SCENES
 from periscope.engine.setup import Setup
 from periscope.engine.simulate import (
     CaptureModel,
+    draw_builtin_scene,
     fine_transport,
     oversampled_shape,
-    reference_scene,
 )
 from periscope.engine.transport import TransportModel
 
@@ -414,8 +414,7 @@ def bench_pipeline(
     )
     report("fine transport", 0.0)
     t0 = time.perf_counter()
-    fine_shape = oversampled_shape(setup)
-    a_fine = fine_transport(setup, truth_pos, base, scene_shape=fine_shape)
+    a_fine = fine_transport(setup, truth_pos, base, scene_shape=oversampled_shape(setup))
     bench.fine_transport_s = time.perf_counter() - t0
     true_rec = _TruePosition(setup, truth_pos)
     bench.true_system_s = true_rec.build_s
@@ -426,8 +425,7 @@ def bench_pipeline(
         def stage(name: str, fraction: float, k: int = k, label: str = label) -> None:
             report(f"{label} {name}", (k + min(max(fraction, 0.0), 1.0)) / len(cases))
 
-        drawn = builtin_scene(scene_name, fine_shape)
-        truth = reference_scene(drawn, setup)
+        drawn, truth = draw_builtin_scene(scene_name, setup)
         model = dataclasses.replace(base, photons=n_photons, ambient=ambient)
         t0 = time.perf_counter()
         y = simulate_mismatched(
@@ -650,9 +648,8 @@ def bench_mismatch(
     base = capture or CaptureModel()
     model = dataclasses.replace(base, photons=float(photons), ambient=float(ambient))
     report = progress or (lambda label, fraction: None)
-    fine_shape = oversampled_shape(setup)
-    drawn = builtin_scene(scene, fine_shape)
-    truth = reference_scene(drawn, setup)
+    drawn, truth = draw_builtin_scene(scene, setup)
+    fine_shape = drawn.shape[:2]
     bench = MismatchBench(
         setup=setup.name,
         wall_shape=setup.wall.shape,
@@ -666,7 +663,7 @@ def bench_mismatch(
         schedule=asdict(schedule),
     )
     true_rec = _TruePosition(setup, truth_pos)
-    transports: dict[str, NDArray] = {}
+    nominal_transport: NDArray | None = None  # shared by "none" and the photometric kinds
     reference: _Run | None = None
     for k, kind in enumerate(order):
 
@@ -674,20 +671,21 @@ def bench_mismatch(
             report(f"{kind} {name}", (k + min(max(fraction, 0.0), 1.0)) / len(order))
 
         stage("fine transport", 0.0)
-        key = kind if kind in GEOMETRIC else "nominal"
         timings: dict[str, float] = {"fine_transport": 0.0}
-        if key not in transports:
+        transport = None if kind in GEOMETRIC else nominal_transport
+        if transport is None:
             t0 = time.perf_counter()
-            transports[key] = fine_transport(
+            transport = fine_transport(
                 mismatched_setup(setup, kind), truth_pos, model, scene_shape=fine_shape
             )
             timings["fine_transport"] = time.perf_counter() - t0
+            if kind not in GEOMETRIC:
+                nominal_transport = transport
         t0 = time.perf_counter()
         y = simulate_mismatched(
-            setup, drawn, truth_pos, kind, model=model, seed=seed, transport=transports[key]
+            setup, drawn, truth_pos, kind, model=model, seed=seed, transport=transport
         ).astype(np.float64)
-        if key != "nominal":  # each geometric kind renders once; only the nominal A is shared
-            del transports[key]
+        del transport  # a geometric kind's A renders one capture: freed before its search
         timings["simulate"] = time.perf_counter() - t0
         run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.95 * job_fraction(s, f)))
         timings.update(run.timings)

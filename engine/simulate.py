@@ -45,7 +45,8 @@ import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
 from periscope.engine.scene_io import resize_area
-from periscope.engine.setup import Setup, WallGrid, check_occluder_position
+from periscope.engine.scenes import builtin_scene
+from periscope.engine.setup import Setup, check_occluder_position
 from periscope.engine.transport import TransportModel
 
 #: Scene pixels per reconstruction-patch axis of the scenes that the benchmarks,
@@ -87,7 +88,7 @@ class CaptureModel:
 def scene_factor(setup: Setup, scene_shape: tuple[int, ...]) -> int:
     """k with ``scene_shape`` = k × the setup's scene shape (k ≥ 1), else InputError."""
     rows, cols = setup.scene.shape
-    k = scene_shape[0] // rows if len(scene_shape) >= 2 else 0
+    k = scene_shape[0] // rows
     if k < 1 or tuple(scene_shape[:2]) != (k * rows, k * cols):
         raise InputError(
             f"scene has shape {tuple(scene_shape)}, expected {(rows, cols, 3)} "
@@ -108,6 +109,15 @@ def reference_scene(scene: NDArray, setup: Setup) -> NDArray[np.float64]:
     if scene.shape[:2] == setup.scene.shape:
         return scene
     return resize_area(scene, setup.scene.shape)
+
+
+def draw_builtin_scene(
+    name: str, setup: Setup, *, oversample: int = SCENE_OVERSAMPLE
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Built-in scene ``name`` drawn with ``oversample`` × ``oversample`` pixels per
+    reconstruction patch, and its ground truth (:func:`reference_scene`)."""
+    drawn = builtin_scene(name, oversampled_shape(setup, oversample))
+    return drawn, reference_scene(drawn, setup)
 
 
 def fine_setup(setup: Setup, model: CaptureModel, scene_shape: tuple[int, int]) -> Setup:
@@ -138,33 +148,26 @@ def fine_transport(
     measurements at the centres of the k × k sub-pixels of its wall pixel,
     computed one sub-pixel offset at a time (memory: two (M, N') arrays).
     """
-    shape = setup.scene.shape if scene_shape is None else tuple(scene_shape[:2])
-    render = fine_setup(setup, model, shape)  # type: ignore[arg-type]
+    shape = setup.scene.shape if scene_shape is None else (scene_shape[0], scene_shape[1])
+    render = fine_setup(setup, model, shape)
     k = model.wall_oversample
     wall = render.wall
     width = (wall.x_range[1] - wall.x_range[0]) / wall.shape[1]
     height = (wall.z_range[1] - wall.z_range[0]) / wall.shape[0]
-    total: NDArray | None = None
-    for i in range(k):
-        for j in range(k):
-            dx = ((i + 0.5) / k - 0.5) * width
-            dz = ((j + 0.5) / k - 0.5) * height
-            shifted = WallGrid(
-                wall.distance,
-                (wall.x_range[0] + dx, wall.x_range[1] + dx),
-                (wall.z_range[0] + dz, wall.z_range[1] + dz),
-                wall.shape,
+    offsets = (np.arange(k) + 0.5) / k - 0.5  # sub-pixel centres, in pixels
+    total = np.zeros((wall.size, render.scene.size))
+    for fx in offsets:
+        for fz in offsets:
+            shifted = dataclasses.replace(
+                wall,
+                x_range=(wall.x_range[0] + fx * width, wall.x_range[1] + fx * width),
+                z_range=(wall.z_range[0] + fz * height, wall.z_range[1] + fz * height),
             )
-            a = TransportModel(
+            model_at = TransportModel(
                 dataclasses.replace(render, wall=shifted), visibility=model.visibility
-            ).matrix(position)
-            if total is None:
-                total = a.astype(np.float64)
-            else:
-                total += a
-    assert total is not None
-    if k > 1:
-        total /= k * k
+            )
+            total += model_at.matrix(position)
+    total /= k * k
     return total
 
 
@@ -221,9 +224,9 @@ def simulate_capture(
     """
     model = model or CaptureModel()
     scene = np.asarray(scene, dtype=np.float64)
-    scene_factor(setup, scene.shape)
     if scene.ndim != 3 or scene.shape[2] != 3:
         raise InputError(f"scene has shape {scene.shape}, expected (rows, cols, 3)")
+    scene_factor(setup, scene.shape)
     if model.photons <= 0 or model.read_noise < 0 or model.ambient < 0:
         raise InputError("photons must be positive; read noise and ambient non-negative")
     check_occluder_position(setup, position)

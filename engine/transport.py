@@ -103,18 +103,16 @@ def group_bounds(triangles: NDArray[np.float64], distance: float) -> NDArray:
     with s_i = D / (D − y_i): the box's projection from a wall point is
     spanned by its four (x, y) corners. Shape (⌈T / 4⌉ + 1, 10).
     """
-    t = triangles.shape[0]
-    groups = [triangles[k : k + BOX_GROUP] for k in range(0, t, BOX_GROUP)]
-    rows = []
-    for g in [*groups, triangles]:
-        v = g.reshape(-1, 3)
-        lo, hi = v.min(axis=0), v.max(axis=0)
-        row = []
-        for y in (lo[1], hi[1]):
-            s = distance / (distance - y)
-            row += [s * lo[0], s * hi[0], s * lo[2], s * hi[2], 1.0 - s]
-        rows.append(row)
-    return np.asarray(rows, dtype=np.float64)
+    v = triangles.reshape(-1, 3)
+    starts = np.arange(0, triangles.shape[0], BOX_GROUP) * 3  # first vertex of each group
+    lo = np.vstack([np.minimum.reduceat(v, starts, axis=0), v.min(axis=0)])
+    hi = np.vstack([np.maximum.reduceat(v, starts, axis=0), v.max(axis=0)])
+    halves = []
+    for y in (lo[:, 1], hi[:, 1]):
+        s = distance / (distance - y)
+        box = [s * lo[:, 0], s * hi[:, 0], s * lo[:, 2], s * hi[:, 2], 1.0 - s]
+        halves.append(np.stack(box, axis=1))
+    return np.hstack(halves)
 
 
 def rectangle_coefficients(rects: NDArray[np.float64], distance: float) -> NDArray:

@@ -119,8 +119,10 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
     const int n_groups = (n_tris + BOX_GROUP - 1) / BOX_GROUP;
     __global const geom_t *box = bounds + (size_t)c * (n_groups + 1) * 10;
     int touched = 0;
-    const int whole_misses = box_misses(box + n_groups * 10, wx, wz, cx, cz, half_w, half_h);
-    for (int t0 = 0; t0 < (whole_misses ? 0 : n_tris); t0 += CHUNK) {
+    /* the whole occluder's box first: when it misses, no triangle is tested */
+    const int n_tested =
+        box_misses(box + n_groups * 10, wx, wz, cx, cz, half_w, half_h) ? 0 : n_tris;
+    for (int t0 = 0; t0 < n_tested; t0 += CHUNK) {
         /* edge functions e(p) = e0 + ex * pz - ez * px, >= 0 inside */
         geom_t e0[CHUNK][3], ex[CHUNK][3], ez[CHUNK][3];
         int k = 0;

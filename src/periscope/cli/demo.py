@@ -47,20 +47,13 @@ def run(args: argparse.Namespace) -> int:
     from periscope.engine.measurement import Measurement
     from periscope.engine.pipeline import JobOptions, run_job
     from periscope.engine.report import write_result
-    from periscope.engine.scenes import builtin_scene
     from periscope.engine.setup import load_setup
-    from periscope.engine.simulate import (
-        CaptureModel,
-        oversampled_shape,
-        reference_scene,
-        simulate_capture,
-    )
+    from periscope.engine.simulate import CaptureModel, draw_builtin_scene, simulate_capture
 
     apply_device(args)
     setup = load_setup("nature2019")
     # drawn with 2 x 2 pixels per reconstruction patch: no inverse crime in the scene grid
-    drawn = builtin_scene(args.scene, oversampled_shape(setup))
-    truth = reference_scene(drawn, setup)
+    drawn, truth = draw_builtin_scene(args.scene, setup)
     true_position = setup.occluder.position
     assert true_position is not None
     print(
