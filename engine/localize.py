@@ -65,6 +65,7 @@ from numpy.typing import NDArray
 from periscope.engine.errors import InputError
 from periscope.engine.operators import gradient
 from periscope.engine.reconstruct import (
+    ChannelData,
     NormalSystem,
     background_model,
     gram_matrix,
@@ -149,6 +150,9 @@ class SearchSchedule:
     tv_iterations, tv_inner_iterations : int
         FISTA iterations per evaluation of F (warm-started from the previous
         position's images) and FGP iterations per proximal step.
+    tv_stein_probes : int
+        Noise probes of the Stein correction of F along depth
+        (:func:`polish_by_tv_fit`); 0 ranks the depths by F alone.
     difference : bool
         Apply the vertical difference (background cancellation).
     """
@@ -189,6 +193,7 @@ class SearchSchedule:
     tv_lambda: float = 1e-3
     tv_iterations: int = 100
     tv_inner_iterations: int = 3
+    tv_stein_probes: int = 2
     difference: bool = True
 
 
@@ -495,7 +500,9 @@ class _TVFitCriterion(_Criterion):
     """F(p) of stage 3: the data misfit of the TV-regularized, non-negative fit, over channels.
 
     Successive evaluations warm-start FISTA from the previous images (the
-    positions of a line search are millimetres apart).
+    positions of a line search are millimetres apart). :meth:`values` adds
+    ``depth_slope``·y, the linear depth trend of the Stein correction
+    (:func:`polish_by_tv_fit`), zero until it is set.
     """
 
     def __init__(
@@ -507,37 +514,101 @@ class _TVFitCriterion(_Criterion):
         *,
         iterations: int = 300,
         inner_iterations: int = 10,
+        probes: int = 0,
+        seed: int = 0,
     ) -> None:
         super().__init__(setup, y, difference)
         self.lam = float(lam)
         self.iterations = int(iterations)
         self.inner_iterations = int(inner_iterations)
         self.warm: NDArray | None = None
+        self.depth_slope = 0.0
+        # the same noise probes at every position: the Stein terms of nearby
+        # positions then differ by the model's change, not by the draw
+        self.probes = np.random.default_rng(seed).standard_normal((int(probes), *self.y.shape))
+        self.noise: NDArray | None = None  # σ per channel, measurement units
+
+    def values(self, positions: NDArray) -> NDArray[np.float64]:
+        """F + ``depth_slope``·y at each anchor position (C, 3); +inf where invalid."""
+        return super().values(positions) + self.depth_slope * np.asarray(positions)[:, 1]
+
+    def stein_terms(self, positions: NDArray) -> tuple[NDArray, NDArray]:
+        """F and its Monte-Carlo Stein term 2 tr(J Σ)/‖d‖² at each position (+inf where invalid)."""
+        f = np.full(len(positions), np.inf)
+        df = np.full(len(positions), np.inf)
+        ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
+        for i, a in zip(ok, self.model.iter_matrices(positions[ok]), strict=True):
+            f[i], df[i] = self._fit(a, with_probes=True)
+        self.evaluations += len(ok)
+        return f, df
 
     def _value(self, a: NDArray) -> float:
+        return self._fit(a, with_probes=False)[0]
+
+    def _fit(self, a: NDArray, *, with_probes: bool) -> tuple[float, float]:
+        nch = self.y.shape[2]
+        need_noise = with_probes and self.noise is None
         system = NormalSystem.build(
-            a, self.setup.wall.shape, difference=self.difference, spectrum=False
+            a, self.setup.wall.shape, difference=self.difference, spectrum=need_noise
         )
-        data = [system.channel(self.y[:, :, c]) for c in range(self.y.shape[2])]
+        data = [system.channel(self.y[:, :, c]) for c in range(nch)]
+        if need_noise:
+            self.noise = np.array([_noise_sigma(system, d) for d in data])
         rhs = np.stack([d.rhs for d in data], axis=1)
-        shape = self.setup.scene.shape
+        probe_rhs = []
+        if with_probes and self.noise is not None:
+            for z in self.probes:
+                probe_rhs.append(
+                    np.stack(
+                        [
+                            system.channel_at_scale(self.noise[c] * z[:, :, c], d.scale).rhs
+                            for c, d in enumerate(data)
+                        ],
+                        axis=1,
+                    )
+                )
+        copies = 1 + len(probe_rhs)
+        # the perturbed problems share G: one batch, one G·X per iteration
+        batch = np.concatenate([rhs, *[rhs + h for h in probe_rhs]], axis=1)
+        x0 = None if self.warm is None else np.tile(self.warm, (1, copies))
         result = solve_tv_normal(
             system.gram.astype(np.float32),  # G·X in single precision, as in video
-            rhs,
-            np.full(len(data), self.lam),
-            shape,
+            batch,
+            np.full(nch * copies, self.lam),
+            self.setup.scene.shape,
             lipschitz=2.0,
-            x0=self.warm,
+            x0=x0,
             nonneg=True,
             max_iter=self.iterations,
             tol=1e-6,
             inner_iter=self.inner_iterations,
         )
-        self.warm = result.images.reshape(-1, len(data))
-        total = 0.0
-        for c, d in enumerate(data):
-            total += system.residual(result.images[:, :, c], d) / max(d.dd, 1e-300)
-        return float(total)
+        images = result.images.reshape(-1, nch * copies)
+        self.warm = images[:, :nch]
+        misfit = sum(
+            system.residual(images[:, c], d) / max(d.dd, 1e-300) for c, d in enumerate(data)
+        )
+        stein = 0.0
+        for k, h in enumerate(probe_rhs, start=1):
+            change = images[:, k * nch : (k + 1) * nch] - images[:, :nch]
+            stein += sum(
+                2.0 * float(h[:, c] @ change[:, c]) / max(d.dd, 1e-300) for c, d in enumerate(data)
+            )
+        return float(misfit), stein / max(len(probe_rhs), 1)
+
+
+def _noise_sigma(system: NormalSystem, data: ChannelData) -> float:
+    """Per-pixel noise σ of one channel, measurement units, from the least-squares residual.
+
+    σ_d² = r_LS/(m − n) estimates the variance of the differenced,
+    normalized data d; the vertical difference of independent pixel noise
+    doubles the variance, hence σ = s·σ₁·σ_d/√2 back in the measurement's
+    units (s the channel's scale).
+    """
+    _, r_ls = system.least_squares(data)
+    sigma_d2 = r_ls / max(system.m - system.n, 1)
+    factor = 0.5 if system.difference else 1.0
+    return float(data.scale * system.sigma1 * np.sqrt(sigma_d2 * factor))
 
 
 class _ResidualCriterion(_Criterion):
@@ -705,9 +776,33 @@ def polish_by_tv_fit(
     floor at each re-scanned depth: where R barely separates the depths
     (smooth scenes, few photons: blobs at 1e5 varies by 1.5 % over 6 cm),
     F ranks them, and the search starts from the lowest of ``start`` and
-    those. Returns the position, the trace (its first entry, axis
-    ``"start"``, holds F at the starting points) and the number of
-    evaluations.
+    those.
+
+    F is biased along depth: nearer the wall the shadow is sharper, B(p)
+    better conditioned, and the fit has more degrees of freedom with which
+    to fit the noise, so F falls with y even past the truth at low photon
+    counts (blobs at 1e5: F lowest 2.1 cm beyond the true depth, the
+    fit's degrees of freedom up 37 % over those 6 cm). Stein's unbiased
+    risk estimate corrects the misfit by the fit's sensitivity to the data,
+
+    .. math::
+
+        \\mathrm{SURE}(p) = F(p) + 2\\,\\mathrm{tr}(J_p \\Sigma)/\\lVert d \rVert^2
+        - \\mathrm{tr}\\,\\Sigma/\\lVert d \rVert^2,
+
+    J_p the Jacobian of the fitted data B ĝ with respect to d and Σ the
+    covariance of d's noise (the last term does not depend on p). The trace
+    is estimated by Monte Carlo (Ramani, Blu & Unser, IEEE TIP 17:1540,
+    2008): with probes ε = P D_v n, n independent Gaussian pixel noise of
+    the level σ the least-squares residual gives, 2 tr(JΣ) ≈ 2 εᵀB(ĝ(d + ε)
+    − ĝ(d)), the perturbed problems solved in the same batch as the
+    channels. At the starting points (the valley's floor, a few cm of
+    depth) the terms of ``tv_stein_probes`` probes are fitted by a line in
+    y (:func:`depth_trend`); its slope b then enters every later
+    evaluation as F(p) + b·y, so the coordinate rounds in y see the
+    correction as well. Returns the position, the trace (its first entry,
+    axis ``"start"``, holds the corrected F, the misfit, the Stein terms and
+    b at the starting points) and the number of evaluations.
     """
     schedule = schedule or SearchSchedule()
     crit = _TVFitCriterion(
@@ -717,6 +812,7 @@ def polish_by_tv_fit(
         schedule.difference,
         iterations=schedule.tv_iterations,
         inner_iterations=schedule.tv_inner_iterations,
+        probes=schedule.tv_stein_probes,
     )
     first = np.asarray(start, dtype=np.float64)
     trace: list[dict] = []
@@ -724,13 +820,22 @@ def polish_by_tv_fit(
         starts = np.array([first, *[np.asarray(a, dtype=np.float64) for a in alternatives]])
         order = np.argsort(starts[:, 1])
         starts = starts[order]
-        values = crit.values(starts)
+        if schedule.tv_stein_probes > 0:
+            misfit, stein = crit.stein_terms(starts)
+            crit.depth_slope = depth_trend(starts[:, 1], stein)
+        else:
+            misfit = crit.values(starts)
+            stein = np.zeros(len(starts))
+        values = misfit + crit.depth_slope * starts[:, 1]
         trace.append(
             {
                 "round": -1,
                 "axis": "start",
                 "values": starts.tolist(),
                 "residual": np.where(np.isfinite(values), values, np.nan).tolist(),
+                "misfit": np.where(np.isfinite(misfit), misfit, np.nan).tolist(),
+                "stein": np.where(np.isfinite(stein), stein, np.nan).tolist(),
+                "depth_slope": crit.depth_slope,
             }
         )
         if np.isfinite(values).any():
@@ -739,6 +844,22 @@ def polish_by_tv_fit(
         crit, setup, first, schedule.tv_rounds, "tv", progress
     )
     return position, trace + more, n_eval
+
+
+def depth_trend(depths: NDArray, stein: NDArray) -> float:
+    """Slope (per metre of depth) of the least-squares line through the Stein terms.
+
+    The Monte-Carlo terms of a few noise probes scatter by about 5 % from
+    position to position, while the trend they share (more degrees of
+    freedom nearer the wall) is smooth over the few centimetres of the
+    valley's floor; the line keeps the trend and averages the scatter.
+    Zero unless at least three finite terms at distinct depths.
+    """
+    ok = np.isfinite(stein) & np.isfinite(depths)
+    y, s = np.asarray(depths)[ok], np.asarray(stein)[ok]
+    if np.unique(np.round(y, 6)).size < 3:
+        return 0.0
+    return float(np.polyfit(y, s, 1)[0])
 
 
 def _coordinate_search(

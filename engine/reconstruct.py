@@ -147,9 +147,18 @@ class NormalSystem:
     def channel(self, y: NDArray) -> ChannelData:
         """Normalized right-hand side of one channel's measurement image."""
         yv = np.asarray(y, dtype=np.float64).ravel()
-        d = background_model(yv[:, None], self.wall_shape, difference=self.difference)[:, 0]
         scale = yv.mean() / self.mean_column_sum if self.mean_column_sum > 0 else 1.0
-        scale = float(max(scale, 1e-30))
+        return self.channel_at_scale(yv, float(max(scale, 1e-30)))
+
+    def channel_at_scale(self, y: NDArray, scale: float) -> ChannelData:
+        """As :meth:`channel`, with the brightness scale s_c given.
+
+        A perturbation of a channel's image (a noise probe) is normalized
+        with that channel's scale, so that its right-hand side adds to the
+        channel's own: h(y + n) = h(y) + h(n).
+        """
+        yv = np.asarray(y, dtype=np.float64).ravel()
+        d = background_model(yv[:, None], self.wall_shape, difference=self.difference)[:, 0]
         norm = self.sigma1 * scale
         # Bᵀd = Âᵀ D_vᵀ P d and P d = d, so B itself is not needed here
         back = VerticalDifference(self.wall_shape).rmatvec(d) if self.difference else d

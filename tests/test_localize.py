@@ -43,7 +43,13 @@ import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS before the fixture be
 from conftest import TRUE_POSITION, small_setup
 from periscope.engine.errors import InputError
 from periscope.engine.geometry import OccluderPart, load_obj
-from periscope.engine.localize import SearchSchedule, localize_occluder, polish_position
+from periscope.engine.localize import (
+    SearchSchedule,
+    _TVFitCriterion,
+    depth_trend,
+    localize_occluder,
+    polish_position,
+)
 from periscope.engine.measurement import Measurement
 from periscope.engine.pipeline import JobOptions, run_job
 from periscope.engine.reconstruct import NormalSystem, reconstruct_scene
@@ -52,6 +58,7 @@ from periscope.engine.scenes import builtin_scene
 from periscope.engine.setup import SearchBox, Setup, load_setup
 from periscope.engine.simulate import (
     CaptureModel,
+    fine_transport,
     oversampled_shape,
     reference_scene,
     simulate_capture,
@@ -311,19 +318,56 @@ def test_search_box_without_a_valid_position_is_an_input_error() -> None:
         localize_occluder(base_setup(), np.ones(setup.wall.shape), schedule=SCHEDULE)
 
 
+def test_depth_trend_is_the_slope_of_the_fitted_line() -> None:
+    depths = np.array([0.54, 0.55, 0.56, 0.57, 0.58])
+    scatter = np.array([1.0, -1.0, 0.5, -0.5, 0.0]) * 1e-4
+    assert depth_trend(depths, 0.02 + 0.3 * depths) == pytest.approx(0.3)
+    # symmetric scatter about the line leaves the slope alone
+    assert depth_trend(depths, 0.3 * depths + scatter) == pytest.approx(0.3, abs=2e-3)
+    # an invalid position is left out; fewer than three depths: no trend
+    stein = 0.3 * depths
+    stein[1] = np.inf
+    assert depth_trend(depths, stein) == pytest.approx(0.3)
+    assert depth_trend(depths[:2], stein[:2]) == 0.0
+    assert depth_trend(np.array([0.5, 0.5, 0.5]), np.array([1.0, 2.0, 3.0])) == 0.0
+
+
+def test_stein_term_is_reproducible_and_scales_with_the_noise_variance() -> None:
+    """2 tr(JΣ)/‖d‖² ∝ σ²/‖d‖² ∝ 1/photons: ten times larger at 1e5 than at 1e6."""
+    setup = base_setup()
+    positions = np.array([TRUE_POSITION, np.add(TRUE_POSITION, (0.0, 0.02, 0.0))])
+    terms = {}
+    for photons in (1e5, 1e6):
+        y = capture(setup, "mushroom", TRUE_POSITION, photons=photons)
+        runs = []
+        for _ in range(2):
+            crit = _TVFitCriterion(
+                setup, y, 1e-3, True, iterations=100, inner_iterations=3, probes=4
+            )
+            misfit, stein = crit.stein_terms(positions)
+            runs.append(stein)
+            assert np.all(np.isfinite(misfit)) and np.all(misfit > 0)
+        np.testing.assert_array_equal(runs[0], runs[1])
+        assert np.all(runs[0] > 0)
+        terms[photons] = runs[0]
+    ratio = terms[1e5] / terms[1e6]
+    print(f"Stein terms 1e5 {terms[1e5]}, 1e6 {terms[1e6]}, ratio {ratio}")
+    assert np.all((ratio > 5.0) & (ratio < 20.0)), ratio
+
+
 # ------------------------------------------------------------- accuracy
 
 #: Cases that miss the issue's target on this small configuration, with the
 #: error measured when the test was written (seed 0). The plate cases meet
-#: it (0.06–0.28 cm; letters 0.20 cm since the TV-fit stage, 2 cm before)
+#: it (0.01–0.42 cm; letters 0.12 cm since the TV-fit stage, 2 cm before)
 #: since the exact-area visibility kernel and the valley scan. The box and the
 #: chair go through the ray-casting
 #: kernel (here with the paper's L = 64 samples per patch, the simulator 256),
 #: whose point-sampled visibility makes A(p) piecewise constant in p and the
 #: residual jagged: the chair lands 0.8–1.8 cm off, the box 1.75 cm.
 MISSES: dict[str, str] = {
-    "box-1e6": "3.52 cm (dy +2.97 cm; 1.75 cm before the two-level valley scan): "
-    "point-sampled visibility, jagged residual",
+    "box-1e6": "5.24 cm (dy +4.66 cm; 3.52 cm before the Stein correction of stage 3, "
+    "1.75 cm before the two-level valley scan): point-sampled visibility, jagged residual",
     "chair-1e6": "on the edge: 1.84 cm (dz -1.69 cm) in the suite, 0.79 cm in a standalone "
     "run of the same case: the jagged residual amplifies last-bit differences",
 }
@@ -371,27 +415,52 @@ def test_localization_accuracy(
     assert err <= limit, f"{err:.2f} cm > {limit} cm"
 
 
-def test_full_size_job_on_a_scene_finer_than_the_reconstruction_grid() -> None:
-    """The issue's targets at full size, on one capture rendered as the benchmark does.
+@pytest.fixture(scope="module")
+def full_size_transport() -> np.ndarray:
+    """The simulator's fine transport at full size, the scene at 2 × 2 pixels per patch."""
+    setup = load_setup("nature2019")
+    return fine_transport(
+        setup, TRUE_POSITION, CaptureModel(), scene_shape=oversampled_shape(setup)
+    )
 
-    ``nature2019`` (126 × 126 wall, 29 × 36 scene, L = 64), the bars drawn with
-    2 × 2 pixels of their own per reconstruction patch and rendered with the
-    simulator's finer model, 1e6 photo-electrons, 20 % tilted ambient light:
-    the whole job (``run_job``, the default search) lands within 1 cm of the
-    truth and its reconstruction is within 1 dB PSNR of the one at the true
-    position (``periscope bench pipeline``, seed 0: 0.03 cm, 18.94 against
-    18.99 dB).
+
+@pytest.mark.parametrize(
+    "scene, photons, limit",
+    [
+        pytest.param("bars", 1e6, 1.0, id="bars-1e6"),
+        pytest.param("blobs", 1e5, 2.0, id="blobs-1e5"),
+    ],
+)
+def test_full_size_job_on_a_scene_finer_than_the_reconstruction_grid(
+    full_size_transport: np.ndarray, scene: str, photons: float, limit: float
+) -> None:
+    """The issue's targets at full size, on captures rendered as the benchmark does.
+
+    ``nature2019`` (126 × 126 wall, 29 × 36 scene, L = 64), the scene drawn
+    with 2 × 2 pixels of its own per reconstruction patch and rendered with
+    the simulator's finer model, 20 % tilted ambient light: the whole job
+    (``run_job``, the default search) lands within 1 cm of the truth at 1e6
+    photo-electrons, 2 cm at 1e5, and its reconstruction is within 1 dB PSNR
+    of the one at the true position (``periscope bench pipeline``, seed 0:
+    bars 1e6 0.04 cm, 18.96 against 18.99 dB). The smooth blobs at 1e5 are
+    the case the Stein correction of stage 3 is for: 2.38 cm off without it
+    (F keeps falling towards the wall), 0.76 cm with it.
     """
     setup = load_setup("nature2019")
-    drawn = builtin_scene("bars", oversampled_shape(setup))
+    drawn = builtin_scene(scene, oversampled_shape(setup))
     truth = reference_scene(drawn, setup)
-    model = CaptureModel(photons=1e6, ambient=0.2)
-    y = simulate_capture(setup, drawn, TRUE_POSITION, model=model, seed=0).astype(np.float64)
+    model = CaptureModel(photons=photons, ambient=0.2)
+    y = simulate_capture(
+        setup, drawn, TRUE_POSITION, model=model, seed=0, transport=full_size_transport
+    ).astype(np.float64)
     result = run_job(setup, Measurement(y), JobOptions())
     err = error_cm(result.position, TRUE_POSITION)
     system = NormalSystem.build(TransportModel(setup).matrix(TRUE_POSITION), setup.wall.shape)
     at_truth = reconstruct_scene(system, y, scene_shape=setup.scene.shape)
     p_est, p_true = psnr(result.reconstruction.image, truth), psnr(at_truth.image, truth)
-    print(f"full size, bars 1e6: {err:.2f} cm, PSNR {p_est:.2f} dB (true position {p_true:.2f})")
-    assert err <= 1.0, f"{err:.2f} cm > 1 cm"
+    print(
+        f"full size, {scene} {photons:g}: {err:.2f} cm, "
+        f"PSNR {p_est:.2f} dB (true position {p_true:.2f})"
+    )
+    assert err <= limit, f"{err:.2f} cm > {limit} cm"
     assert p_est >= p_true - 1.0, f"PSNR {p_est:.2f} dB at the estimate, {p_true:.2f} at the truth"

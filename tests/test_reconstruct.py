@@ -517,3 +517,22 @@ def test_registration_undoes_the_shift_of_a_shifted_position(bench: Bench, h: in
     assert (peak[0] - lag, peak[1] - lag) == (v, h), before
     assert after[lag, lag] > before[lag, lag] + 0.3
     assert after[lag, lag] > 0.6
+
+
+def test_channel_at_scale_adds_perturbations_to_the_channel() -> None:
+    """h(y + n) = h(y) + h(n) at the channel's scale: what the Stein probes rely on."""
+    setup = small_setup()
+    system = NormalSystem.build(TransportModel(setup).matrix(TRUE_POSITION), setup.wall.shape)
+    rng = np.random.default_rng(3)
+    y = rng.uniform(1.0, 2.0, setup.wall.shape)
+    n = 0.05 * rng.standard_normal(setup.wall.shape)
+    base = system.channel(y)
+    again = system.channel_at_scale(y, base.scale)
+    np.testing.assert_allclose(again.rhs, base.rhs, rtol=1e-12)
+    assert again.dd == pytest.approx(base.dd, rel=1e-12)
+    probe = system.channel_at_scale(n, base.scale)
+    total = system.channel_at_scale(y + n, base.scale)
+    # Âᵀ is applied in single precision (the kernels' output): additive to float32 rounding
+    scale = np.abs(total.rhs).max()
+    np.testing.assert_allclose(total.rhs, base.rhs + probe.rhs, rtol=0, atol=1e-5 * scale)
+    assert probe.scale == base.scale and np.abs(probe.rhs).max() > 0
