@@ -50,7 +50,10 @@ around that depth (the re-scan).
 Stage 3 — :func:`polish_by_tv_fit`: the data fit F of the TV-regularized,
 non-negative reconstruction, first at the valley floor of each re-scanned
 depth (F ranks depths that R barely separates), then by coordinate rounds
-from the lowest.
+from the lowest. F alone is biased towards the wall at low photon counts
+(there the fit has more degrees of freedom with which to fit the noise), so
+it is corrected along depth by Stein's unbiased risk estimate, its
+divergence term estimated by Monte Carlo at the valley's floor.
 """
 
 from __future__ import annotations
@@ -63,9 +66,9 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
+from periscope.engine.noise import estimate_noise_sigma
 from periscope.engine.operators import gradient
 from periscope.engine.reconstruct import (
-    ChannelData,
     NormalSystem,
     background_model,
     gram_matrix,
@@ -526,7 +529,9 @@ class _TVFitCriterion(_Criterion):
         # the same noise probes at every position: the Stein terms of nearby
         # positions then differ by the model's change, not by the draw
         self.probes = np.random.default_rng(seed).standard_normal((int(probes), *self.y.shape))
-        self.noise: NDArray | None = None  # σ per channel, measurement units
+        # σ per channel of the pixel noise on the stage's wall grid, from the
+        # measurement alone (a model fit's residual would count mismatch as noise)
+        self.noise = estimate_noise_sigma(self.y)
 
     def values(self, positions: NDArray) -> NDArray[np.float64]:
         """F + ``depth_slope``·y at each anchor position (C, 3); +inf where invalid."""
@@ -547,16 +552,13 @@ class _TVFitCriterion(_Criterion):
 
     def _fit(self, a: NDArray, *, with_probes: bool) -> tuple[float, float]:
         nch = self.y.shape[2]
-        need_noise = with_probes and self.noise is None
         system = NormalSystem.build(
-            a, self.setup.wall.shape, difference=self.difference, spectrum=need_noise
+            a, self.setup.wall.shape, difference=self.difference, spectrum=False
         )
         data = [system.channel(self.y[:, :, c]) for c in range(nch)]
-        if need_noise:
-            self.noise = np.array([_noise_sigma(system, d) for d in data])
         rhs = np.stack([d.rhs for d in data], axis=1)
         probe_rhs = []
-        if with_probes and self.noise is not None:
+        if with_probes:
             for z in self.probes:
                 probe_rhs.append(
                     np.stack(
@@ -595,20 +597,6 @@ class _TVFitCriterion(_Criterion):
                 2.0 * float(h[:, c] @ change[:, c]) / max(d.dd, 1e-300) for c, d in enumerate(data)
             )
         return float(misfit), stein / max(len(probe_rhs), 1)
-
-
-def _noise_sigma(system: NormalSystem, data: ChannelData) -> float:
-    """Per-pixel noise σ of one channel, measurement units, from the least-squares residual.
-
-    σ_d² = r_LS/(m − n) estimates the variance of the differenced,
-    normalized data d; the vertical difference of independent pixel noise
-    doubles the variance, hence σ = s·σ₁·σ_d/√2 back in the measurement's
-    units (s the channel's scale).
-    """
-    _, r_ls = system.least_squares(data)
-    sigma_d2 = r_ls / max(system.m - system.n, 1)
-    factor = 0.5 if system.difference else 1.0
-    return float(data.scale * system.sigma1 * np.sqrt(sigma_d2 * factor))
 
 
 class _ResidualCriterion(_Criterion):
@@ -794,7 +782,8 @@ def polish_by_tv_fit(
     covariance of d's noise (the last term does not depend on p). The trace
     is estimated by Monte Carlo (Ramani, Blu & Unser, IEEE TIP 17:1540,
     2008): with probes ε = P D_v n, n independent Gaussian pixel noise of
-    the level σ the least-squares residual gives, 2 tr(JΣ) ≈ 2 εᵀB(ĝ(d + ε)
+    the level σ estimated from the measurement alone
+    (:func:`periscope.engine.noise.estimate_noise_sigma`), 2 tr(JΣ) ≈ 2 εᵀB(ĝ(d + ε)
     − ĝ(d)), the perturbed problems solved in the same batch as the
     channels. At the starting points (the valley's floor, a few cm of
     depth) the terms of ``tv_stein_probes`` probes are fitted by a line in
