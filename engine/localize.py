@@ -775,8 +775,8 @@ def polish_by_tv_fit(
 
     .. math::
 
-        \\mathrm{SURE}(p) = F(p) + 2\\,\\mathrm{tr}(J_p \\Sigma)/\\lVert d \rVert^2
-        - \\mathrm{tr}\\,\\Sigma/\\lVert d \rVert^2,
+        \\mathrm{SURE}(p) = F(p) + 2\\,\\mathrm{tr}(J_p \\Sigma)/\\lVert d \\rVert^2
+        - \\mathrm{tr}\\,\\Sigma/\\lVert d \\rVert^2,
 
     J_p the Jacobian of the fitted data B ĝ with respect to d and Σ the
     covariance of d's noise (the last term does not depend on p). The trace

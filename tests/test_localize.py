@@ -442,9 +442,10 @@ def test_full_size_job_on_a_scene_finer_than_the_reconstruction_grid(
     (``run_job``, the default search) lands within 1 cm of the truth at 1e6
     photo-electrons, 2 cm at 1e5, and its reconstruction is within 1 dB PSNR
     of the one at the true position (``periscope bench pipeline``, seed 0:
-    bars 1e6 0.04 cm, 18.96 against 18.99 dB). The smooth blobs at 1e5 are
+    bars 1e6 0.03 cm, 18.95 against 18.99 dB). The smooth blobs at 1e5 are
     the case the Stein correction of stage 3 is for: 2.38 cm off without it
-    (F keeps falling towards the wall), 0.76 cm with it.
+    (F keeps falling towards the wall), 0.78 cm with it (17.13 against
+    17.78 dB).
     """
     setup = load_setup("nature2019")
     drawn = builtin_scene(scene, oversampled_shape(setup))
