@@ -486,11 +486,17 @@ class _Criterion(abc.ABC):
 
     def values(self, positions: NDArray) -> NDArray[np.float64]:
         """The misfit at each anchor position (C, 3); +inf where the occluder is invalid."""
-        out = np.full(len(positions), np.inf)
+        return self._at_valid(positions, self._value, 1)[:, 0]
+
+    def _at_valid(
+        self, positions: NDArray, fit: Callable[[NDArray], float | tuple[float, ...]], width: int
+    ) -> NDArray[np.float64]:
+        """``fit(A(p))`` (``width`` numbers) at each position, (C, width); +inf where invalid."""
+        out = np.full((len(positions), width), np.inf)
         ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
         # the device computes the next matrices while the host evaluates these
         for i, a in zip(ok, self.model.iter_matrices(positions[ok]), strict=True):
-            out[i] = self._value(a)
+            out[i] = fit(a)
         self.evaluations += len(ok)
         return out
 
@@ -539,13 +545,8 @@ class _TVFitCriterion(_Criterion):
 
     def stein_terms(self, positions: NDArray) -> tuple[NDArray, NDArray]:
         """F and its Monte-Carlo Stein term 2 tr(J Σ)/‖d‖² at each position (+inf where invalid)."""
-        f = np.full(len(positions), np.inf)
-        df = np.full(len(positions), np.inf)
-        ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
-        for i, a in zip(ok, self.model.iter_matrices(positions[ok]), strict=True):
-            f[i], df[i] = self._fit(a, with_probes=True)
-        self.evaluations += len(ok)
-        return f, df
+        both = self._at_valid(positions, lambda a: self._fit(a, with_probes=True), 2)
+        return both[:, 0], both[:, 1]
 
     def _value(self, a: NDArray) -> float:
         return self._fit(a, with_probes=False)[0]
