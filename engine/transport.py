@@ -90,31 +90,6 @@ def projection_coefficients(triangles: NDArray[np.float64], distance: float) -> 
     return np.stack([s * triangles[..., 0], s * triangles[..., 2], 1.0 - s], axis=-1)
 
 
-#: Triangles per culling box (``BOX_GROUP`` in kernels/transport.cl).
-BOX_GROUP = 4
-
-
-def group_bounds(triangles: NDArray[np.float64], distance: float) -> NDArray:
-    """Bounding boxes of each group of triangles and of them all, as the ray kernel takes them.
-
-    For group k (triangles 4k … 4k + 3) and, last, for all triangles, the
-    axis-aligned box [x0, x1] × [y0, y1] × [z0, z1] of their vertices as
-    (s0·x0, s0·x1, s0·z0, s0·z1, 1 − s0, s1·x0, s1·x1, s1·z0, s1·z1, 1 − s1)
-    with s_i = D / (D − y_i): the box's projection from a wall point is
-    spanned by its four (x, y) corners. Shape (⌈T / 4⌉ + 1, 10).
-    """
-    v = triangles.reshape(-1, 3)
-    starts = np.arange(0, triangles.shape[0], BOX_GROUP) * 3  # first vertex of each group
-    lo = np.vstack([np.minimum.reduceat(v, starts, axis=0), v.min(axis=0)])
-    hi = np.vstack([np.maximum.reduceat(v, starts, axis=0), v.max(axis=0)])
-    halves = []
-    for y in (lo[:, 1], hi[:, 1]):
-        s = distance / (distance - y)
-        box = [s * lo[:, 0], s * hi[:, 0], s * lo[:, 2], s * hi[:, 2], 1.0 - s]
-        halves.append(np.stack(box, axis=1))
-    return np.hstack(halves)
-
-
 def rectangle_coefficients(rects: NDArray[np.float64], distance: float) -> NDArray:
     """Per rectangle (s·x0, s·x1, s·z0, s·z1, 1 − s) with s = D / (D − y), shape (R, 5).
 
@@ -156,6 +131,8 @@ class TransportModel:
         name = "transport_area" if visibility == "area" else "transport"
         self._program = build_program(name, {"S": s, "GEOM_DOUBLE": int(state.has_fp64)})
         self._kernel = cl.Kernel(self._program, name)
+        # the ray kernel's work-items are patch rows (they bin the triangles per row)
+        self._per_row = visibility == "rays"
         mu_h, mu_v = falloff_tables(setup)
         ox, oz = setup.scene.subsample_offsets()
         ctx = state.context
@@ -218,8 +195,7 @@ class TransportModel:
         """Per candidate, what the kernel takes of the occluder, as device arrays.
 
         Area kernel: the projected rectangles. Ray kernel: the projected
-        triangles, then the culling boxes (:func:`group_bounds`), both from
-        one evaluation of the triangles per candidate.
+        triangles.
         """
         d = self.setup.wall.distance
         occ = self.setup.occluder
@@ -229,11 +205,7 @@ class TransportModel:
 
         if self.visibility == "area":
             return [stack([rectangle_coefficients(occ.rectangles(p), d) for p in positions])]
-        tris = [occ.triangles(p) for p in positions]
-        return [
-            stack([projection_coefficients(t, d) for t in tris]),
-            stack([group_bounds(t, d) for t in tris]),
-        ]
+        return [stack([projection_coefficients(occ.triangles(p), d) for p in positions])]
 
     def matrices(
         self,
@@ -327,7 +299,14 @@ class TransportModel:
             self._unoccluded,
             result,
         )
-        cl.enqueue_nd_range_kernel(state.queue, self._kernel, (n, m, c), None)
+        # ray kernel: a work-item per patch row, a work-group per (m, c) (PoCL's
+        # own choice of group, with each work-item's private triangle bin,
+        # crashed a worker thread's stack)
+        if self._per_row:
+            size, local = (scene.shape[0], m, c), (scene.shape[0], 1, 1)
+        else:
+            size, local = (n, m, c), None
+        cl.enqueue_nd_range_kernel(state.queue, self._kernel, size, local)
         event = cl.enqueue_copy(state.queue, out, result, is_blocking=False)
         state.queue.flush()
         return PendingMatrices(out, event, (*primitives, result))

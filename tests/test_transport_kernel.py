@@ -25,7 +25,7 @@ from periscope.engine import transport as transport_module
 from periscope.engine.geometry import OccluderPart
 from periscope.engine.oracle import oracle_area_transport, oracle_transport
 from periscope.engine.setup import SceneGrid, Setup, WallGrid
-from periscope.engine.transport import TransportModel, group_bounds, projection_coefficients
+from periscope.engine.transport import TransportModel
 
 TOL = 1e-4
 
@@ -101,33 +101,6 @@ def test_random_boxes(seed: int) -> None:
     stand = 0.0 if seed % 2 else 0.01
     setup = small_setup(parts=[OccluderPart.box(size, stand_width=stand)])
     check_against_oracle(setup, anchor_in_cone(setup, rng, size))
-
-
-# ------------------------------------------------------------ culling boxes
-
-
-@pytest.mark.parametrize("seed", range(3))
-def test_culling_boxes_contain_every_projected_triangle(seed: int) -> None:
-    """The ray kernel skips a group when its box's projection misses the patch;
-    that must never skip a triangle whose own projection reaches it."""
-    rng = np.random.default_rng(seed)
-    d = 1.03
-    tris = random_mesh(rng, 21, 0.1) + np.array([0.3, 0.5, 0.2])
-    boxes = group_bounds(tris, d)
-    assert boxes.shape == (7, 10)  # 6 groups of 4 triangles, then all of them
-    coef = projection_coefficients(tris, d)
-    for wx, wz in rng.uniform(-0.5, 1.5, size=(50, 2)):
-        px = coef[..., 0] + coef[..., 2] * wx  # projected vertices (T, 3)
-        pz = coef[..., 1] + coef[..., 2] * wz
-        for k, b in enumerate(boxes):
-            sel = slice(4 * k, 4 * k + 4) if k < len(boxes) - 1 else slice(None)
-            xlo = min(b[0] + b[4] * wx, b[5] + b[9] * wx)
-            xhi = max(b[1] + b[4] * wx, b[6] + b[9] * wx)
-            zlo = min(b[2] + b[4] * wz, b[7] + b[9] * wz)
-            zhi = max(b[3] + b[4] * wz, b[8] + b[9] * wz)
-            eps = 1e-12
-            assert px[sel].min() >= xlo - eps and px[sel].max() <= xhi + eps
-            assert pz[sel].min() >= zlo - eps and pz[sel].max() <= zhi + eps
 
 
 # ----------------------------------------------------- random triangle meshes
