@@ -150,6 +150,13 @@ class SearchSchedule:
         drawn: bars rendered with 2 × 2 pixels per patch ripple as on the
         grid, and shifted by a fraction of a patch they move F's x minimum
         by 1–3 mm.
+    tv_mesh_wall_shape, tv_mesh_subsamples :
+        Stage 3's grids instead of ``tv_wall_shape`` and ``tv_subsamples``
+        where the occluder goes through the ray-casting kernel (anything but
+        the flat plate): there A(p) samples visibility at points, and at 4 × 4
+        points per patch F is biased (the chair, full size: F lower 1 cm off
+        than at the truth, the estimate 1.12 cm off); 8 × 8 points on a
+        42 × 42 wall cost about the same per evaluation and land 0.18 cm off.
     tv_iterations, tv_inner_iterations : int
         FISTA iterations per evaluation of F (warm-started from the previous
         position's images) and FGP iterations per proximal step.
@@ -193,6 +200,8 @@ class SearchSchedule:
     )
     tv_wall_shape: tuple[int, int] | None = (63, 63)
     tv_subsamples: int | None = 4
+    tv_mesh_wall_shape: tuple[int, int] | None = (42, 42)
+    tv_mesh_subsamples: int | None = 8
     tv_lambda: float = 1e-3
     tv_iterations: int = 100
     tv_inner_iterations: int = 3
@@ -445,7 +454,11 @@ def _localize(
         landscape["polish"] = polish_trace
         evaluations += n_eval
     if schedule.polish and schedule.tv_polish:
-        tv_setup = _stage_setup(setup, schedule.tv_wall_shape, None, schedule.tv_subsamples)
+        if setup.occluder.is_flat_plate:
+            tv_grids = (schedule.tv_wall_shape, schedule.tv_subsamples)
+        else:
+            tv_grids = (schedule.tv_mesh_wall_shape, schedule.tv_mesh_subsamples)
+        tv_setup = _stage_setup(setup, tv_grids[0], None, tv_grids[1])
         alternatives = [
             np.asarray(t["position"])
             for t in landscape.get("valley_rescan", [])

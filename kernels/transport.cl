@@ -71,33 +71,36 @@ typedef float geom_t;
 
 #define L_SAMPLES (S * S)
 #define MASK_WORDS ((L_SAMPLES + 31) / 32)
-#define CHUNK 8  /* triangles whose edge functions are held at once */
 #define TILE 32  /* triangles projected and binned at once */
 #define BIN_MARGIN ((geom_t)1e-6)
 
-/* Mark the samples of the patch (relative coordinates) that lie inside any of
- * the k triangles held as edge functions e(p) = e0 + ex * pz - ez * px >= 0. */
-static void shade_samples(uint *shadow, const int k, geom_t e0[CHUNK][3],
-                          geom_t ex[CHUNK][3], geom_t ez[CHUNK][3],
-                          __global const geom_t *offset_x, __global const geom_t *offset_z)
+/* Mark the samples (iz0..iz1) x (ix0..ix1) of the patch (relative coordinates)
+ * that lie inside the triangle with edge functions
+ * e_a(p) = e0[a] + ex[a] * pz - ez[a] * px >= 0, a = 0, 1, 2. */
+static void shade_triangle(uint *shadow, const geom_t *e0, const geom_t *ex, const geom_t *ez,
+                           const int ix0, const int ix1, const int iz0, const int iz1,
+                           __global const geom_t *offset_x, __global const geom_t *offset_z)
 {
-    for (int iz = 0; iz < S; ++iz) {
+    for (int iz = iz0; iz <= iz1; ++iz) {
         const geom_t pz = offset_z[iz];
-        for (int ix = 0; ix < S; ++ix) {
+        const geom_t c0 = e0[0] + ex[0] * pz, c1 = e0[1] + ex[1] * pz, c2 = e0[2] + ex[2] * pz;
+        for (int ix = ix0; ix <= ix1; ++ix) {
             const int s = iz * S + ix;
             if (shadow[s >> 5] & (1u << (s & 31)))
                 continue;
             const geom_t px = offset_x[ix];
-            for (int i = 0; i < k; ++i) {
-                if (e0[i][0] + ex[i][0] * pz - ez[i][0] * px >= 0 &&
-                    e0[i][1] + ex[i][1] * pz - ez[i][1] * px >= 0 &&
-                    e0[i][2] + ex[i][2] * pz - ez[i][2] * px >= 0) {
-                    shadow[s >> 5] |= 1u << (s & 31);
-                    break;
-                }
-            }
+            if (c0 - ez[0] * px >= 0 && c1 - ez[1] * px >= 0 && c2 - ez[2] * px >= 0)
+                shadow[s >> 5] |= 1u << (s & 31);
         }
     }
+}
+
+/* 1 when sample (iz, ix) lies inside the triangle (the test of shade_triangle) */
+static int inside(const geom_t *e0, const geom_t *ex, const geom_t *ez, const geom_t px,
+                  const geom_t pz)
+{
+    return e0[0] + ex[0] * pz - ez[0] * px >= 0 && e0[1] + ex[1] * pz - ez[1] * px >= 0 &&
+           e0[2] + ex[2] * pz - ez[2] * px >= 0;
 }
 
 /* Project triangles base .. base + count - 1 from (wx, wz) and keep those whose
@@ -164,6 +167,10 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
     const int kept_once =
         one_tile ? bin_tile(tri, 0, n_tris, wx, wz, gx0, gx1, gz0, gz1, idx, qlo, qhi) : 0;
 
+    /* sample index of a relative coordinate u: u * S / (2 half) + (S - 1) / 2 */
+    const geom_t inv_w = S / (2 * half_w), inv_h = S / (2 * half_h);
+    const geom_t centre = (geom_t)0.5 * (S - 1);
+
     const float d2 = (float)(distance * distance);
     const float dzc = (float)(cz - wz);
     __global const float *mv = mu_v + (size_t)wr * scene_rows * S + jr * S;
@@ -175,16 +182,14 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
         uint shadow[MASK_WORDS];
         for (int i = 0; i < MASK_WORDS; ++i)
             shadow[i] = 0u;
-        int touched = 0;
-        for (int base = 0; base < n_tris && (one_tile ? kept_once > 0 : 1); base += TILE) {
+        int touched = 0, full = 0;
+        for (int base = 0; base < n_tris && !full && (one_tile ? kept_once > 0 : 1);
+             base += TILE) {
             const int kept =
                 one_tile ? kept_once
                          : bin_tile(tri, base, min(TILE, n_tris - base), wx, wz, gx0, gx1, gz0,
                                     gz1, idx, qlo, qhi);
-            /* edge functions e(p) = e0 + ex * pz - ez * px, >= 0 inside */
-            geom_t e0[CHUNK][3], ex[CHUNK][3], ez[CHUNK][3];
-            int k = 0;
-            for (int i = 0; i < kept; ++i) {
+            for (int i = 0; i < kept && !full; ++i) {
                 if (qhi[i] - cx < -half_w || qlo[i] - cx > half_w)
                     continue;
                 __global const geom_t *p = tri + idx[i] * 9;
@@ -193,33 +198,55 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
                     qx[v] = p[3 * v] + p[3 * v + 2] * wx - cx;
                     qz[v] = p[3 * v + 1] + p[3 * v + 2] * wz - cz;
                 }
-                if (fmax(fmax(qz[0], qz[1]), qz[2]) < -half_h ||
-                    fmin(fmin(qz[0], qz[1]), qz[2]) > half_h)
+                const geom_t zmin = fmin(fmin(qz[0], qz[1]), qz[2]);
+                const geom_t zmax = fmax(fmax(qz[0], qz[1]), qz[2]);
+                if (zmax < -half_h || zmin > half_h)
                     continue;
                 const geom_t area2 = (qx[1] - qx[0]) * (qz[2] - qz[0]) -
                                      (qz[1] - qz[0]) * (qx[2] - qx[0]);
                 if (area2 == 0)
                     continue;
+                touched = 1;
+                /* edge functions e(p) = e0 + ex * pz - ez * px, >= 0 inside */
+                geom_t e0[3], ex[3], ez[3];
                 const geom_t sgn = area2 > 0 ? 1 : -1;
                 for (int a = 0; a < 3; ++a) {
                     const int e = (a + 1) % 3;
                     const geom_t dx = qx[e] - qx[a], dz = qz[e] - qz[a];
-                    ex[k][a] = sgn * dx;
-                    ez[k][a] = sgn * dz;
-                    e0[k][a] = sgn * (dz * qx[a] - dx * qz[a]);
+                    ex[a] = sgn * dx;
+                    ez[a] = sgn * dz;
+                    e0[a] = sgn * (dz * qx[a] - dx * qz[a]);
                 }
-                touched = 1;
-                if (++k == CHUNK) {
-                    shade_samples(shadow, k, e0, ex, ez, offset_x, offset_z);
-                    k = 0;
+#if S >= 6
+                /* the four corner samples inside: by convexity every sample is */
+                const geom_t x0 = offset_x[0], x1 = offset_x[S - 1];
+                const geom_t z0 = offset_z[0], z1 = offset_z[S - 1];
+                if (inside(e0, ex, ez, x0, z0) && inside(e0, ex, ez, x1, z0) &&
+                    inside(e0, ex, ez, x0, z1) && inside(e0, ex, ez, x1, z1)) {
+                    full = 1;
+                    break;
                 }
+                /* only the samples in the projection's bounding box (one
+                 * sample of margin for rounding; the edge test decides) */
+                const geom_t xmin = fmin(fmin(qx[0], qx[1]), qx[2]);
+                const geom_t xmax = fmax(fmax(qx[0], qx[1]), qx[2]);
+                const int ix0 = max(0, (int)floor(xmin * inv_w + centre) - 1);
+                const int ix1 = min(S - 1, (int)ceil(xmax * inv_w + centre) + 1);
+                const int iz0 = max(0, (int)floor(zmin * inv_h + centre) - 1);
+                const int iz1 = min(S - 1, (int)ceil(zmax * inv_h + centre) + 1);
+#else
+                const int ix0 = 0, ix1 = S - 1, iz0 = 0, iz1 = S - 1;
+#endif
+                shade_triangle(shadow, e0, ex, ez, ix0, ix1, iz0, iz1, offset_x, offset_z);
             }
-            if (k > 0)
-                shade_samples(shadow, k, e0, ex, ez, offset_x, offset_z);
         }
 
         if (!touched) {
             row_out[jc] = w0[jc] * scale;
+            continue;
+        }
+        if (full) {
+            row_out[jc] = 0.0f;
             continue;
         }
         const float dxc = (float)(cx - wx);

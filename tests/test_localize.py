@@ -366,10 +366,10 @@ def test_stein_term_is_reproducible_and_scales_with_the_noise_variance() -> None
 #: whose point-sampled visibility makes A(p) piecewise constant in p and the
 #: residual jagged: the chair lands 0.8–1.8 cm off, the box 1.75 cm.
 MISSES: dict[str, str] = {
-    "box-1e6": "5.24 cm (dy +4.66 cm; 3.52 cm before the Stein correction of stage 3, "
+    "box-1e6": "1.97 cm (dz +1.80 cm; 5.24 cm with stage 3 at 4 x 4 samples per patch, "
     "1.75 cm before the two-level valley scan): point-sampled visibility, jagged residual",
-    "chair-1e6": "on the edge: 1.84 cm (dz -1.69 cm) in the suite, 0.79 cm in a standalone "
-    "run of the same case: the jagged residual amplifies last-bit differences",
+    "chair-1e6": "on the edge: 1.95 cm (dz +1.68 cm; 1.84 cm with stage 3 at 4 x 4 samples "
+    "per patch): on this 8 x 10 scene grid the jagged residual amplifies last-bit differences",
 }
 
 
