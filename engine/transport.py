@@ -161,6 +161,9 @@ class TransportModel:
         patch_area = setup.scene.patch_width * setup.scene.patch_height
         self._scale = np.float32(setup.wall.distance**2 * patch_area / s**2)
         self._unoccluded = self._unoccluded_sums(s)
+        # output buffers of finished launches, by size, for the next ones: a
+        # fresh allocation per launch costs page faults on every first touch
+        self._spare: dict[int, list[cl.Buffer]] = {}
 
     def _unoccluded_sums(self, subsamples: int) -> cl.Buffer:
         """W[m][n] on the device: the sample sums with nothing in the way (unscaled).
@@ -281,7 +284,12 @@ class TransportModel:
             cl.Buffer(state.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a)
             for a in self._primitives(positions)
         ]
-        result = cl.Buffer(state.context, cl.mem_flags.WRITE_ONLY, size=out.nbytes)
+        spare = self._spare.setdefault(out.nbytes, [])
+        result = (
+            spare.pop()
+            if spare
+            else cl.Buffer(state.context, cl.mem_flags.READ_WRITE, size=out.nbytes)
+        )
         scene, wall = self.setup.scene, self.setup.wall
         r = self._real
         # the ray kernel takes the patch's half extents, the area kernel a cell's
@@ -309,22 +317,30 @@ class TransportModel:
         cl.enqueue_nd_range_kernel(state.queue, self._kernel, size, local)
         event = cl.enqueue_copy(state.queue, out, result, is_blocking=False)
         state.queue.flush()
-        return PendingMatrices(out, event, (*primitives, result))
+        return PendingMatrices(out, event, tuple(primitives), lambda: spare.append(result))
 
 
 class PendingMatrices:
     """Transport matrices being computed on the device (:meth:`TransportModel.enqueue`)."""
 
-    def __init__(self, out: NDArray[np.float32], event: cl.Event, buffers: tuple) -> None:
+    def __init__(
+        self,
+        out: NDArray[np.float32],
+        event: cl.Event,
+        buffers: tuple,
+        release: Callable[[], None],
+    ) -> None:
         self._out = out
         self._event: cl.Event | None = event
         self._buffers: tuple | None = buffers  # kept alive until the copy is done
+        self._release = release  # hands the output buffer back for reuse
 
     def result(self) -> NDArray[np.float32]:
         """Wait for the device and return the matrices, (C, M, N) float32."""
         if self._event is not None:
             self._event.wait()
             self._event, self._buffers = None, None
+            self._release()
         return self._out
 
 
