@@ -364,7 +364,8 @@ def test_stein_term_is_reproducible_and_scales_with_the_noise_variance() -> None
 #: chair go through the ray-casting
 #: kernel (here with the paper's L = 64 samples per patch, the simulator 256),
 #: whose point-sampled visibility makes A(p) piecewise constant in p and the
-#: residual jagged: the chair lands 0.8–1.8 cm off, the box 1.75 cm.
+#: residual jagged: the chair lands 0.8–2.0 cm off, the box about 2 cm (on 8 x 8
+#: samples in stage 3; 5.24 cm on 4 x 4).
 MISSES: dict[str, str] = {
     "box-1e6": "1.97 cm (dz +1.80 cm; 5.24 cm with stage 3 at 4 x 4 samples per patch, "
     "1.75 cm before the two-level valley scan): point-sampled visibility, jagged residual",
