@@ -23,7 +23,8 @@ least-squares fit, σ̂² = R_LS / (M − N) (unbiased under the linear model; i
 absorbs whatever the model cannot explain, so mismatch raises the target
 with the floor), and λ is the largest value of a logarithmic sweep whose
 residual satisfies R(λ) ≤ R_LS + α·N·σ̂²: the regularized fit may give back
-a fraction α of the N degrees of freedom the least-squares fit used.
+a fraction α of the N degrees of freedom the least-squares fit used (counted
+from the non-negative fit's own floor where that lies above the target).
 α = 0.3 was calibrated on simulations with a finer model than the
 inversion's, four scenes, 1e5 and 1e6 photo-electrons (the best-PSNR λ of
 each channel had R/R_LS between 1.016 and 1.053, median 1.022, i.e. α ≈ 0.3);
@@ -283,6 +284,12 @@ def choose_lambda(
     ⌈log₂(len(grid) + 1)⌉ rounds (5 for the default 23 values) instead of
     a solve per value, each round one batch with the three channels' middle
     λ, warm-started from the solution at the nearest λ already solved.
+    Where even the smallest λ misses the target (non-negativity alone keeps
+    the fit's residual R₀ above R_LS + α·N·σ̂², e.g. a channel that is dark
+    over much of the scene), the target becomes R₀ + α·N·σ̂² and the
+    bisection runs again for that channel, instead of returning the smallest
+    λ, the noisiest image (letters at 1e6, full size, red channel: λ 10⁻⁶ →
+    10⁻², PSNR at the true position 22.1 → 23.9 dB).
 
     Returns
     -------
@@ -292,7 +299,7 @@ def choose_lambda(
     """
     grid_arr = np.asarray(sorted(grid), dtype=np.float64)
     nl, nc = grid_arr.size, len(data)
-    targets = []
+    targets: list[tuple[float, float]] = []
     for d in data:
         _, r_ls = system.least_squares(d)
         sigma2 = r_ls / max(system.m - system.n, 1)
@@ -301,7 +308,17 @@ def choose_lambda(
     hi = np.full(nc, nl)  # smallest index known to miss it
     tried: list[dict[int, tuple[float, NDArray]]] = [{} for _ in range(nc)]
     uniform = [max(float(d.rhs.sum() / system.gram.sum()), 0.0) for d in data]
-    while np.any(hi - lo > 1):
+    refloored = [False] * nc
+    while True:
+        for c in range(nc):
+            if hi[c] == 0 and not refloored[c]:
+                # even the smallest λ misses: non-negativity alone keeps the
+                # residual above the target; measure the budget from that floor
+                r_floor = tried[c][0][0]
+                targets[c] = (targets[c][0], r_floor + (targets[c][1] - targets[c][0]))
+                lo[c], hi[c], refloored[c] = 0, nl, True
+        if not np.any(hi - lo > 1):
+            break
         active = [c for c in range(nc) if hi[c] - lo[c] > 1]
         mids = [(lo[c] + hi[c]) // 2 for c in active]
         rhs = np.stack([data[c].rhs for c in active], axis=1)

@@ -536,3 +536,31 @@ def test_channel_at_scale_adds_perturbations_to_the_channel() -> None:
     scale = np.abs(total.rhs).max()
     np.testing.assert_allclose(total.rhs, base.rhs + probe.rhs, rtol=0, atol=1e-5 * scale)
     assert probe.scale == base.scale and np.abs(probe.rhs).max() > 0
+
+
+def test_lambda_budget_counts_from_the_non_negative_floor_when_that_misses_the_target() -> None:
+    """A scene the least-squares fit can only match with negative values.
+
+    Non-negativity alone then keeps every residual above R_LS + α·N·σ̂²; the
+    rule must not fall back to the smallest λ (the noisiest image) but give
+    the same budget from the non-negative fit's own floor.
+    """
+    from periscope.engine.reconstruct import LAMBDA_GRID, choose_lambda
+
+    rng = np.random.default_rng(3)
+    wall, shape = (8, 10), (3, 4)
+    a = rng.uniform(0.5, 1.5, size=(wall[0] * wall[1], shape[0] * shape[1]))
+    system = NormalSystem.build(a, wall)
+    g = np.where(rng.uniform(size=shape[0] * shape[1]) < 0.5, -1.0, 1.0)
+    y = (a @ g).reshape(wall) + 0.01 * rng.standard_normal(wall)
+    data = [system.channel(y)]
+    _, r_ls = system.least_squares(data[0])
+    budget = 0.3 * system.n * r_ls / (system.m - system.n)
+    lams, image, infos = choose_lambda(system, data, shape)
+    tried = dict(zip(infos[0]["lambda"], infos[0]["residual"], strict=True))
+    floor = tried[float(np.min(LAMBDA_GRID))]
+    assert floor > r_ls + budget  # the old target is out of reach
+    assert infos[0]["target"] == pytest.approx(floor + budget)
+    assert lams[0] > np.min(LAMBDA_GRID)
+    assert tried[lams[0]] <= infos[0]["target"]
+    assert np.all(image >= 0)
