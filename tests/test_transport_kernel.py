@@ -134,6 +134,32 @@ def test_multiple_parts(seed: int) -> None:
     check_against_oracle(setup, pos)
 
 
+# ------------------------------------------ many samples per patch (S >= 6)
+#
+# From S = 6 the kernel ends a patch at a triangle covering its four corner
+# samples and tests a partial triangle's bounding box of samples only.
+
+
+@pytest.mark.parametrize("subsamples", [6, 7, 8])
+@pytest.mark.parametrize("seed", range(2))
+def test_many_samples_per_patch(seed: int, subsamples: int) -> None:
+    rng = np.random.default_rng(700 + 10 * subsamples + seed)
+    extent = rng.uniform(0.05, 0.15)
+    parts = [
+        OccluderPart.mesh(random_mesh(rng, int(rng.integers(8, 40)), extent)),
+        OccluderPart.box((0.04, 0.03, 0.05), offset=rng.uniform(-0.05, 0.05, 3)),
+    ]
+    setup = small_setup(wall=(12, 14), scene=(5, 6), subsamples=subsamples, parts=parts)
+    check_against_oracle(setup, anchor_in_cone(setup, rng, (extent,) * 3))
+
+
+def test_patches_covered_by_one_triangle_are_dark() -> None:
+    """A plate far wider than the cone at S = 8: whole patches shadowed by one triangle."""
+    setup = small_setup(parts=[OccluderPart.plate(2.0, 0.08)], subsamples=8)
+    a = check_against_oracle(setup, (-0.5, 0.5, 0.22))
+    assert np.mean(a == 0) > 0.05
+
+
 # ----------------------------------------------- partly outside the field of view
 
 
