@@ -455,10 +455,10 @@ def _localize(
         evaluations += n_eval
     if schedule.polish and schedule.tv_polish:
         if setup.occluder.is_flat_plate:
-            tv_grids = (schedule.tv_wall_shape, schedule.tv_subsamples)
+            tv_wall, tv_sub = schedule.tv_wall_shape, schedule.tv_subsamples
         else:
-            tv_grids = (schedule.tv_mesh_wall_shape, schedule.tv_mesh_subsamples)
-        tv_setup = _stage_setup(setup, tv_grids[0], None, tv_grids[1])
+            tv_wall, tv_sub = schedule.tv_mesh_wall_shape, schedule.tv_mesh_subsamples
+        tv_setup = _stage_setup(setup, tv_wall, None, tv_sub)
         alternatives = [
             np.asarray(t["position"])
             for t in landscape.get("valley_rescan", [])

@@ -131,8 +131,6 @@ class TransportModel:
         name = "transport_area" if visibility == "area" else "transport"
         self._program = build_program(name, {"S": s, "GEOM_DOUBLE": int(state.has_fp64)})
         self._kernel = cl.Kernel(self._program, name)
-        # the ray kernel's work-items are patch rows (they bin the triangles per row)
-        self._per_row = visibility == "rays"
         mu_h, mu_v = falloff_tables(setup)
         ox, oz = setup.scene.subsample_offsets()
         ctx = state.context
@@ -307,10 +305,10 @@ class TransportModel:
             self._unoccluded,
             result,
         )
-        # ray kernel: a work-item per patch row, a work-group per (m, c) (PoCL's
-        # own choice of group, with each work-item's private triangle bin,
-        # crashed a worker thread's stack)
-        if self._per_row:
+        # ray kernel: a work-item per patch row (it bins the triangles for its
+        # row), a work-group per (m, c) (PoCL's own, larger groups crashed a
+        # worker thread's stack with an earlier, larger private bin)
+        if self.visibility == "rays":
             size, local = (scene.shape[0], m, c), (scene.shape[0], 1, 1)
         else:
             size, local = (n, m, c), None

@@ -166,10 +166,17 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
     const int one_tile = n_tris <= TILE;
     const int kept_once =
         one_tile ? bin_tile(tri, 0, n_tris, wx, wz, gx0, gx1, gz0, gz1, idx, qlo, qhi) : 0;
+    /* one tile that reaches no patch of the row: no triangle is tested */
+    const int n_tested = one_tile && kept_once == 0 ? 0 : n_tris;
 
+#if S >= 6
     /* sample index of a relative coordinate u: u * S / (2 half) + (S - 1) / 2 */
     const geom_t inv_w = S / (2 * half_w), inv_h = S / (2 * half_h);
     const geom_t centre = (geom_t)0.5 * (S - 1);
+    /* the patch's corner samples */
+    const geom_t x0 = offset_x[0], x1 = offset_x[S - 1];
+    const geom_t z0 = offset_z[0], z1 = offset_z[S - 1];
+#endif
 
     const float d2 = (float)(distance * distance);
     const float dzc = (float)(cz - wz);
@@ -183,13 +190,12 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
         for (int i = 0; i < MASK_WORDS; ++i)
             shadow[i] = 0u;
         int touched = 0, full = 0;
-        for (int base = 0; base < n_tris && !full && (one_tile ? kept_once > 0 : 1);
-             base += TILE) {
+        for (int base = 0; base < n_tested && !full; base += TILE) {
             const int kept =
                 one_tile ? kept_once
                          : bin_tile(tri, base, min(TILE, n_tris - base), wx, wz, gx0, gx1, gz0,
                                     gz1, idx, qlo, qhi);
-            for (int i = 0; i < kept && !full; ++i) {
+            for (int i = 0; i < kept; ++i) {
                 if (qhi[i] - cx < -half_w || qlo[i] - cx > half_w)
                     continue;
                 __global const geom_t *p = tri + idx[i] * 9;
@@ -219,8 +225,6 @@ __kernel void transport(const int wall_cols, const int scene_cols, const int n_t
                 }
 #if S >= 6
                 /* the four corner samples inside: by convexity every sample is */
-                const geom_t x0 = offset_x[0], x1 = offset_x[S - 1];
-                const geom_t z0 = offset_z[0], z1 = offset_z[S - 1];
                 if (inside(e0, ex, ez, x0, z0) && inside(e0, ex, ez, x1, z0) &&
                     inside(e0, ex, ez, x0, z1) && inside(e0, ex, ez, x1, z1)) {
                     full = 1;

@@ -51,6 +51,7 @@ from periscope.engine.localize import (
     polish_position,
 )
 from periscope.engine.measurement import Measurement
+from periscope.engine.mismatch import simulate_mismatched
 from periscope.engine.pipeline import JobOptions, run_job
 from periscope.engine.reconstruct import NormalSystem, reconstruct_scene
 from periscope.engine.report import psnr
@@ -58,6 +59,7 @@ from periscope.engine.scenes import builtin_scene
 from periscope.engine.setup import SearchBox, Setup, load_setup
 from periscope.engine.simulate import (
     CaptureModel,
+    draw_builtin_scene,
     fine_transport,
     oversampled_shape,
     reference_scene,
@@ -479,9 +481,6 @@ def test_full_size_chair_localizes_within_a_centimetre() -> None:
     under a centimetre (seed 0: 0.18 cm, PSNR 21.26 against 22.23 dB at
     the true position; 1.12 cm and 12.7 dB on 4 × 4 samples).
     """
-    from periscope.engine.mismatch import simulate_mismatched
-    from periscope.engine.simulate import draw_builtin_scene
-
     setup = load_setup(str(Path(__file__).resolve().parent.parent / "examples/chair/chair.toml"))
     truth_pos = setup.occluder.position
     assert truth_pos is not None
