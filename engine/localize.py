@@ -44,8 +44,8 @@ minimum with R = 0.072 against 0.042 at the truth. So :func:`scan_valley`
 steps the depth across the search box, carries the point along the ray,
 re-minimizes (x, z) at each depth and keeps the lowest R — first on a
 reduced scene grid (15 × 18: ~10× cheaper, and its minimum stays at the
-true depth), then again on the setup's scene grid at 1 cm steps over ± 3 cm
-around that depth (the re-scan).
+true depth), then again on a finer scene grid (22 × 27, capped at the
+setup's) at 1 cm steps over ± 3 cm around that depth (the re-scan).
 
 Stage 3 — :func:`polish_by_tv_fit`: the data fit F of the TV-regularized,
 non-negative reconstruction, first at the valley floor of each re-scanned
@@ -123,8 +123,19 @@ class SearchSchedule:
         at the true depth), but its (x, z) and its choice among nearby
         depths are coarser; hence the re-scan.
     valley_fine_step, valley_fine_span, valley_fine_rounds :
-        The re-scan on the setup's scene grid around the scan's lowest point:
-        depth step and half-width (m; span 0 skips it) and the (x, z) rounds.
+        The re-scan around the scan's lowest point: depth step and
+        half-width (m; span 0 skips it) and the (x, z) rounds.
+    valley_fine_scene_shape :
+        The re-scan's scene grid (``None``: the setup's). 22 × 27 against
+        the full 29 × 36 (nature2019, eight full-size captures): mean error
+        0.41 against 0.44 cm, no capture more than 0.1 cm worse except
+        mushroom at 1e6 (0.27 → 0.37 cm), the chair 0.18 → 0.17 cm; with
+        594 unknowns instead of 1,044 a re-scan residual's Gram matrix
+        costs a third and its Cholesky factor a fifth, the localization
+        15–20 % less. 19 × 24 was cheaper again and as good on the plates
+        (mean 0.40 cm) but left the chair 0.64 cm off. Skipping the re-scan
+        (the valley's 3-cm floors as stage 3's alternatives) was faster
+        still but left blobs at 1e6 1.05 cm and mushroom 0.79 cm off.
         The third round (to 0.8 mm, 70 evaluations per job) moves no
         full-size plate estimate by more than 0.01 cm, but without it the
         chair (examples/chair) lands 0.64 cm off instead of 0.34 cm and its
@@ -187,6 +198,7 @@ class SearchSchedule:
     valley_subsamples: int | None = 2
     valley_fine_step: float = 0.01
     valley_fine_span: float = 0.03
+    valley_fine_scene_shape: tuple[int, int] | None = (22, 27)
     valley_fine_rounds: tuple[tuple[float, int], ...] = ((0.008, 5), (0.0025, 5), (0.0008, 5))
     polish_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = ()
     polish_wall_shape: tuple[int, int] | None = (63, 63)
@@ -426,7 +438,10 @@ def _localize(
         evaluations += n_eval
         if rescan:
             fine_setup = _stage_setup(
-                setup, schedule.valley_wall_shape, None, schedule.valley_subsamples
+                setup,
+                schedule.valley_wall_shape,
+                schedule.valley_fine_scene_shape,
+                schedule.valley_subsamples,
             )
             depth = float(position[1])
             position, rescan_trace, n_eval = scan_valley(
