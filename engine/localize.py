@@ -171,10 +171,10 @@ class SearchSchedule:
     tv_iterations, tv_inner_iterations : int
         FISTA iterations per evaluation of F (warm-started from the previous
         position's images) and FGP iterations per proximal step. 50
-        iterations (100 before; the fit is converged at neither; measured
-        at either) on the eight full-size captures: mean error 0.41 → 0.33 cm,
-        none more than 0.02 cm worse (blobs 1e5 0.68 → 0.16 cm), the chair
-        0.17 → 0.22 cm, stage 3 about 40 % cheaper; 70 gave 0.37 cm.
+        iterations against the previous 100 (the fit is converged at
+        neither), on the eight full-size captures: mean error 0.41 → 0.33
+        cm, none more than 0.02 cm worse (blobs 1e5 0.68 → 0.16 cm), the
+        chair 0.17 → 0.22 cm, stage 3 about 40 % cheaper; 70 gave 0.37 cm.
     tv_stein_probes : int
         Noise probes of the Stein correction of F along depth
         (:func:`polish_by_tv_fit`); 0 ranks the depths by F alone.
