@@ -369,7 +369,8 @@ def test_stein_term_is_reproducible_and_scales_with_the_noise_variance() -> None
 #: residual jagged: the chair lands 0.8–2.0 cm off, the box about 2 cm (on 8 x 8
 #: samples in stage 3; 5.24 cm on 4 x 4).
 MISSES: dict[str, str] = {
-    "box-1e6": "1.97 cm (dz +1.80 cm; 5.24 cm with stage 3 at 4 x 4 samples per patch, "
+    "box-1e6": "2.00 cm (dz +1.80 cm; 1.97 cm with 100 FISTA iterations in stage 3, 5.24 cm "
+    "with stage 3 at 4 x 4 samples per patch, "
     "1.75 cm before the two-level valley scan): point-sampled visibility, jagged residual",
     "chair-1e6": "on the edge: 1.95 cm (dz +1.68 cm; 1.84 cm with stage 3 at 4 x 4 samples "
     "per patch): on this 8 x 10 scene grid the jagged residual amplifies last-bit differences",
