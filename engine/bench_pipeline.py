@@ -39,7 +39,7 @@ from periscope.engine.errors import InputError
 from periscope.engine.localize import SearchSchedule
 from periscope.engine.measurement import Measurement
 from periscope.engine.mismatch import GEOMETRIC, MISMATCHES, mismatched_setup, simulate_mismatched
-from periscope.engine.pipeline import JobOptions, job_fraction, run_job
+from periscope.engine.pipeline import JobOptions, run_job
 from periscope.engine.reconstruct import NormalSystem, reconstruct_scene
 from periscope.engine.report import psnr, ssim
 from periscope.engine.scenes import BUILTIN_SCENES
@@ -50,6 +50,7 @@ from periscope.engine.simulate import (
     fine_transport,
     oversampled_shape,
 )
+from periscope.engine.stages import job_fraction
 from periscope.engine.transport import TransportModel
 
 #: λ values of the benchmark's sweep: the automatic rule's grid

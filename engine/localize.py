@@ -521,14 +521,23 @@ class _Criterion(abc.ABC):
         return self._at_valid(positions, self._value, 1)[:, 0]
 
     def _at_valid(
-        self, positions: NDArray, fit: Callable[[NDArray], float | tuple[float, ...]], width: int
+        self,
+        positions: NDArray,
+        fit: Callable[[NDArray], float | tuple[float, ...]],
+        width: int,
+        on_each: Callable[[], None] | None = None,
     ) -> NDArray[np.float64]:
-        """``fit(A(p))`` (``width`` numbers) at each position, (C, width); +inf where invalid."""
+        """``fit(A(p))`` (``width`` numbers) at each position, (C, width); +inf where invalid.
+
+        ``on_each()`` is called after each valid position's fit.
+        """
         out = np.full((len(positions), width), np.inf)
         ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
         # the device computes the next matrices while the host evaluates these
         for i, a in zip(ok, self.model.iter_matrices(positions[ok]), strict=True):
             out[i] = fit(a)
+            if on_each is not None:
+                on_each()
         self.evaluations += len(ok)
         return out
 
@@ -575,9 +584,11 @@ class _TVFitCriterion(_Criterion):
         """F + ``depth_slope``·y at each anchor position (C, 3); +inf where invalid."""
         return super().values(positions) + self.depth_slope * np.asarray(positions)[:, 1]
 
-    def stein_terms(self, positions: NDArray) -> tuple[NDArray, NDArray]:
+    def stein_terms(
+        self, positions: NDArray, on_each: Callable[[], None] | None = None
+    ) -> tuple[NDArray, NDArray]:
         """F and its Monte-Carlo Stein term 2 tr(J Σ)/‖d‖² at each position (+inf where invalid)."""
-        both = self._at_valid(positions, lambda a: self._fit(a, with_probes=True), 2)
+        both = self._at_valid(positions, lambda a: self._fit(a, with_probes=True), 2, on_each)
         return both[:, 0], both[:, 1]
 
     def _value(self, a: NDArray) -> float:
@@ -838,15 +849,35 @@ def polish_by_tv_fit(
     )
     first = np.asarray(start, dtype=np.float64)
     trace: list[dict] = []
+    # progress: the starting points (fits with probes, each about three
+    # times a round's fit) take the first ``share`` of the stage
+    share = 0.0
+    rounds_progress = progress
     if len(alternatives):
         starts = np.array([first, *[np.asarray(a, dtype=np.float64) for a in alternatives]])
         order = np.argsort(starts[:, 1])
         starts = starts[order]
+        n_round_fits = sum(len(axes) * points for _, points, axes in schedule.tv_rounds)
+        cost = 3.0 * len(starts) if schedule.tv_stein_probes > 0 else float(len(starts))
+        share = cost / (cost + n_round_fits)
+        done = 0
+
+        def tick() -> None:
+            nonlocal done
+            done += 1
+            if progress is not None:
+                progress("tv", share * done / len(starts))
+
+        def after_starts(name: str, fraction: float) -> None:
+            if progress is not None:
+                progress(name, share + (1.0 - share) * fraction)
+
+        rounds_progress = after_starts
         if schedule.tv_stein_probes > 0:
-            misfit, stein = crit.stein_terms(starts)
+            misfit, stein = crit.stein_terms(starts, on_each=tick)
             crit.depth_slope = depth_trend(starts[:, 1], stein)
         else:
-            misfit = crit.values(starts)
+            misfit = crit._at_valid(starts, crit._value, 1, tick)[:, 0]
             stein = np.zeros(len(starts))
         values = misfit + crit.depth_slope * starts[:, 1]
         trace.append(
@@ -863,7 +894,7 @@ def polish_by_tv_fit(
         if np.isfinite(values).any():
             first = starts[int(np.nanargmin(np.where(np.isfinite(values), values, np.nan)))]
     position, more, n_eval = _coordinate_search(
-        crit, setup, first, schedule.tv_rounds, "tv", progress
+        crit, setup, first, schedule.tv_rounds, "tv", rounds_progress
     )
     return position, trace + more, n_eval
 

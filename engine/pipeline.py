@@ -24,25 +24,6 @@ from periscope.engine.transport import TransportModel
 
 ProgressFn = Callable[[str, float], None]
 
-#: Share of a whole job's progress per stage, as (start, end) fractions:
-#: what progress bars and the service's progress field report.
-STAGE_SHARES: dict[str, tuple[float, float]] = {
-    # measured on the full-size demo (2 cores): 2, 6, 30, 0 and 33 s of
-    # localization, then 6 s of reconstruction
-    "localize:coarse": (0.0, 0.03),
-    "localize:refine": (0.03, 0.1),
-    "localize:valley": (0.1, 0.49),
-    "localize:polish": (0.49, 0.5),
-    "localize:tv": (0.5, 0.92),
-    "reconstruct": (0.92, 1.0),
-}
-
-
-def job_fraction(stage: str, fraction: float) -> float:
-    """Overall progress in [0, 1] of a job that is ``fraction`` through ``stage``."""
-    lo, hi = STAGE_SHARES.get(stage, (0.0, 1.0))
-    return lo + (hi - lo) * min(max(fraction, 0.0), 1.0)
-
 
 @dataclass(frozen=True)
 class JobOptions:

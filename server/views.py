@@ -4,16 +4,16 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 
+from periscope.engine.stages import STAGE_SHARES
 from periscope.server.jobs_store import JobRecord
 from periscope.server.models import Job, JobError, Progress, Timings
 
-#: Overall progress (percent) covered by each stage of a job that localizes.
+#: Overall progress (percent) covered by each stage of a job that localizes:
+#: ingestion takes the first 1 %, the job's stages share the rest as the
+#: command line's progress bar does (:data:`periscope.engine.stages.STAGE_SHARES`).
 STAGE_SPANS = {
     "ingest": (0.0, 1.0),
-    "localize:coarse": (1.0, 15.0),
-    "localize:refine": (15.0, 70.0),
-    "localize:polish": (70.0, 95.0),
-    "reconstruct": (95.0, 100.0),
+    **{stage: (1.0 + 99.0 * lo, 1.0 + 99.0 * hi) for stage, (lo, hi) in STAGE_SHARES.items()},
 }
 
 #: The files of a succeeded job: link name → file in its ``out`` folder.

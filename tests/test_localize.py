@@ -307,6 +307,9 @@ def test_estimate_structure_progress_and_search_box() -> None:
     for stage in ("coarse", "refine", "valley", "polish", "tv"):
         fractions = [f for s, f in calls if s == stage]
         assert fractions == sorted(fractions) and fractions[-1] == pytest.approx(1.0)
+    # stage 3 reports each starting point's fit, not only its coordinate rounds
+    n_starts = len(est.landscape["tv"][0]["values"])
+    assert len([s for s, _ in calls if s == "tv"]) >= n_starts + 4
 
 
 def test_search_box_without_a_valid_position_is_an_input_error() -> None:

@@ -34,7 +34,7 @@ def progress_bar(desc: str) -> tuple[Callable[[str, float], None], Callable[[], 
         leave=False,
         bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}",
     )
-    from periscope.engine.pipeline import job_fraction
+    from periscope.engine.stages import job_fraction
 
     def update(stage: str, fraction: float) -> None:
         value = 100 * job_fraction(stage, fraction)
