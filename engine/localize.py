@@ -125,6 +125,10 @@ class SearchSchedule:
     valley_fine_step, valley_fine_span, valley_fine_rounds :
         The re-scan around the scan's lowest point: depth step and
         half-width (m; span 0 skips it) and the (x, z) rounds.
+        The third round (to 0.8 mm, 70 evaluations per job) moves no
+        full-size plate estimate by more than 0.01 cm, but without it the
+        chair (examples/chair) lands 0.64 cm off instead of 0.34 cm and its
+        reconstruction loses 9.7 dB.
     valley_fine_scene_shape :
         The re-scan's scene grid (``None``: the setup's). 22 × 27 against
         the full 29 × 36 (nature2019, eight full-size captures): mean error
@@ -136,10 +140,6 @@ class SearchSchedule:
         (mean 0.40 cm) but left the chair 0.64 cm off. Skipping the re-scan
         (the valley's 3-cm floors as stage 3's alternatives) was faster
         still but left blobs at 1e6 1.05 cm and mushroom 0.79 cm off.
-        The third round (to 0.8 mm, 70 evaluations per job) moves no
-        full-size plate estimate by more than 0.01 cm, but without it the
-        chair (examples/chair) lands 0.64 cm off instead of 0.34 cm and its
-        reconstruction loses 9.7 dB.
     polish_rounds : sequence of ((span_x, span_y, span_z), points, order)
         Coordinate rounds of R after the valley: half-widths (m), points per
         axis (odd), axis order. None by default: R ripples with a period of
@@ -516,9 +516,14 @@ class _Criterion(abc.ABC):
         self.difference = difference
         self.evaluations = 0
 
-    def values(self, positions: NDArray) -> NDArray[np.float64]:
-        """The misfit at each anchor position (C, 3); +inf where the occluder is invalid."""
-        return self._at_valid(positions, self._value, 1)[:, 0]
+    def values(
+        self, positions: NDArray, on_each: Callable[[], None] | None = None
+    ) -> NDArray[np.float64]:
+        """The misfit at each anchor position (C, 3); +inf where the occluder is invalid.
+
+        ``on_each()`` is called after each valid position's fit.
+        """
+        return self._at_valid(positions, self._value, 1, on_each)[:, 0]
 
     def _at_valid(
         self,
@@ -580,9 +585,11 @@ class _TVFitCriterion(_Criterion):
         # measurement alone (a model fit's residual would count mismatch as noise)
         self.noise = estimate_noise_sigma(self.y)
 
-    def values(self, positions: NDArray) -> NDArray[np.float64]:
+    def values(
+        self, positions: NDArray, on_each: Callable[[], None] | None = None
+    ) -> NDArray[np.float64]:
         """F + ``depth_slope``·y at each anchor position (C, 3); +inf where invalid."""
-        return super().values(positions) + self.depth_slope * np.asarray(positions)[:, 1]
+        return super().values(positions, on_each) + self.depth_slope * np.asarray(positions)[:, 1]
 
     def stein_terms(
         self, positions: NDArray, on_each: Callable[[], None] | None = None
@@ -877,7 +884,7 @@ def polish_by_tv_fit(
             misfit, stein = crit.stein_terms(starts, on_each=tick)
             crit.depth_slope = depth_trend(starts[:, 1], stein)
         else:
-            misfit = crit._at_valid(starts, crit._value, 1, tick)[:, 0]
+            misfit = crit.values(starts, on_each=tick)
             stein = np.zeros(len(starts))
         values = misfit + crit.depth_slope * starts[:, 1]
         trace.append(
