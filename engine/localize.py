@@ -856,10 +856,10 @@ def polish_by_tv_fit(
     )
     first = np.asarray(start, dtype=np.float64)
     trace: list[dict] = []
-    # progress: the starting points (fits with probes, each about three
-    # times a round's fit) take the first ``share`` of the stage
+    report = progress or (lambda stage_name, fraction: None)
+    # the starting points (fits with probes, each about three times a
+    # round's fit) take the first ``share`` of the stage's progress
     share = 0.0
-    rounds_progress = progress
     if len(alternatives):
         starts = np.array([first, *[np.asarray(a, dtype=np.float64) for a in alternatives]])
         order = np.argsort(starts[:, 1])
@@ -872,14 +872,8 @@ def polish_by_tv_fit(
         def tick() -> None:
             nonlocal done
             done += 1
-            if progress is not None:
-                progress("tv", share * done / len(starts))
+            report("tv", share * done / len(starts))
 
-        def after_starts(name: str, fraction: float) -> None:
-            if progress is not None:
-                progress(name, share + (1.0 - share) * fraction)
-
-        rounds_progress = after_starts
         if schedule.tv_stein_probes > 0:
             misfit, stein = crit.stein_terms(starts, on_each=tick)
             crit.depth_slope = depth_trend(starts[:, 1], stein)
@@ -901,7 +895,12 @@ def polish_by_tv_fit(
         if np.isfinite(values).any():
             first = starts[int(np.nanargmin(np.where(np.isfinite(values), values, np.nan)))]
     position, more, n_eval = _coordinate_search(
-        crit, setup, first, schedule.tv_rounds, "tv", rounds_progress
+        crit,
+        setup,
+        first,
+        schedule.tv_rounds,
+        "tv",
+        lambda name, fraction: report(name, share + (1.0 - share) * fraction),
     )
     return position, trace + more, n_eval
 
