@@ -153,9 +153,13 @@ class SearchSchedule:
         Run stage 3 (:func:`polish_by_tv_fit`) after stage 2.
     tv_rounds, tv_wall_shape, tv_subsamples, tv_lambda :
         Its coordinate rounds (as ``polish_rounds``), grids and λ. The first
-        round scans x alone at 1 mm over ± 2 cm: x is the weakest axis there
+        round scans x alone at 2 mm over ± 2 cm: x is the weakest axis there
         and F ripples with a period of one scene patch seen from the
-        occluder (about 5 mm), so a local step can stop a ripple away. The
+        occluder (about 5 mm), so a local step can stop a ripple away; the
+        parabolic step and the local rounds after it refine within the
+        ripple. At 1 mm (41 points) the eight full-size captures landed
+        within 0.05 cm of the 2-mm estimates (bars 1e5 0.54 against 0.49 cm,
+        the chair 0.22 against 0.17 cm) for 20 more fits per job. The
         ripple belongs to the inversion's piecewise-constant patches sliding
         across the scene's edges as p moves, not to how a test scene is
         drawn: bars rendered with 2 × 2 pixels per patch ripple as on the
@@ -210,7 +214,7 @@ class SearchSchedule:
     polish_mu: float = 1e-3
     tv_polish: bool = True
     tv_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = (
-        ((0.02, 0.0, 0.0), 41, "x"),
+        ((0.02, 0.0, 0.0), 21, "x"),
         ((0.002, 0.004, 0.002), 5, "xzy"),
         ((0.0008, 0.0015, 0.0008), 5, "xzy"),
     )
@@ -577,6 +581,7 @@ class _TVFitCriterion(_Criterion):
         self.iterations = int(iterations)
         self.inner_iterations = int(inner_iterations)
         self.warm: NDArray | None = None
+        self.top = np.ones(setup.scene.size)  # σ₁'s eigenvector, carried between positions
         self.depth_slope = 0.0
         # the same noise probes at every position: the Stein terms of nearby
         # positions then differ by the model's change, not by the draw
@@ -604,7 +609,7 @@ class _TVFitCriterion(_Criterion):
     def _fit(self, a: NDArray, *, with_probes: bool) -> tuple[float, float]:
         nch = self.y.shape[2]
         system = NormalSystem.build(
-            a, self.setup.wall.shape, difference=self.difference, spectrum=False
+            a, self.setup.wall.shape, difference=self.difference, spectrum=False, top=self.top
         )
         data = [system.channel(self.y[:, :, c]) for c in range(nch)]
         rhs = np.stack([d.rhs for d in data], axis=1)
@@ -625,7 +630,7 @@ class _TVFitCriterion(_Criterion):
         batch = np.concatenate([rhs, *[rhs + h for h in probe_rhs]], axis=1)
         x0 = None if self.warm is None else np.tile(self.warm, (1, copies))
         result = solve_tv_normal(
-            system.gram.astype(np.float32),  # G·X in single precision, as in video
+            system.gram32,  # G·X in single precision, as in reconstruct_scene
             batch,
             np.full(nch * copies, self.lam),
             self.setup.scene.shape,

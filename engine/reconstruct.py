@@ -52,6 +52,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -102,6 +103,7 @@ class NormalSystem:
         *,
         difference: bool = True,
         spectrum: bool = True,
+        top: NDArray | None = None,
     ) -> NormalSystem:
         """Form BᵀB from Â (M, N) measured on ``wall_shape``.
 
@@ -109,7 +111,10 @@ class NormalSystem:
         differenced grid (the background the difference leaves, a plane).
         With ``spectrum=False`` the eigendecomposition (O(N³)) is skipped: σ₁
         comes from power iteration and :meth:`least_squares` is unavailable
-        (what a search that only runs the TV solver needs). A float32 Â
+        (what a search that only runs the TV solver needs); ``top`` (N,),
+        the top eigenvector of a nearby system's BᵀB, then starts that
+        power iteration and is updated in place (a search's successive
+        positions are millimetres apart). A float32 Â
         (the kernels' output) stays in single precision, BᵀB formed by
         ssyrk (:func:`gram_matrix`); the normal system itself is float64.
         """
@@ -121,7 +126,8 @@ class NormalSystem:
         if spectrum:
             w, v = np.linalg.eigh(gram)
         else:
-            w, v = np.array([largest_eigenvalue(gram)]), np.empty((gram.shape[0], 0))
+            s2 = largest_eigenvalue(gram, start=top, rtol=0.0 if top is None else 1e-9)
+            w, v = np.array([s2]), np.empty((gram.shape[0], 0))
         sigma1 = float(np.sqrt(max(w[-1], 1e-300)))
         return cls(
             a,
@@ -133,6 +139,19 @@ class NormalSystem:
             v,
             float(a.sum(axis=1, dtype=np.float64).mean()),
         )
+
+    @cached_property
+    def gram32(self) -> NDArray[np.float32]:
+        """``gram`` in single precision, what the TV solver multiplies by.
+
+        G·X is the solver's whole cost per iteration and is bound by memory
+        bandwidth (G is 4.4 MB in float32 for 1,044 patches, 8.7 MB in
+        float64); in single precision the automatic reconstruction took
+        2.6 s instead of 3.25 s (eight full-size captures, same λ everywhere,
+        PSNR within 0.002 dB). Residuals and the least-squares start stay in
+        float64.
+        """
+        return self.gram.astype(np.float32)
 
     @property
     def m(self) -> int:
@@ -330,7 +349,7 @@ def choose_lambda(
             else:
                 x0[:, j] = uniform[c]
         result = solve_tv_normal(
-            system.gram,
+            system.gram32,
             rhs,
             grid_arr[mids],
             shape,
@@ -427,7 +446,7 @@ def reconstruct_scene(
         x0 = np.maximum(np.stack([system.least_squares(d)[0] for d in data], axis=1), 0.0)
     rhs = np.stack([d.rhs for d in data], axis=1)
     result = solve_tv_normal(
-        system.gram,
+        system.gram32,
         rhs,
         np.asarray(lams),
         scene_shape,

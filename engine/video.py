@@ -86,7 +86,7 @@ class FrameReconstructor:
         self.max_iter = int(max_iter)
         self.tol = float(tol)
         self.warm_start = bool(warm_start)
-        self._gram32 = system.gram.astype(np.float32)
+        self._gram32 = system.gram32
         self._previous: tuple[NDArray, NDArray] | None = None  # (g, scales)
         self._dual: NDArray | None = None  # FGP dual of the last frame's prox
 

@@ -19,7 +19,7 @@ few seconds per search:
   then two polish rounds over (± 0.5, ± 1.2, ± 0.5) and (± 0.15, ± 0.4,
   ± 0.15) cm in (x, y, z);
 * stage 3 (the data fit of the TV-regularized, non-negative scene) with the
-  default rounds: x scanned at 1 mm over ± 2 cm, then two local rounds.
+  default rounds: x scanned at 2 mm over ± 2 cm, then two local rounds.
 
 The issue's targets (≤ 1 cm at 1e6 photo-electrons with 20 % ambient light
 for four scenes, ≤ 2 cm at 1e5, 50 % tilted ambient light, a box and a
@@ -372,11 +372,12 @@ def test_stein_term_is_reproducible_and_scales_with_the_noise_variance() -> None
 #: residual jagged: the chair lands 0.8–2.0 cm off, the box about 2 cm (on 8 x 8
 #: samples in stage 3; 5.24 cm on 4 x 4).
 MISSES: dict[str, str] = {
-    "box-1e6": "2.00 cm (dz +1.80 cm; 1.97 cm with 100 FISTA iterations in stage 3, 5.24 cm "
-    "with stage 3 at 4 x 4 samples per patch, "
+    "box-1e6": "1.87 cm (dz +1.80 cm; 2.00 cm with stage 3's x scan at 1 mm, 1.97 cm with 100 "
+    "FISTA iterations in stage 3, 5.24 cm with stage 3 at 4 x 4 samples per patch, "
     "1.75 cm before the two-level valley scan): point-sampled visibility, jagged residual",
-    "chair-1e6": "on the edge: 1.95 cm (dz +1.68 cm; 1.84 cm with stage 3 at 4 x 4 samples "
-    "per patch): on this 8 x 10 scene grid the jagged residual amplifies last-bit differences",
+    "chair-1e6": "on the edge: 1.84 cm (dz +1.68 cm; 1.95 cm with stage 3's x scan at 1 mm, "
+    "1.84 cm with stage 3 at 4 x 4 samples per patch): on this 8 x 10 scene grid the jagged "
+    "residual amplifies last-bit differences",
 }
 
 
