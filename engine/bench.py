@@ -194,6 +194,9 @@ def bench_transport(
         Occluder anchor; defaults to the setup's ``[occluder] position``.
     repeats : int
         Timed kernel runs after one warm-up run; their median is reported.
+        The timed runs write into the warm-up's output array: a new 66 MB
+        array has its pages faulted in by the copy from the device, which
+        on this machine added 0–0.6 s at random to a 0.22 s kernel.
     oracle : bool
         Also run the oracle (slow at full size: minutes) and compare.
     oracle_progress : callable, optional
@@ -227,10 +230,11 @@ def bench_transport(
     a_kernel = model.matrix(pos)
     warmup_s = time.perf_counter() - t0
 
+    out = a_kernel[None]
     runs = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        a_kernel = model.matrix(pos)
+        model.enqueue(np.asarray([pos]), out=out).result()
         runs.append(time.perf_counter() - t0)
     kernel_s = statistics.median(runs)
 
