@@ -171,6 +171,23 @@ def test_largest_eigenvalue_warm_start_agrees_with_eigh() -> None:
     assert warm == pytest.approx(float(np.linalg.eigvalsh(near)[-1]), rel=1e-6)
 
 
+def test_normal_system_warm_started_sigma1_and_single_precision_gram() -> None:
+    """σ₁ from a carried eigenvector equals the full spectrum's; gram32 is G in float32, once."""
+    setup = small_setup(wall=(16, 20), scene=(6, 7), subsamples=2)
+    model = TransportModel(setup)
+    a0, a1 = model.matrices([TRUE_POSITION, np.add(TRUE_POSITION, (0.002, 0.0, 0.001))])
+    top = np.ones(setup.scene.size)
+    NormalSystem.build(a0, setup.wall.shape, spectrum=False, top=top)
+    assert np.linalg.norm(top) == pytest.approx(1.0)
+    warm = NormalSystem.build(a1, setup.wall.shape, spectrum=False, top=top)
+    full = NormalSystem.build(a1, setup.wall.shape)
+    assert warm.sigma1 == pytest.approx(full.sigma1, rel=1e-6)
+    np.testing.assert_allclose(warm.gram, full.gram, rtol=1e-5, atol=1e-9)
+    g32 = full.gram32
+    assert g32.dtype == np.float32 and full.gram32 is g32
+    np.testing.assert_array_equal(g32, full.gram.astype(np.float32))
+
+
 def test_tv_batched_columns_equal_separate_solves() -> None:
     shape = (6, 7)
     b, d0 = _random_problem(shape, seed=4)
