@@ -510,7 +510,9 @@ class _Criterion(abc.ABC):
 
     Holds what every criterion needs: the stage's setup and transport model,
     the measurement area-resized to the stage's wall grid, (rows, cols, C),
-    and the count of transport evaluations.
+    the count of transport evaluations, and the top eigenvector of the last
+    position's Gram matrix: successive positions are millimetres apart, so
+    each power iteration for σ₁ starts from the previous one's vector.
     """
 
     def __init__(self, setup: Setup, y: NDArray, difference: bool) -> None:
@@ -519,6 +521,7 @@ class _Criterion(abc.ABC):
         self.y = block_resize(y, setup.wall.shape)
         self.difference = difference
         self.evaluations = 0
+        self.top = np.ones(setup.scene.size)
 
     def values(
         self, positions: NDArray, on_each: Callable[[], None] | None = None
@@ -581,7 +584,6 @@ class _TVFitCriterion(_Criterion):
         self.iterations = int(iterations)
         self.inner_iterations = int(inner_iterations)
         self.warm: NDArray | None = None
-        self.top = np.ones(setup.scene.size)  # σ₁'s eigenvector, carried between positions
         self.depth_slope = 0.0
         # the same noise probes at every position: the Stein terms of nearby
         # positions then differ by the model's change, not by the draw
@@ -666,9 +668,6 @@ class _ResidualCriterion(_Criterion):
         rows, cols = setup.scene.shape
         g = gradient(np.eye(setup.scene.size).reshape(rows, cols, -1)).reshape(-1, rows * cols)
         self.penalty = mu * (g.T @ g)
-        # top eigenvector of the last Gram: successive positions are close,
-        # so each power iteration starts from the previous one's vector
-        self.top = np.ones(setup.scene.size)
 
     def _value(self, a: NDArray) -> float:
         b = background_model(a, self.setup.wall.shape, difference=self.difference)

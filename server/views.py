@@ -4,17 +4,14 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 
-from periscope.engine.stages import STAGE_SHARES
+from periscope.engine.stages import job_fraction
 from periscope.server.jobs_store import JobRecord
 from periscope.server.models import Job, JobError, Progress, Timings
 
-#: Overall progress (percent) covered by each stage of a job that localizes:
-#: ingestion takes the first 1 %, the job's stages share the rest as the
-#: command line's progress bar does (:data:`periscope.engine.stages.STAGE_SHARES`).
-STAGE_SPANS = {
-    "ingest": (0.0, 1.0),
-    **{stage: (1.0 + 99.0 * lo, 1.0 + 99.0 * hi) for stage, (lo, hi) in STAGE_SHARES.items()},
-}
+#: Percent of a job's progress taken by ingesting its capture; the job's own
+#: stages share the rest as the command line's progress bar does
+#: (:func:`periscope.engine.stages.job_fraction`).
+INGEST_PERCENT = 1.0
 
 #: The files of a succeeded job: link name → file in its ``out`` folder.
 RESULT_FILES = {
@@ -36,12 +33,13 @@ def percent(record: JobRecord) -> float:
         return 100.0
     if record.stage is None:
         return 0.0
-    localizes = record.spec["options"].get("occluder") is None
-    lo, hi = STAGE_SPANS.get(record.stage, (0.0, 100.0))
-    if not localizes and record.stage == "reconstruct":
-        lo, hi = 1.0, 100.0
     fraction = min(max(record.fraction, 0.0), 1.0)
-    return round(lo + (hi - lo) * fraction, 1)
+    if record.stage == "ingest":
+        return round(INGEST_PERCENT * fraction, 1)
+    localizes = record.spec["options"].get("occluder") is None
+    # with the occluder given, reconstruction is the whole job after ingestion
+    overall = job_fraction(record.stage, fraction) if localizes else fraction
+    return round(INGEST_PERCENT + (100.0 - INGEST_PERCENT) * overall, 1)
 
 
 def job_view(record: JobRecord, *, base: str = "/v1/jobs") -> Job:
