@@ -305,13 +305,12 @@ class TransportModel:
             self._unoccluded,
             result,
         )
-        # ray kernel: a work-item per patch row (it bins the triangles for its
-        # row), a work-group per (m, c) (PoCL's own, larger groups crashed a
-        # worker thread's stack with an earlier, larger private bin)
-        if self.visibility == "rays":
-            size, local = (scene.shape[0], m, c), (scene.shape[0], 1, 1)
-        else:
-            size, local = (n, m, c), None
+        # both kernels: a work-item per patch row of A[c][m]. The ray kernel
+        # bins the triangles for its row, a work-group per (m, c) (PoCL's
+        # own, larger groups crashed a worker thread's stack with an earlier,
+        # larger private bin); the area kernel tests its row once per rectangle
+        size = (scene.shape[0], m, c)
+        local = (scene.shape[0], 1, 1) if self.visibility == "rays" else None
         cl.enqueue_nd_range_kernel(state.queue, self._kernel, size, local)
         event = cl.enqueue_copy(state.queue, out, result, is_blocking=False)
         state.queue.flush()

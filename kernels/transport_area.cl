@@ -2,9 +2,9 @@
  * fronto-parallel, axis-aligned rectangles (the flat plate and its stand),
  * with the visibility integrated exactly over each sample cell.
  *
- * One work-item computes one entry A[c][m][n]:
- *   gid0 = n  scene patch, row-major over the scene image (row 0 = top,
- *             column 0 = largest x)
+ * One work-item computes one patch row of A[c][m][:]:
+ *   gid0 = r  scene patch row (row 0 = top); its patches n = r * scene_cols + j
+ *             are row-major over the scene image (column 0 = largest x)
  *   gid1 = m  wall pixel, row-major over the measurement image (row 0 = top,
  *             column 0 = smallest x)
  *   gid2 = c  candidate occluder position of the batch
@@ -27,6 +27,18 @@
  * sampling makes it piecewise constant; as S grows both converge to the same
  * integral.
  *
+ * Work per patch row.  The work-item copies the row of the unshadowed sums
+ * W (transport_unoccluded.cl), then, rectangle by rectangle, tests the row
+ * once in z (most rows of most wall pixels are not reached) and the row's
+ * patches in x, and subtracts the shadowed part from the patches it reaches.
+ * A patch that lies wholly inside one rectangle's projection is wholly dark:
+ * its entry is 0, without evaluating the cells (that W minus the sum of all
+ * its cells' weights would leave float rounding, clamped to 0 or a few ulp of
+ * W above it).  Only the patches on the projection's rim evaluate the S*S
+ * cell weights.  Per-row work instead of per-entry work replaces M*N index
+ * divisions and rectangle tests by M*rows of them, and each work-item writes
+ * scene_cols consecutive entries.
+ *
  * Inputs (__global, read-only):
  *   wall_x  [wall_cols]              geom_t  wall-pixel centre x, metres
  *   wall_z  [wall_rows]              geom_t  wall-pixel centre z
@@ -44,6 +56,8 @@
  *          scale = D^2 W H / L.
  * Output:
  *   out     [C][M][N]                float   row-major, M = wall_rows*wall_cols
+ *                                            (a work-item writes scene_cols
+ *                                            consecutive entries)
  * Compile-time: S (cells per axis), GEOM_DOUBLE (0/1).
  */
 
@@ -70,63 +84,77 @@ __kernel void transport_area(const int wall_cols, const int scene_cols, const in
                              __global const geom_t *rects, __global const float *unoccluded,
                              __global float *out)
 {
-    const int n = get_global_id(0);
+    const int jr = get_global_id(0);
     const int m = get_global_id(1);
     const int c = get_global_id(2);
-    const int n_scene = get_global_size(0);
+    const int scene_rows = get_global_size(0);
+    const int n_scene = scene_rows * scene_cols;
     const int n_wall = get_global_size(1);
 
     const int wr = m / wall_cols, wc = m % wall_cols;
-    const int jr = n / scene_cols, jc = n % scene_cols;
     const geom_t wx = wall_x[wc], wz = wall_z[wr];
-    const geom_t cx = patch_x[jc], cz = patch_z[jr];
+    const geom_t cz = patch_z[jr];
+    const size_t first = (size_t)m * n_scene + (size_t)jr * scene_cols;
+    __global float *row_out = out + (size_t)c * n_wall * n_scene + first;
 
-    /* The unshadowed sum (transport_unoccluded.cl), minus the shadowed
-     * fraction of each cell, rectangle by rectangle.  The per-cell weights
-     * mu_h / r^4 (mu_v applied per row) are computed only when some
-     * rectangle reaches the patch: for most (m, n) none does. */
-    float acc = unoccluded[(size_t)m * n_scene + n];
+    /* The unshadowed sums, then the shadowed part subtracted rectangle by
+     * rectangle (unscaled, as W is). */
+    for (int j = 0; j < scene_cols; ++j)
+        row_out[j] = unoccluded[first + j];
+
     const float d2 = (float)(distance * distance);
-    const float dxc = (float)(cx - wx), dzc = (float)(cz - wz);
-    __global const float *mh = mu_h + (size_t)wc * scene_cols * S + jc * S;
-    __global const float *mv = mu_v + (size_t)wr * (n_scene / scene_cols) * S + jr * S;
-    float weight[S][S];
-    int have_weights = 0;
-
+    const float dzc = (float)(cz - wz);
+    __global const float *mv = mu_v + (size_t)wr * scene_rows * S + jr * S;
     const geom_t half_w = half_cw * S, half_h = half_ch * S;
     const geom_t inv_w = 1 / (2 * half_cw), inv_h = 1 / (2 * half_ch);
     __global const geom_t *rect = rects + (size_t)c * n_rects * 5;
     for (int r = 0; r < n_rects; ++r) {
         __global const geom_t *q = rect + 5 * r;
-        const geom_t x0 = q[0] + q[4] * wx - cx, x1 = q[1] + q[4] * wx - cx;
         const geom_t z0 = q[2] + q[4] * wz - cz, z1 = q[3] + q[4] * wz - cz;
-        if (x1 <= -half_w || x0 >= half_w || z1 <= -half_h || z0 >= half_h)
-            continue;
-        if (!have_weights) {
+        if (z1 <= -half_h || z0 >= half_h)
+            continue; /* the row is out of this rectangle's reach */
+        float ovz[S];
+        int full_z = 1;
+        for (int i = 0; i < S; ++i) {
+            ovz[i] = (float)(overlap(z0, z1, offset_z[i] - half_ch, offset_z[i] + half_ch) * inv_h);
+            full_z &= ovz[i] == 1.0f;
+        }
+        const geom_t sx0 = q[0] + q[4] * wx, sx1 = q[1] + q[4] * wx;
+        for (int jc = 0; jc < scene_cols; ++jc) {
+            const geom_t cx = patch_x[jc];
+            const geom_t x0 = sx0 - cx, x1 = sx1 - cx;
+            if (x1 <= -half_w || x0 >= half_w)
+                continue;
+            float ovx[S];
+            int full = full_z;
+            for (int i = 0; i < S; ++i) {
+                ovx[i] = (float)(overlap(x0, x1, offset_x[i] - half_cw, offset_x[i] + half_cw) * inv_w);
+                full &= ovx[i] == 1.0f;
+            }
+            if (full) {
+                row_out[jc] = 0.0f; /* wholly inside the projection */
+                continue;
+            }
+            /* on the rim: the cells' weights mu_h / r^4, mu_v per cell row */
+            const float dxc = (float)(cx - wx);
+            __global const float *mh = mu_h + (size_t)wc * scene_cols * S + jc * S;
+            float shadow = 0.0f;
             for (int iz = 0; iz < S; ++iz) {
+                if (ovz[iz] == 0.0f)
+                    continue;
                 const float dz = dzc + (float)offset_z[iz];
                 const float base = d2 + dz * dz;
+                float row = 0.0f;
                 for (int ix = 0; ix < S; ++ix) {
                     const float dx = dxc + (float)offset_x[ix];
                     const float r2 = base + dx * dx;
-                    weight[iz][ix] = mh[ix] / (r2 * r2);
+                    row += mh[ix] / (r2 * r2) * ovx[ix];
                 }
+                shadow += mv[iz] * ovz[iz] * row;
             }
-            have_weights = 1;
-        }
-        float ovx[S], ovz[S];
-        for (int i = 0; i < S; ++i) {
-            ovx[i] = (float)(overlap(x0, x1, offset_x[i] - half_cw, offset_x[i] + half_cw) * inv_w);
-            ovz[i] = (float)(overlap(z0, z1, offset_z[i] - half_ch, offset_z[i] + half_ch) * inv_h);
-        }
-        for (int iz = 0; iz < S; ++iz) {
-            if (ovz[iz] == 0.0f)
-                continue;
-            float row = 0.0f;
-            for (int ix = 0; ix < S; ++ix)
-                row += weight[iz][ix] * ovx[ix];
-            acc -= mv[iz] * ovz[iz] * row;
+            row_out[jc] -= shadow;
         }
     }
-    out[((size_t)c * n_wall + m) * n_scene + n] = fmax(acc, 0.0f) * scale;
+    for (int j = 0; j < scene_cols; ++j)
+        row_out[j] = fmax(row_out[j], 0.0f) * scale;
 }
