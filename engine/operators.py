@@ -17,6 +17,8 @@ each of them.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.sparse.linalg import LinearOperator
@@ -87,9 +89,7 @@ class BackgroundProjector(LinearOperator):
 
     def __init__(self, shape: tuple[int, int]) -> None:
         rows, cols = int(shape[0]), int(shape[1])
-        v, u = np.meshgrid(np.linspace(-1, 1, rows), np.linspace(-1, 1, cols), indexing="ij")
-        basis = np.stack([np.ones(rows * cols), u.ravel(), v.ravel()], axis=1)
-        self.basis, _ = np.linalg.qr(basis)
+        self.basis = _plane_basis(rows, cols)
         super().__init__(dtype=np.float64, shape=(rows * cols, rows * cols))
 
     def _matvec(self, x: NDArray) -> NDArray:
@@ -109,6 +109,16 @@ class BackgroundProjector(LinearOperator):
             a -= q @ (q.T @ a)
             return a
         return a - q @ (q.T @ a)
+
+
+@functools.lru_cache(maxsize=32)
+def _plane_basis(rows: int, cols: int) -> NDArray[np.float64]:
+    """Orthonormal basis (rows·cols, 3) of {1, u, v} on a grid, computed once per shape."""
+    v, u = np.meshgrid(np.linspace(-1, 1, rows), np.linspace(-1, 1, cols), indexing="ij")
+    basis = np.stack([np.ones(rows * cols), u.ravel(), v.ravel()], axis=1)
+    q, _ = np.linalg.qr(basis)
+    q.setflags(write=False)  # shared by every projector of this shape
+    return q
 
 
 class Gradient2D(LinearOperator):

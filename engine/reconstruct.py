@@ -78,6 +78,56 @@ def background_model(a: NDArray, wall_shape: tuple[int, int], *, difference: boo
     return BackgroundProjector((rows, cols)).apply_rows(a)
 
 
+def back_project(d: NDArray, wall_shape: tuple[int, int], *, difference: bool) -> NDArray:
+    """D_vᵀ d (or d without ``difference``) in float32, (M, k), for d = P d already projected.
+
+    Then Bᵀd = Aᵀ(D_vᵀ d) for B = P D_v A: one product with the kernels'
+    float32 A per candidate, without forming B. d is (M', k) on the
+    differenced grid.
+    """
+    d = np.asarray(d, dtype=np.float64)
+    if difference:
+        d = VerticalDifference(wall_shape).rmatmat(d)
+    return np.asarray(d, dtype=np.float32)
+
+
+def background_gram(a: NDArray, wall_shape: tuple[int, int], *, difference: bool) -> NDArray:
+    """BᵀB for B = P D_v A (as :func:`background_model`), without forming B.
+
+    P = I − QQᵀ is an orthogonal projector, so with C = D_v A
+
+    .. math::
+
+        B^T B = C^T P C = C^T C - (Q^T C)^T (Q^T C),
+
+    a rank-3 correction of CᵀC (:func:`gram_matrix`) by the 3 × N
+    coefficients of C's columns on the background basis Q. That saves
+    forming P C, a pass that reads C twice and writes a matrix of its size
+    (a seventh of BᵀB's cost at 63 × 63 wall pixels); the entries agree
+    with a float64 product to 1e-6 of the largest, as the direct ssyrk of B
+    does. Without ``difference`` B = P A is formed (A's positive columns lie
+    largely in the plane, and the subtraction would lose a digit). The
+    right-hand sides need no B either (:func:`back_project`).
+
+    Returns
+    -------
+    ndarray, (N, N), float64
+    """
+    a = np.asarray(a)
+    if not difference:
+        # A's columns lie largely in the plane P removes (they are all
+        # positive): CᵀC − WᵀW would cancel ten-fold, so form P A instead
+        return gram_matrix(background_model(a, wall_shape, difference=False))
+    c = VerticalDifference(wall_shape).apply_rows(a)
+    q = BackgroundProjector((int(wall_shape[0]) - 1, int(wall_shape[1]))).basis
+    # coefficients in C's precision (a float64 copy of C would cost more
+    # than the product), the correction itself in float64
+    w = (q.T.astype(c.dtype, copy=False) @ c).astype(np.float64)
+    gram = gram_matrix(c)
+    gram -= w.T @ w
+    return gram
+
+
 @dataclass(frozen=True)
 class NormalSystem:
     """The normalized normal equations of Â, shared by the colour channels.
@@ -116,13 +166,12 @@ class NormalSystem:
         power iteration and is updated in place (a search's successive
         positions are millimetres apart). A float32 Â
         (the kernels' output) stays in single precision, BᵀB formed by
-        ssyrk (:func:`gram_matrix`); the normal system itself is float64.
+        ssyrk (:func:`background_gram`); the normal system itself is float64.
         """
         a = np.asarray(a)
         if a.dtype != np.float32:
             a = a.astype(np.float64)
-        b = background_model(a, wall_shape, difference=difference)
-        gram = gram_matrix(b)
+        gram = background_gram(a, wall_shape, difference=difference)
         if spectrum:
             w, v = np.linalg.eigh(gram)
         else:
