@@ -64,14 +64,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
+import scipy.sparse.linalg
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
 from periscope.engine.noise import estimate_noise_sigma
 from periscope.engine.operators import gradient
 from periscope.engine.reconstruct import (
     NormalSystem,
+    back_project,
+    background_gram,
     background_model,
-    gram_matrix,
     largest_eigenvalue,
 )
 from periscope.engine.setup import Setup
@@ -294,6 +296,7 @@ class _Scorer:
         self.difference = schedule.difference
         self.d = background_model(yr, setup.wall.shape, difference=self.difference)
         self.d_norm2 = np.maximum((self.d**2).sum(axis=0), 1e-300)
+        self.back = back_project(self.d, setup.wall.shape, difference=self.difference)
         self.evaluations = 0
 
     def scores(self, positions: NDArray, kappa: float) -> NDArray[np.float64]:
@@ -306,17 +309,34 @@ class _Scorer:
         return out
 
     def _score(self, a: NDArray, kappa: float) -> NDArray:
-        b = background_model(a, self.setup.wall.shape, difference=self.difference)
-        gram = gram_matrix(b)
+        gram = background_gram(a, self.setup.wall.shape, difference=self.difference)
         n = gram.shape[0]
         k = min(self.schedule.max_rank, n)
-        w, v = scipy.linalg.eigh(gram, subset_by_index=[n - k, n - 1])
-        w, v = w[::-1], v[:, ::-1]
+        w, v = top_eigenpairs(gram, k)
         sv = np.sqrt(np.maximum(w, 0.0))
         keep = sv >= kappa * sv[0]
-        bd = (b.T @ self.d.astype(b.dtype)).astype(np.float64)
+        bd = (a.T @ self.back).astype(np.float64)  # Bᵀd = Aᵀ D_vᵀ d (d = P d)
         proj = v[:, keep].T @ bd / sv[keep, None]  # U_Kᵀ d, (K, channels)
         return (proj**2).sum(axis=0) / self.d_norm2
+
+
+def top_eigenpairs(gram: NDArray, k: int) -> tuple[NDArray, NDArray]:
+    """The k largest eigenvalues (descending) and eigenvectors of a symmetric PSD matrix.
+
+    Lanczos (ARPACK through :func:`scipy.sparse.linalg.eigsh`, started from
+    the row sums, so the result does not depend on a random draw) where k is
+    small against N: on the search's 270 × 270 Gram matrices it costs a
+    third of LAPACK's subset solver (1.0 against 3.5 ms, eigenvalues and
+    vectors equal to 1e-15), which has to tridiagonalize the whole matrix.
+    LAPACK otherwise.
+    """
+    n = gram.shape[0]
+    if n > 3 * k + 10:
+        w, v = scipy.sparse.linalg.eigsh(gram, k=k, which="LA", tol=1e-10, v0=gram.sum(axis=1))
+    else:
+        w, v = scipy.linalg.eigh(gram, subset_by_index=[n - k, n - 1])
+    order = np.argsort(w)[::-1]
+    return w[order], v[:, order]
 
 
 def _axis_candidates(centre: NDArray, axis: int, span: float, n: int, box) -> NDArray:
@@ -467,7 +487,7 @@ def _localize(
             )
             landscape["valley_rescan"] = rescan_trace
             evaluations += n_eval
-    if schedule.polish:
+    if schedule.polish and schedule.polish_rounds:
         polish_setup = _stage_setup(
             setup, schedule.polish_wall_shape, None, schedule.polish_subsamples
         )
@@ -665,17 +685,19 @@ class _ResidualCriterion(_Criterion):
         yr = self.y.reshape(-1, self.y.shape[2])
         self.d = background_model(yr, setup.wall.shape, difference=difference)
         self.dd = np.maximum((self.d**2).sum(axis=0), 1e-300)
+        self.back = back_project(self.d, setup.wall.shape, difference=difference)
         rows, cols = setup.scene.shape
         g = gradient(np.eye(setup.scene.size).reshape(rows, cols, -1)).reshape(-1, rows * cols)
         self.penalty = mu * (g.T @ g)
 
     def _value(self, a: NDArray) -> float:
-        b = background_model(a, self.setup.wall.shape, difference=self.difference)
-        gram = gram_matrix(b)
+        gram = background_gram(a, self.setup.wall.shape, difference=self.difference)
         s2 = largest_eigenvalue(gram, start=self.top, rtol=1e-9)
-        h = (b.T @ self.d.astype(b.dtype)).astype(np.float64) / np.sqrt(s2)
-        lhs = gram / s2 + self.penalty
-        factor = scipy.linalg.cho_factor(lhs, overwrite_a=True, check_finite=False)
+        h = (a.T @ self.back).astype(np.float64) / np.sqrt(s2)  # Bᵀd = Aᵀ D_vᵀ d
+        gram *= 1.0 / s2
+        gram += self.penalty
+        # the transpose of the symmetric matrix is Fortran-ordered: no copy for LAPACK
+        factor = scipy.linalg.cho_factor(gram.T, overwrite_a=True, check_finite=False)
         sol = scipy.linalg.cho_solve(factor, h, check_finite=False)
         fit = np.einsum("nc,nc->c", h, sol)
         return float(np.sum((self.dd - fit) / self.dd))
