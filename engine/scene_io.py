@@ -38,7 +38,12 @@ def resize_area(image: NDArray, shape: tuple[int, int]) -> NDArray[np.float64]:
         return wts / wts.sum(axis=1, keepdims=True)
 
     wr, wc = weights(h, shape[0]), weights(w, shape[1])
-    return np.einsum("ih,hwc,jw->ijc", wr, image.astype(np.float64), wc)
+    # two matrix products, rows then columns: the three-operand einsum
+    # summed over both axes at once in a nested loop (0.4 s for a
+    # 126 x 126 image, against a millisecond)
+    img = np.asarray(image, dtype=np.float64)
+    rows = np.tensordot(wr, img, axes=(1, 0))  # (i, w, c)
+    return np.ascontiguousarray(np.einsum("jw,iwc->ijc", wc, rows, optimize=True))
 
 
 def load_scene(source: str, shape: tuple[int, int]) -> NDArray[np.float64]:
