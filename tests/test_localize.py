@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS before the fixture below)
+import scipy.linalg  # (also loads scipy's OpenBLAS before the fixture below)
 from conftest import TRUE_POSITION, small_setup
 from periscope.engine.errors import InputError
 from periscope.engine.geometry import OccluderPart, load_obj
@@ -49,6 +49,7 @@ from periscope.engine.localize import (
     depth_trend,
     localize_occluder,
     polish_position,
+    top_eigenpairs,
 )
 from periscope.engine.measurement import Measurement
 from periscope.engine.mismatch import simulate_mismatched
@@ -335,6 +336,23 @@ def test_depth_trend_is_the_slope_of_the_fitted_line() -> None:
     assert depth_trend(depths, stein) == pytest.approx(0.3)
     assert depth_trend(depths[:2], stein[:2]) == 0.0
     assert depth_trend(np.array([0.5, 0.5, 0.5]), np.array([1.0, 2.0, 3.0])) == 0.0
+
+
+@pytest.mark.parametrize("n", [12, 270])
+def test_top_eigenpairs_equal_lapack_s_largest(n: int) -> None:
+    """Lanczos (large N) and LAPACK (small N) give the k largest pairs, descending, exactly."""
+    rng = np.random.default_rng(31)
+    b = rng.standard_normal((2 * n, n)) @ np.diag(np.linspace(1.0, 3.0, n))
+    gram = b.T @ b
+    w, v = top_eigenpairs(gram, 4)
+    exact_w, exact_v = scipy.linalg.eigh(gram, subset_by_index=[n - 4, n - 1])
+    assert np.all(np.diff(w) < 0)
+    np.testing.assert_allclose(w, exact_w[::-1], rtol=1e-10)
+    # eigenvectors up to sign
+    overlap = np.abs(np.sum(v * exact_v[:, ::-1], axis=0))
+    np.testing.assert_allclose(overlap, 1.0, atol=1e-8)
+    # the same matrix, the same answer (no random start)
+    np.testing.assert_array_equal(top_eigenpairs(gram, 4)[0], w)
 
 
 def test_stein_term_is_reproducible_and_scales_with_the_noise_variance() -> None:

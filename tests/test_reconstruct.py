@@ -18,6 +18,9 @@ from periscope.engine.errors import InputError
 from periscope.engine.operators import total_variation
 from periscope.engine.reconstruct import (
     NormalSystem,
+    back_project,
+    background_gram,
+    background_model,
     gram_matrix,
     largest_eigenvalue,
     reconstruct_scene,
@@ -154,6 +157,23 @@ def test_gram_matrix_is_the_symmetric_product(dtype: type, layout: str) -> None:
     np.testing.assert_array_equal(gram, gram.T)
     tol = 1e-5 if dtype == np.float32 else 1e-12
     np.testing.assert_allclose(gram, reference, rtol=0, atol=tol * np.abs(reference).max())
+
+
+@pytest.mark.parametrize("difference", [True, False])
+def test_background_gram_and_back_projection_equal_the_formed_products(difference: bool) -> None:
+    """BᵀB from CᵀC minus its plane part, and Bᵀd = Aᵀ(D_vᵀd), equal them with B = P D_v A formed."""
+    setup = small_setup(wall=(16, 20), scene=(6, 7), subsamples=2)
+    a = TransportModel(setup).matrix(TRUE_POSITION)  # float32, as the search gets it
+    b = background_model(a.astype(np.float64), setup.wall.shape, difference=difference)
+    reference = b.T @ b
+    gram = background_gram(a, setup.wall.shape, difference=difference)
+    assert gram.dtype == np.float64
+    np.testing.assert_allclose(gram, reference, rtol=0, atol=1e-5 * np.abs(reference).max())
+    rng = np.random.default_rng(21)
+    y = rng.random((setup.wall.size, 3)) + 2.0  # positive, like a photo: mostly plane
+    d = background_model(y, setup.wall.shape, difference=difference)
+    rhs = a.astype(np.float64).T @ back_project(d, setup.wall.shape, difference=difference)
+    np.testing.assert_allclose(rhs, b.T @ d, rtol=0, atol=1e-5 * np.abs(b.T @ d).max())
 
 
 def test_largest_eigenvalue_warm_start_agrees_with_eigh() -> None:

@@ -55,6 +55,26 @@ def test_plate_on_the_floor_has_an_empty_stand() -> None:
     check_area_against_oracle(setup, (0.45, 0.57, 0.0))
 
 
+def test_patches_wholly_in_the_shadow_are_exactly_dark_and_the_rest_is_unchanged() -> None:
+    """A wide plate: the patches its projection covers whole are 0, those it misses keep W.
+
+    The kernel sets a patch wholly inside a rectangle's projection to 0
+    without evaluating its cells, and copies the unoccluded sum where no
+    rectangle reaches; the oracle (different arithmetic) must agree on both.
+    """
+    setup = small_setup(parts=[OccluderPart.plate(0.14, 0.12)], subsamples=3)
+    position = (0.40, 0.50, 0.15)
+    a = TransportModel(setup, visibility="area").matrix(position)
+    o = oracle_area_transport(setup, position)
+    free = free_transport(setup)
+    dark = o <= 1e-9 * float(free.max())
+    lit = np.isclose(o, free, rtol=1e-12, atol=0.0)
+    assert dark.mean() > 0.05 and lit.mean() > 0.05, (dark.mean(), lit.mean())
+    assert np.all(a[dark] == 0.0)
+    np.testing.assert_allclose(a[lit], free[lit], rtol=1e-6)
+    assert relative_error(a, o) <= TOL
+
+
 def test_converges_to_the_ray_cast_integral() -> None:
     """Both kernels evaluate one integral: area at S = 2 beats rays at S = 8 against rays at 48."""
     setup = small_setup(parts=[OccluderPart.plate(0.077, 0.075)])
