@@ -124,6 +124,22 @@ class SearchSchedule:
         the scan ~10× cheaper and still ranks the depths (its minimum stays
         at the true depth), but its (x, z) and its choice among nearby
         depths are coarser; hence the re-scan.
+    valley_mesh_subsamples :
+        The scan's and the re-scan's samples per patch axis instead of
+        ``valley_subsamples`` where the occluder goes through the
+        ray-casting kernel (anything but the flat plate). At 2 × 2 point
+        samples per patch R is so jagged in (x, z) that the last bits choose
+        its line minima: the chair (examples/chair, full size) landed 0.14,
+        0.32, 0.26, 0.81 and 0.27 cm off with Gram matrices differing by
+        10⁻⁷ of their largest entry (two formulas, three random
+        perturbations), its re-scan floors at the true depth up to 1 cm
+        apart in x with R from 0.025 to 0.036. At 4 × 4, three of those runs
+        (both formulas, the 0.81-cm perturbation) gave 0.23, 0.27 and
+        0.25 cm, the floors at the true depth within 0.3 cm of each other
+        in x with R 0.0100–0.0101, for 10–15 s more per localization. A box
+        at full size landed about as before (mushroom 0.33 → 0.48 cm,
+        letters 0.38 → 0.34 cm); on the test suite's 8 × 10 scene grid the
+        box goes from 1.87 to 10.0 cm off, a wrong depth (xfail there).
     valley_fine_step, valley_fine_span, valley_fine_rounds :
         The re-scan around the scan's lowest point: depth step and
         half-width (m; span 0 skips it) and the (x, z) rounds.
@@ -206,6 +222,7 @@ class SearchSchedule:
     valley_wall_shape: tuple[int, int] | None = (42, 42)
     valley_scene_shape: tuple[int, int] | None = (15, 18)
     valley_subsamples: int | None = 2
+    valley_mesh_subsamples: int | None = 4
     valley_fine_step: float = 0.01
     valley_fine_span: float = 0.03
     valley_fine_scene_shape: tuple[int, int] | None = (22, 27)
@@ -446,12 +463,14 @@ def _localize(
     evaluations = scorer.evaluations
 
     position = combined
+    valley_sub = (
+        schedule.valley_subsamples
+        if setup.occluder.is_flat_plate
+        else schedule.valley_mesh_subsamples
+    )
     if schedule.polish and schedule.valley:
         valley_setup = _stage_setup(
-            setup,
-            schedule.valley_wall_shape,
-            schedule.valley_scene_shape,
-            schedule.valley_subsamples,
+            setup, schedule.valley_wall_shape, schedule.valley_scene_shape, valley_sub
         )
         rescan = schedule.valley_fine_span > 0 and valley_setup.scene.shape != setup.scene.shape
         share = 0.6 if rescan else 1.0
@@ -466,10 +485,7 @@ def _localize(
         evaluations += n_eval
         if rescan:
             fine_setup = _stage_setup(
-                setup,
-                schedule.valley_wall_shape,
-                schedule.valley_fine_scene_shape,
-                schedule.valley_subsamples,
+                setup, schedule.valley_wall_shape, schedule.valley_fine_scene_shape, valley_sub
             )
             depth = float(position[1])
             position, rescan_trace, n_eval = scan_valley(

@@ -390,12 +390,13 @@ def test_stein_term_is_reproducible_and_scales_with_the_noise_variance() -> None
 #: residual jagged: the chair lands 0.8–2.0 cm off, the box about 2 cm (on 8 x 8
 #: samples in stage 3; 5.24 cm on 4 x 4).
 MISSES: dict[str, str] = {
-    "box-1e6": "1.87 cm (dz +1.80 cm; 2.00 cm with stage 3's x scan at 1 mm, 1.97 cm with 100 "
-    "FISTA iterations in stage 3, 5.24 cm with stage 3 at 4 x 4 samples per patch, "
-    "1.75 cm before the two-level valley scan): point-sampled visibility, jagged residual",
-    "chair-1e6": "on the edge: 1.84 cm (dz +1.68 cm; 1.95 cm with stage 3's x scan at 1 mm, "
-    "1.84 cm with stage 3 at 4 x 4 samples per patch): on this 8 x 10 scene grid the jagged "
-    "residual amplifies last-bit differences",
+    "box-1e6": "10.02 cm (dx -6.95, dy -7.21 cm: a wrong depth) with the valley on 4 x 4 point "
+    "samples per patch for meshes (1.87 cm on 2 x 2, which left the full-size chair's estimate "
+    "to the last bits; at full size the box lands 0.33-0.48 cm off either way): point-sampled "
+    "visibility, jagged residual on this 8 x 10 scene grid",
+    "chair-1e6": "2.57 cm (dz +1.52 cm; 1.84 cm with the valley on 2 x 2 samples per patch, "
+    "1.95 cm with stage 3's x scan at 1 mm): on this 8 x 10 scene grid the jagged residual "
+    "amplifies last-bit differences",
 }
 
 

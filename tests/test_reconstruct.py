@@ -161,7 +161,7 @@ def test_gram_matrix_is_the_symmetric_product(dtype: type, layout: str) -> None:
 
 @pytest.mark.parametrize("difference", [True, False])
 def test_background_gram_and_back_projection_equal_the_formed_products(difference: bool) -> None:
-    """BᵀB from CᵀC minus its plane part, and Bᵀd = Aᵀ(D_vᵀd), equal them with B = P D_v A formed."""
+    """BᵀB as CᵀC minus its plane part, and Bᵀd as Aᵀ(D_vᵀd), equal them with B formed."""
     setup = small_setup(wall=(16, 20), scene=(6, 7), subsamples=2)
     a = TransportModel(setup).matrix(TRUE_POSITION)  # float32, as the search gets it
     b = background_model(a.astype(np.float64), setup.wall.shape, difference=difference)
