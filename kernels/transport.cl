@@ -40,8 +40,9 @@
  * Fast path.  When no triangle's projection reaches the patch's bounding box
  * (most (m, n) pairs: the shadow covers a small part of the wall) every
  * sample is visible and the entry is the occluder-independent sum that the
- * host computed once per setup with transport_unoccluded.cl, in the same
- * arithmetic; it is copied instead of summed again.
+ * host computed once per setup with transport_unoccluded.cl (to float
+ * rounding the sum this kernel would form); it is copied instead of summed
+ * again.
  *
  * Inputs (__global, read-only):
  *   wall_x  [wall_cols]              geom_t  wall-pixel centre x, metres

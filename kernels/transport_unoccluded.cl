@@ -15,9 +15,17 @@
  * host computes it once per setup; the visibility kernels copy W[m][n] for
  * every (m, n) whose patch no occluder primitive can touch (most of them:
  * the shadow covers a small part of the wall) and evaluate the samples only
- * for the rest.  The arithmetic is that of transport.cl's unshadowed path, in
- * the same order, so both give bit-identical entries where nothing is
- * shadowed.
+ * for the rest.
+ *
+ * Vector form.  Where S is a multiple of 4 a work-item sums each sample row
+ * four samples at a time in float4 lanes (the squared x offsets and the
+ * fall-off mu_h loaded once per item), and adds the lanes at the end: 2.8x
+ * faster than the scalar loop at full size on PoCL's CPU device (0.82 ->
+ * 0.30 s for the 15,876 x 1,044 x 64 sums; float8 lanes took 0.42 s), the
+ * entries within 2.1e-7 of the largest of the scalar sum's (summation order).
+ * The ray kernel's own sum over a patch no sample of which is shadowed
+ * (transport.cl, a patch its triangles' boxes reach) runs in scalar order,
+ * so there the two agree to that rounding rather than bit for bit.
  *
  * Inputs (__global, read-only):
  *   wall_x  [wall_cols]              geom_t  wall-pixel centre x, metres
@@ -61,6 +69,27 @@ __kernel void transport_unoccluded(const int wall_cols, const int scene_cols,
     const float dxc = (float)(cx - wx), dzc = (float)(cz - wz);
     __global const float *mh = mu_h + (size_t)wc * scene_cols * S + jc * S;
     __global const float *mv = mu_v + (size_t)wr * (n_scene / scene_cols) * S + jr * S;
+#if S % 4 == 0
+    float4 dx[S / 4], h[S / 4];
+    for (int k = 0; k < S / 4; ++k) {
+        dx[k] = dxc + (float4)((float)offset_x[4 * k], (float)offset_x[4 * k + 1],
+                               (float)offset_x[4 * k + 2], (float)offset_x[4 * k + 3]);
+        dx[k] *= dx[k];
+        h[k] = vload4(k, mh);
+    }
+    float4 acc4 = (float4)(0.0f);
+    for (int iz = 0; iz < S; ++iz) {
+        const float dz = dzc + (float)offset_z[iz];
+        const float base = d2 + dz * dz;
+        float4 row = (float4)(0.0f);
+        for (int k = 0; k < S / 4; ++k) {
+            const float4 r2 = base + dx[k];
+            row += h[k] / (r2 * r2);
+        }
+        acc4 += mv[iz] * row;
+    }
+    const float acc = (acc4.x + acc4.y) + (acc4.z + acc4.w);
+#else
     float acc = 0.0f;
     for (int iz = 0; iz < S; ++iz) {
         const float dz = dzc + (float)offset_z[iz];
@@ -73,5 +102,6 @@ __kernel void transport_unoccluded(const int wall_cols, const int scene_cols,
         }
         acc += mv[iz] * row;
     }
+#endif
     out[(size_t)m * n_scene + n] = acc;
 }
