@@ -502,8 +502,11 @@ def test_full_size_chair_localizes_within_a_centimetre() -> None:
     simulator's finer model as ``periscope bench pipeline`` does, 1e6
     photo-electrons, 20 % ambient light; the whole job with the default
     search. Stage 3 on 8 × 8 point samples per patch is what brings it
-    under a centimetre (seed 0: 0.18 cm, PSNR 21.26 against 22.23 dB at
-    the true position; 1.12 cm and 12.7 dB on 4 × 4 samples).
+    under a centimetre (1.12 cm and 12.7 dB on 4 × 4 samples), and the
+    valley on 4 × 4 samples for meshes is what keeps the estimate from
+    depending on round-off (seed 0: 0.23 cm, PSNR 20.13 against 22.23 dB
+    at the true position; 0.14–0.81 cm on 2 × 2 samples as the search's
+    Gram matrices changed by 10⁻⁷).
     """
     setup = load_setup(str(Path(__file__).resolve().parent.parent / "examples/chair/chair.toml"))
     truth_pos = setup.occluder.position
