@@ -302,6 +302,20 @@ def _valid(setup: Setup, p: NDArray) -> bool:
     return bool(tris[..., 1].min() > 0.0 and tris[..., 1].max() < setup.wall.distance)
 
 
+def _projected_data(
+    y: NDArray, wall_shape: tuple[int, int], difference: bool
+) -> tuple[NDArray[np.float64], NDArray]:
+    """What every candidate's score needs of the measurement y (M, C).
+
+    With d = P D_v y (:func:`background_model`): ‖d_c‖² per channel (C,)
+    and D_vᵀd (M, C) in float32 (:func:`back_project`), from which
+    Bᵀd = Aᵀ(D_vᵀd) for each candidate's A.
+    """
+    d = background_model(y, wall_shape, difference=difference)
+    norm2 = np.maximum((d**2).sum(axis=0), 1e-300)
+    return norm2, back_project(d, wall_shape, difference=difference)
+
+
 class _Scorer:
     """Evaluates the subspace score of equation 2 for batches of candidates."""
 
@@ -311,14 +325,12 @@ class _Scorer:
         self.schedule = schedule
         yr = block_resize(y, setup.wall.shape).reshape(-1, y.shape[2])
         self.difference = schedule.difference
-        self.d = background_model(yr, setup.wall.shape, difference=self.difference)
-        self.d_norm2 = np.maximum((self.d**2).sum(axis=0), 1e-300)
-        self.back = back_project(self.d, setup.wall.shape, difference=self.difference)
+        self.d_norm2, self.back = _projected_data(yr, setup.wall.shape, self.difference)
         self.evaluations = 0
 
     def scores(self, positions: NDArray, kappa: float) -> NDArray[np.float64]:
         """Scores (C, channels) of anchor positions (C, 3); −inf where invalid."""
-        out = np.full((len(positions), self.d.shape[1]), -np.inf)
+        out = np.full((len(positions), self.back.shape[1]), -np.inf)
         ok = [i for i, p in enumerate(positions) if _valid(self.setup, p)]
         for i, a in zip(ok, self.model.iter_matrices(positions[ok]), strict=True):
             out[i] = self._score(a, kappa)
@@ -699,9 +711,7 @@ class _ResidualCriterion(_Criterion):
     def __init__(self, setup: Setup, y: NDArray, mu: float, difference: bool) -> None:
         super().__init__(setup, y, difference)
         yr = self.y.reshape(-1, self.y.shape[2])
-        self.d = background_model(yr, setup.wall.shape, difference=difference)
-        self.dd = np.maximum((self.d**2).sum(axis=0), 1e-300)
-        self.back = back_project(self.d, setup.wall.shape, difference=difference)
+        self.dd, self.back = _projected_data(yr, setup.wall.shape, difference)
         rows, cols = setup.scene.shape
         g = gradient(np.eye(setup.scene.size).reshape(rows, cols, -1)).reshape(-1, rows * cols)
         self.penalty = mu * (g.T @ g)

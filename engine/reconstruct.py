@@ -55,7 +55,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import DTypeLike, NDArray
 from periscope.engine.errors import InputError
 from periscope.engine.operators import BackgroundProjector, VerticalDifference
 from periscope.engine.tv import solve_tv_normal
@@ -78,17 +78,21 @@ def background_model(a: NDArray, wall_shape: tuple[int, int], *, difference: boo
     return BackgroundProjector((rows, cols)).apply_rows(a)
 
 
-def back_project(d: NDArray, wall_shape: tuple[int, int], *, difference: bool) -> NDArray:
-    """D_vᵀ d (or d without ``difference``) in float32, (M, k), for d = P d already projected.
+def back_project(
+    d: NDArray, wall_shape: tuple[int, int], *, difference: bool, dtype: DTypeLike = np.float32
+) -> NDArray:
+    """D_vᵀ d (or d without ``difference``), (M, k) or (M,), for d = P d already projected.
 
-    Then Bᵀd = Aᵀ(D_vᵀ d) for B = P D_v A: one product with the kernels'
-    float32 A per candidate, without forming B. d is (M', k) on the
-    differenced grid.
+    Then Bᵀd = Aᵀ(D_vᵀ d) for B = P D_v A: one product with A per
+    right-hand side, without forming B. d is (M', k) or (M',) on the
+    differenced grid; the result is in ``dtype``, A's precision (the
+    kernels' float32 by default).
     """
     d = np.asarray(d, dtype=np.float64)
     if difference:
-        d = VerticalDifference(wall_shape).rmatmat(d)
-    return np.asarray(d, dtype=np.float32)
+        op = VerticalDifference(wall_shape)
+        d = op.rmatvec(d) if d.ndim == 1 else op.rmatmat(d)
+    return np.asarray(d, dtype=dtype)
 
 
 def background_gram(a: NDArray, wall_shape: tuple[int, int], *, difference: bool) -> NDArray:
@@ -230,8 +234,10 @@ class NormalSystem:
         d = background_model(yv[:, None], self.wall_shape, difference=self.difference)[:, 0]
         norm = self.sigma1 * scale
         # Bᵀd = Âᵀ D_vᵀ P d and P d = d, so B itself is not needed here
-        back = VerticalDifference(self.wall_shape).rmatvec(d) if self.difference else d
-        rhs = (self.transport.T @ back.astype(self.transport.dtype)).astype(np.float64)
+        back = back_project(
+            d, self.wall_shape, difference=self.difference, dtype=self.transport.dtype
+        )
+        rhs = (self.transport.T @ back).astype(np.float64)
         return ChannelData(rhs / (self.sigma1 * norm), float(d @ d) / norm**2, scale)
 
     def residual(self, g: NDArray, data: ChannelData) -> float:
