@@ -1,4 +1,4 @@
-"""The process's OpenCL state: one context, one queue, built programs.
+"""The process's OpenCL state: one context, two queues, built programs.
 
 Nothing else in periscope touches pyopencl's context or program machinery.
 The state is created lazily on first use and belongs to one process: after
@@ -34,12 +34,19 @@ _requested: str | None = None
 
 @dataclass
 class ComputeState:
-    """Context, queue and the programs built for them (one per process)."""
+    """Context, queues and the programs built for them (one per process).
+
+    ``queue`` carries the transport kernels (launched ahead of the host's
+    use of their matrices); ``solver_queue`` the solvers' short per-iteration
+    kernels, so that an iteration does not wait behind matrices computed
+    for later.
+    """
 
     pid: int
     context: cl.Context
     queue: cl.CommandQueue
     device: cl.Device
+    solver_queue: cl.CommandQueue
     programs: dict[tuple[str, str], cl.Program] = field(default_factory=dict)
 
     @property
@@ -107,7 +114,7 @@ def get_state() -> ComputeState:
             device = _pick_device(spec)
             context = cl.Context([device])
         queue = cl.CommandQueue(context)
-        _state = ComputeState(os.getpid(), context, queue, device)
+        _state = ComputeState(os.getpid(), context, queue, device, cl.CommandQueue(context))
         return _state
 
 

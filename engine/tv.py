@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.operators import divergence, gradient
+from periscope.engine.tv_device import fista_on_device
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,7 @@ def solve_tv_normal(
     max_iter: int = 400,
     tol: float = 1e-5,
     inner_iter: int = 10,
+    backend: str = "auto",
 ) -> TVResult:
     """FISTA for min_{g≥0} gᵀGg − 2hᵀg + λ TV(g) (= ‖Bg − d‖² + λ TV(g) + const).
 
@@ -114,7 +116,18 @@ def solve_tv_normal(
         ``max_iter`` iterations.
     inner_iter : int
         FGP iterations per proximal step (warm-started).
+    backend : {"auto", "opencl", "numpy"}
+        Where the iterations run: on the OpenCL device
+        (:func:`periscope.engine.tv_device.fista_on_device`, G·X always in
+        single precision) or in the NumPy loop here, its reference. "auto":
+        the device for a float32 G, NumPy for float64 (a float64 G asks for
+        double-precision products, and a stopping tolerance below float32's
+        resolution could not be met in single).
     """
+    if backend not in ("auto", "opencl", "numpy"):
+        raise ValueError(f"backend must be 'auto', 'opencl' or 'numpy', got {backend!r}")
+    if backend == "auto":
+        backend = "opencl" if np.asarray(gram).dtype == np.float32 else "numpy"
     h = np.asarray(rhs, dtype=np.float64)
     single = h.ndim == 1
     h = h[:, None] if single else h
@@ -125,6 +138,21 @@ def solve_tv_normal(
     x = np.zeros((n, nb)) if x0 is None else np.array(x0, dtype=np.float64).reshape(n, nb)
     if nonneg:
         np.maximum(x, 0.0, out=x)
+    if backend == "opencl":
+        images, dual_out, iterations, converged = fista_on_device(
+            gram,
+            h,
+            lam_b,
+            shape,
+            lipschitz,
+            x,
+            dual0,
+            nonneg=nonneg,
+            max_iter=max_iter,
+            tol=tol,
+            inner_iter=inner_iter,
+        )
+        return TVResult(images.reshape(*shape, nb), iterations, converged, dual_out)
     yk = x.copy()
     # a float32 G (video frames) is multiplied in single precision: a mixed
     # product would convert G to float64 on every iteration (3.5x slower)
