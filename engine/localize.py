@@ -99,7 +99,7 @@ class SearchSchedule:
         Half-widths (m) and κ of each coordinate-wise round (published
         ±0.1, ±0.05, ±0.025 m with κ falling from 0.5 to 0.05).
     refine_points : int
-        Points per axis and round (published 30; 15 here: stage 1 only has
+        Points per axis and round (published 30; 11 here: stage 1 only has
         to land in the valley, which stage 2 follows).
     axis_order : str
         Order of the coordinate-wise updates (published "xzy").
@@ -118,7 +118,10 @@ class SearchSchedule:
         Depth step of the scan (m).
     valley_rounds : sequence of (span, points)
         The (x, z) refinement at each depth: half-width (m) and points per
-        axis of each round (x, then z; parabolic steps).
+        axis of each round (x, then z; parabolic steps). Two rounds, to
+        about 5 mm: the scan only ranks the depths and the re-scan refines
+        (x, z) to 0.8 mm at each of its depths; a third round (± 1.5 mm)
+        cost a third of the scan.
     valley_wall_shape, valley_scene_shape, valley_subsamples :
         Grids of the scan (``None``: the setup's). A reduced scene grid makes
         the scan ~10× cheaper and still ranks the depths (its minimum stays
@@ -182,7 +185,19 @@ class SearchSchedule:
         across the scene's edges as p moves, not to how a test scene is
         drawn: bars rendered with 2 × 2 pixels per patch ripple as on the
         grid, and shifted by a fraction of a patch they move F's x minimum
-        by 1–3 mm.
+        by 1–3 mm. ``tv_rounds`` (the flat plate) end with the 2-mm local
+        round; a further round at 0.8 mm moved no full-size plate estimate
+        by more than 0.05 cm. On a 52 × 52 wall rather than 63 × 63 each fit
+        costs two thirds (BᵀB dominates it): with the two changes above
+        (11 stage-1 points, two valley rounds) the eight full-size captures
+        landed 0.04–0.40 cm off, mean 0.25 cm against 0.33 cm before, for
+        a median job of 14.0 against 19.3 s; on 42 × 42 the mean was 0.45 cm,
+        blobs at 1e5 1.01 cm off.
+    tv_mesh_rounds :
+        ``tv_rounds`` where the occluder goes through the ray-casting kernel;
+        these keep the 0.8-mm round: without it the chair (examples/chair,
+        full size) landed 0.40 instead of 0.24 cm off, 16.45 instead of
+        18.87 dB.
     tv_mesh_wall_shape, tv_mesh_subsamples :
         Stage 3's grids instead of ``tv_wall_shape`` and ``tv_subsamples``
         where the occluder goes through the ray-casting kernel (anything but
@@ -208,7 +223,7 @@ class SearchSchedule:
     coarse_kappa: float = 0.75
     refine_spans: tuple[float, ...] = (0.1, 0.05, 0.025)
     refine_kappas: tuple[float, ...] = (0.5, 0.2, 0.05)
-    refine_points: int = 15
+    refine_points: int = 11
     axis_order: str = "xzy"
     max_rank: int = 10
     wall_shape: tuple[int, int] | None = (42, 42)
@@ -218,7 +233,7 @@ class SearchSchedule:
     polish: bool = True
     valley: bool = True
     valley_step: float = 0.03
-    valley_rounds: tuple[tuple[float, int], ...] = ((0.015, 7), (0.005, 5), (0.0015, 5))
+    valley_rounds: tuple[tuple[float, int], ...] = ((0.015, 7), (0.005, 5))
     valley_wall_shape: tuple[int, int] | None = (42, 42)
     valley_scene_shape: tuple[int, int] | None = (15, 18)
     valley_subsamples: int | None = 2
@@ -235,9 +250,13 @@ class SearchSchedule:
     tv_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = (
         ((0.02, 0.0, 0.0), 21, "x"),
         ((0.002, 0.004, 0.002), 5, "xzy"),
+    )
+    tv_mesh_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = (
+        ((0.02, 0.0, 0.0), 21, "x"),
+        ((0.002, 0.004, 0.002), 5, "xzy"),
         ((0.0008, 0.0015, 0.0008), 5, "xzy"),
     )
-    tv_wall_shape: tuple[int, int] | None = (63, 63)
+    tv_wall_shape: tuple[int, int] | None = (52, 52)
     tv_subsamples: int | None = 4
     tv_mesh_wall_shape: tuple[int, int] | None = (42, 42)
     tv_mesh_subsamples: int | None = 8
@@ -906,6 +925,7 @@ def polish_by_tv_fit(
         inner_iterations=schedule.tv_inner_iterations,
         probes=schedule.tv_stein_probes,
     )
+    rounds = schedule.tv_rounds if setup.occluder.is_flat_plate else schedule.tv_mesh_rounds
     first = np.asarray(start, dtype=np.float64)
     trace: list[dict] = []
     report = progress or (lambda stage_name, fraction: None)
@@ -916,7 +936,7 @@ def polish_by_tv_fit(
         starts = np.array([first, *[np.asarray(a, dtype=np.float64) for a in alternatives]])
         order = np.argsort(starts[:, 1])
         starts = starts[order]
-        n_round_fits = sum(len(axes) * points for _, points, axes in schedule.tv_rounds)
+        n_round_fits = sum(len(axes) * points for _, points, axes in rounds)
         cost = 3.0 * len(starts) if schedule.tv_stein_probes > 0 else float(len(starts))
         share = cost / (cost + n_round_fits)
         done = 0
@@ -950,7 +970,7 @@ def polish_by_tv_fit(
         crit,
         setup,
         first,
-        schedule.tv_rounds,
+        rounds,
         "tv",
         lambda name, fraction: report(name, share + (1.0 - share) * fraction),
     )
