@@ -115,7 +115,8 @@ def fista_on_device(
     stats_buf = scratch(2 * nb)
     # problem-major on the device: work-groups on different cores then never
     # write to one cache line
-    x_buf = upload(x.T)
+    x_major = np.ascontiguousarray(x.T, dtype=real)
+    x_buf = upload(x_major)
     dual_buf = upload(
         np.zeros((nb, 2, n)) if dual is None else dual.reshape(2, n, nb).transpose(2, 0, 1)
     )
@@ -127,7 +128,7 @@ def fista_on_device(
         state_buf,
         real(1.0 / lipschitz),
         np.int32(bool(nonneg)),
-        upload(x.T),
+        upload(x_major),  # Y_0 = X_0
         x_buf,
         dual_buf,
         upload(np.ones(nb)),

@@ -28,6 +28,11 @@ from conftest import SMALL_TOML, TRUE_POSITION, run_cli
 #: The known occluder position as the form field takes it.
 OCCLUDER = ",".join(str(v) for v in TRUE_POSITION)
 
+#: Form fields that keep a job of the small setup running for seconds, for
+#: tests that kill, cancel or time out a running job: localization and the
+#: 49-position ensemble, about 3.8 s (localization alone is under 1 s).
+SLOW_JOB = {"ensemble": "true"}
+
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago."""

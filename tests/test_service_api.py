@@ -24,6 +24,7 @@ from rawfiles import write_dng
 from service_harness import (  # noqa: F401  (fixtures)
     OCCLUDER,
     SHARED_LIMITS,
+    SLOW_JOB,
     JobFiles,
     RawFiles,
     Server,
@@ -190,8 +191,7 @@ def test_list_is_newest_first_and_paginated(shared_server: Server, job_files: Jo
 
 def test_cancel_a_running_job_then_delete_it(shared_server: Server, job_files: JobFiles) -> None:
     with shared_server.client() as http:
-        # the ensemble keeps the job running for seconds (localization alone: under 1 s)
-        job_id = _submit(http, job_files, ensemble="true").json()["id"]
+        job_id = _submit(http, job_files, **SLOW_JOB).json()["id"]
         wait_state(http, job_id, lambda b: b["state"] == "running" and b["progress"]["stage"])
         r = http.delete(f"/v1/jobs/{job_id}")
         assert r.status_code == 200 and r.json()["state"] == "cancelled", r.text

@@ -17,6 +17,7 @@ import time
 import pytest
 from service_harness import (  # noqa: F401  (fixtures)
     OCCLUDER,
+    SLOW_JOB,
     JobFiles,
     job_files,
     pid_alive,
@@ -41,7 +42,7 @@ def _post(http, files: JobFiles, **fields: str) -> str:
 def test_kill_9_of_the_server_loses_no_accepted_job(server_factory, job_files: JobFiles) -> None:
     server = server_factory(workers=1).start()
     with server.client() as http:
-        ids = [_post(http, job_files, ensemble="true")]  # localizes, then 49 positions: seconds
+        ids = [_post(http, job_files, **SLOW_JOB)]
         ids += [_post(http, job_files, occluder=OCCLUDER) for _ in range(2)]
         wait_state(http, ids[0], _running_in_stage)
         assert http.get(f"/v1/jobs/{ids[1]}").json()["state"] == "queued"
@@ -65,8 +66,7 @@ def test_a_killed_worker_is_replaced_and_its_job_retried_once(
 ) -> None:
     server = server_factory(workers=1).start()
     with server.client() as http:
-        # the ensemble keeps each job running for seconds (localization alone: under 1 s)
-        job_id = _post(http, job_files, ensemble="true")
+        job_id = _post(http, job_files, **SLOW_JOB)
         wait_state(http, job_id, _running_in_stage)
         (first,) = server.worker_pids()
         os.kill(first, signal.SIGKILL)
@@ -76,7 +76,7 @@ def test_a_killed_worker_is_replaced_and_its_job_retried_once(
         assert second != first
 
         # a job whose worker dies on both attempts fails with a clear code
-        job_id = _post(http, job_files, ensemble="true")
+        job_id = _post(http, job_files, **SLOW_JOB)
         for attempt in (1, 2):
             wait_state(
                 http,
@@ -101,9 +101,7 @@ def test_a_job_past_its_time_limit_fails_and_finished_jobs_expire(
 ) -> None:
     server = server_factory(workers=1, args=("--job-timeout", "1.5", "--retention", "4")).start()
     with server.client() as http:
-        # localization and the 49-position ensemble: about 3.8 s on the
-        # development machine (localization alone is under 1 s now)
-        slow = _post(http, job_files, ensemble="true")
+        slow = _post(http, job_files, **SLOW_JOB)  # longer than the 1.5-s limit
         body = wait_final(http, slow, timeout=60)
         assert body["state"] == "failed" and body["error"]["code"] == "timeout", body
         assert "time limit" in body["error"]["message"]
