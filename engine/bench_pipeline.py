@@ -53,15 +53,15 @@ from periscope.engine.simulate import (
 from periscope.engine.stages import job_fraction
 from periscope.engine.transport import TransportModel
 
-#: λ values of the benchmark's sweep: the automatic rule's grid
-#: (10⁻⁷ … 10⁻¹, three per decade) widened by a decade on each side.
+#: λ values of the benchmark's sweep: 10⁻⁸ … 1, three per decade, beyond the
+#: automatic rule's grid (``reconstruct.LAMBDA_GRID``, 10⁻⁶ … 10⁻⁰·⁵) on both sides.
 SWEEP_LAMBDAS: tuple[float, ...] = tuple(float(v) for v in np.logspace(-8, 0, 25))
 
 #: Wall grid of ``--quick`` runs.
 QUICK_WALL: tuple[int, int] = (63, 63)
 
 #: Points per axis of the subspace search's refinement rounds in ``--quick``
-#: runs (the pipeline's default is 30).
+#: runs (the pipeline's default: ``SearchSchedule.refine_points``).
 QUICK_REFINE_POINTS = 10
 
 #: ``progress(label, fraction)``: label names the case and its stage.

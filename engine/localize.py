@@ -53,7 +53,10 @@ depth (F ranks depths that R barely separates), then by coordinate rounds
 from the lowest. F alone is biased towards the wall at low photon counts
 (there the fit has more degrees of freedom with which to fit the noise), so
 it is corrected along depth by Stein's unbiased risk estimate, its
-divergence term estimated by Monte Carlo at the valley's floor.
+divergence term estimated by Monte Carlo at the valley's floor. Its depth
+moves follow the ray from the scene's centre; for the flat plate a last
+round runs on a wall grid of the full width (52 × 126 for ``nature2019``),
+where x — which a 52 × 52 grid barely determines — is pinned.
 """
 
 from __future__ import annotations
@@ -215,6 +218,22 @@ class SearchSchedule:
     tv_stein_probes : int
         Noise probes of the Stein correction of F along depth
         (:func:`polish_by_tv_fit`); 0 ranks the depths by F alone.
+    tv_depth_along_ray : bool
+        Stage 3's depth moves follow the ray from the scene's centre through
+        the current point (:func:`along_ray`) rather than a line of constant
+        x and z, so that a step in depth does not undo the x found before it.
+    tv_final_rounds, tv_final_wall_shape :
+        Coordinate rounds of F after ``tv_rounds`` (the flat plate), on a wall
+        grid of the full width (capped at the measurement's): 52 rows ×
+        126 columns. The 52 × 52 grid of the rounds before barely
+        determines x: on blobs at 1e6 (full size) F changes by less than
+        0.15 % over 6 mm in x where 2 mm in y or z change it by 15–100 %,
+        and on a noise-free capture of it F is lowest 2 mm off the truth
+        (x −1.1, y −1.7 mm) on 52 × 52 but at the truth on the full 126 ×
+        126 wall. The columns carry x: from the 52 × 52 estimate of blobs
+        at 1e6 (x −3.5 mm) a local search on 52 × 126 ended at x −0.6 mm, on
+        126 × 52 at −4.0 mm. One fit there costs about twice one on 52 × 52
+        (BᵀB); the round adds about 15 % to the localization.
     difference : bool
         Apply the vertical difference (background cancellation).
     """
@@ -264,6 +283,11 @@ class SearchSchedule:
     tv_iterations: int = 50
     tv_inner_iterations: int = 3
     tv_stein_probes: int = 2
+    tv_depth_along_ray: bool = True
+    tv_final_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = (
+        ((0.003, 0.004, 0.002), 5, "xzy"),
+    )
+    tv_final_wall_shape: tuple[int, int] = (52, 126)
     difference: bool = True
 
 
@@ -387,10 +411,20 @@ def top_eigenpairs(gram: NDArray, k: int) -> tuple[NDArray, NDArray]:
     return w[order], v[:, order]
 
 
-def _axis_candidates(centre: NDArray, axis: int, span: float, n: int, box) -> NDArray:
+def _axis_candidates(
+    centre: NDArray, axis: int, span: float, n: int, box, ray_centre: NDArray | None = None
+) -> NDArray:
+    """``n`` points over ± ``span`` along ``axis`` through ``centre``, clipped to ``box``.
+
+    With ``ray_centre``, the points of the depth axis (1) lie on the ray from
+    ``ray_centre`` through ``centre`` (:func:`along_ray`) instead of on a line
+    of constant x and z.
+    """
     lo, hi = box[axis]
     values = np.linspace(centre[axis] - span, centre[axis] + span, n)
     values = np.unique(np.clip(values, lo, hi))
+    if axis == 1 and ray_centre is not None:
+        return np.array([along_ray(centre, ray_centre, float(v)) for v in values])
     cands = np.repeat(centre[None, :], values.size, axis=0)
     cands[:, axis] = values
     return cands
@@ -911,9 +945,14 @@ def polish_by_tv_fit(
     depth) the terms of ``tv_stein_probes`` probes are fitted by a line in
     y (:func:`depth_trend`); its slope b then enters every later
     evaluation as F(p) + b·y, so the coordinate rounds in y see the
-    correction as well. Returns the position, the trace (its first entry,
-    axis ``"start"``, holds the corrected F, the misfit, the Stein terms and
-    b at the starting points) and the number of evaluations.
+    correction as well. Depth moves follow the ray from the scene's centre
+    (``tv_depth_along_ray``). For the flat plate, ``tv_final_rounds`` then
+    refine on a wall grid of full width (``tv_final_wall_shape``), where x is
+    far better determined; b carries over, the Stein term relative to ‖d‖²
+    being the same on any wall grid to first order. Returns the position,
+    the trace (its first entry, axis ``"start"``, holds the corrected F, the
+    misfit, the Stein terms and b at the starting points; entries of the
+    final rounds have ``wall``, their grid) and the number of evaluations.
     """
     schedule = schedule or SearchSchedule()
     crit = _TVFitCriterion(
@@ -925,20 +964,25 @@ def polish_by_tv_fit(
         inner_iterations=schedule.tv_inner_iterations,
         probes=schedule.tv_stein_probes,
     )
-    rounds = schedule.tv_rounds if setup.occluder.is_flat_plate else schedule.tv_mesh_rounds
+    plate = setup.occluder.is_flat_plate
+    rounds = schedule.tv_rounds if plate else schedule.tv_mesh_rounds
+    final_rounds = schedule.tv_final_rounds if plate else ()
+    ray_centre = scene_centre(setup) if schedule.tv_depth_along_ray else None
     first = np.asarray(start, dtype=np.float64)
     trace: list[dict] = []
     report = progress or (lambda stage_name, fraction: None)
-    # the starting points (fits with probes, each about three times a
-    # round's fit) take the first ``share`` of the stage's progress
-    share = 0.0
+    # progress in fits of the rounds' grid: a starting point's fit with
+    # probes costs about three, a fit on the final grid about two (BᵀB)
+    n_starts = 1 + len(alternatives) if len(alternatives) else 0
+    start_cost = (3.0 if schedule.tv_stein_probes > 0 else 1.0) * n_starts
+    round_cost = float(sum(len(axes) * points for _, points, axes in rounds))
+    final_cost = 2.0 * sum(len(axes) * points for _, points, axes in final_rounds)
+    whole = max(start_cost + round_cost + final_cost, 1.0)
+    share, middle = start_cost / whole, (start_cost + round_cost) / whole
     if len(alternatives):
         starts = np.array([first, *[np.asarray(a, dtype=np.float64) for a in alternatives]])
         order = np.argsort(starts[:, 1])
         starts = starts[order]
-        n_round_fits = sum(len(axes) * points for _, points, axes in rounds)
-        cost = 3.0 * len(starts) if schedule.tv_stein_probes > 0 else float(len(starts))
-        share = cost / (cost + n_round_fits)
         done = 0
 
         def tick() -> None:
@@ -972,9 +1016,40 @@ def polish_by_tv_fit(
         first,
         rounds,
         "tv",
-        lambda name, fraction: report(name, share + (1.0 - share) * fraction),
+        lambda name, fraction: report(name, share + (middle - share) * fraction),
+        ray_centre=ray_centre,
     )
-    return position, trace + more, n_eval
+    trace += more
+    if final_rounds:
+        wall = np.asarray(measurement).shape[:2]
+        shape = schedule.tv_final_wall_shape
+        final_setup = setup.with_wall_shape((min(shape[0], wall[0]), min(shape[1], wall[1])))
+        final = _TVFitCriterion(
+            final_setup,
+            measurement,
+            schedule.tv_lambda,
+            schedule.difference,
+            iterations=schedule.tv_iterations,
+            inner_iterations=schedule.tv_inner_iterations,
+        )
+        # the Stein term relative to ‖d‖² does not depend on the wall grid
+        # (finer pixels: more of them, each noisier), so the slope carries over
+        final.depth_slope = crit.depth_slope
+        final.warm = crit.warm
+        position, more, n_final = _coordinate_search(
+            final,
+            final_setup,
+            position,
+            final_rounds,
+            "tv",
+            lambda name, fraction: report(name, middle + (1.0 - middle) * fraction),
+            ray_centre=ray_centre,
+        )
+        trace += [
+            dict(t, round=t["round"] + len(rounds), wall=list(final_setup.wall.shape)) for t in more
+        ]
+        n_eval += n_final
+    return position, trace, n_eval
 
 
 def depth_trend(depths: NDArray, stein: NDArray) -> float:
@@ -1000,7 +1075,11 @@ def _coordinate_search(
     rounds: Sequence[tuple[tuple[float, float, float], int, str]],
     stage: str,
     progress: ProgressFn | None,
+    *,
+    ray_centre: NDArray | None = None,
 ) -> tuple[NDArray, list[dict], int]:
+    """Line minima along the axes of each round in turn; with ``ray_centre`` the
+    depth moves follow the ray from it through the current point (:func:`along_ray`)."""
     box = (setup.search.x, setup.search.y, setup.search.z)
     current = np.asarray(start, dtype=np.float64).copy()
     trace = []
@@ -1009,8 +1088,13 @@ def _coordinate_search(
     for r, (spans, points, order) in enumerate(rounds):
         for axis_name in order:
             axis = AXES[axis_name]
-            value, cands, vals = _line_minimum(crit, current, axis, spans[axis], points, box)
-            current[axis] = value
+            value, cands, vals = _line_minimum(
+                crit, current, axis, spans[axis], points, box, ray_centre=ray_centre
+            )
+            if axis == 1 and ray_centre is not None:
+                current = along_ray(current, ray_centre, value)
+            else:
+                current[axis] = value
             trace.append(
                 {
                     "round": r,
@@ -1034,6 +1118,7 @@ def _line_minimum(
     box,
     *,
     max_shifts: int = 4,
+    ray_centre: NDArray | None = None,
 ) -> tuple[float, NDArray, NDArray]:
     """Minimize R along one axis: a window of ``points`` over ± ``span``, moved while
     the lowest value sits on its edge (at most ``max_shifts`` times, never out of
@@ -1041,7 +1126,7 @@ def _line_minimum(
     """
     p = np.asarray(centre, dtype=np.float64).copy()
     lo, hi = box[axis]
-    cands = _axis_candidates(p, axis, span, points, box)
+    cands = _axis_candidates(p, axis, span, points, box, ray_centre)
     vals = crit.values(cands)
     for _ in range(max_shifts):
         if not np.isfinite(vals).any():
@@ -1051,8 +1136,11 @@ def _line_minimum(
         at_edge = (i == 0 and edge > lo + 1e-12) or (i == len(cands) - 1 and edge < hi - 1e-12)
         if not at_edge:
             break
+        p = cands[i].copy()
         p[axis] = edge + (span if i else -span)
-        more = _axis_candidates(p, axis, span, points, box)
+        if axis == 1 and ray_centre is not None:
+            p = along_ray(cands[i], ray_centre, p[axis])
+        more = _axis_candidates(p, axis, span, points, box, ray_centre)
         new = ~np.isin(more[:, axis], cands[:, axis])
         cands = np.concatenate([cands, more[new]])
         vals = np.concatenate([vals, crit.values(more[new])])

@@ -45,10 +45,12 @@ from periscope.engine.errors import InputError
 from periscope.engine.geometry import OccluderPart, load_obj
 from periscope.engine.localize import (
     SearchSchedule,
+    _axis_candidates,
     _TVFitCriterion,
     depth_trend,
     localize_occluder,
     polish_position,
+    scene_centre,
     top_eigenpairs,
 )
 from periscope.engine.measurement import Measurement
@@ -295,7 +297,12 @@ def test_estimate_structure_progress_and_search_box() -> None:
     np.testing.assert_allclose(est.subspace_position, np.mean(est.per_channel, axis=0))
     assert {"coarse", "rounds", "valley", "valley_rescan", "polish", "tv"} <= set(est.landscape)
     # stage 3 first ranks the re-scanned depths' valley floors (and the start) by F
-    assert [t["axis"] for t in est.landscape["tv"]] == ["start", "x", "x", "z", "y"]
+    # then its rounds, then the final rounds on a wall grid of full width
+    axes = [t["axis"] for t in est.landscape["tv"]]
+    assert axes == ["start", "x", "x", "z", "y", "x", "z", "y"]
+    final_wall = [min(52, setup.wall.shape[0]), min(126, setup.wall.shape[1])]
+    assert [t.get("wall") for t in est.landscape["tv"][-3:]] == [final_wall] * 3
+    assert [t["round"] for t in est.landscape["tv"][1:]] == [0, 1, 1, 1, 2, 2, 2]
     assert len(est.landscape["tv"][0]["values"]) == len(est.landscape["valley_rescan"]) + 1
     depths = [t["depth"] for t in est.landscape["valley"]]
     assert len(depths) >= 3 and depths == sorted(depths)
@@ -336,6 +343,25 @@ def test_depth_trend_is_the_slope_of_the_fitted_line() -> None:
     assert depth_trend(depths, stein) == pytest.approx(0.3)
     assert depth_trend(depths[:2], stein[:2]) == 0.0
     assert depth_trend(np.array([0.5, 0.5, 0.5]), np.array([1.0, 2.0, 3.0])) == 0.0
+
+
+def test_depth_candidates_along_the_ray_keep_the_shadow_of_the_scene_centre() -> None:
+    """Stage 3's depth moves follow the ray from the scene's centre through the point."""
+    setup = base_setup()
+    box = (setup.search.x, setup.search.y, setup.search.z)
+    centre = scene_centre(setup)
+    p = np.array(TRUE_POSITION)
+    cands = _axis_candidates(p, 1, 0.004, 5, box, centre)
+    np.testing.assert_allclose(cands[:, 1], p[1] + np.linspace(-0.004, 0.004, 5), atol=1e-12)
+    direction = (p - centre) / np.linalg.norm(p - centre)
+    for q in cands:
+        # q − centre is parallel to p − centre: the scene centre sees p and q in line
+        np.testing.assert_allclose(np.cross(q - centre, direction), 0.0, atol=1e-12)
+    # other axes, or no ray centre: a line of constant coordinates
+    plain = _axis_candidates(p, 1, 0.004, 5, box)
+    np.testing.assert_allclose(plain[:, [0, 2]], np.tile(p[[0, 2]], (5, 1)))
+    across = _axis_candidates(p, 0, 0.004, 5, box, centre)
+    np.testing.assert_allclose(across[:, 1:], np.tile(p[1:], (5, 1)))
 
 
 @pytest.mark.parametrize("n", [12, 270])

@@ -117,8 +117,8 @@ def _add_common_job_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="a fast look, not the reported figures: 63 x 63 wall grid and 10 instead of 15 "
-        "points per refinement axis of the search",
+        help="a fast look, not the reported figures: a 63 x 63 wall grid and fewer points "
+        "per refinement axis of the search",
     )
     p.add_argument("--json", type=Path, metavar="OUT", help="also write the figures as JSON")
     add_device_argument(p)
