@@ -5,14 +5,15 @@ from __future__ import annotations
 #: Share of a whole job's progress per stage, as (start, end) fractions:
 #: what progress bars and the service's progress field report.
 STAGE_SHARES: dict[str, tuple[float, float]] = {
-    # measured on the full-size demo (2 cores): 1, 4.5, 14.5, 0 and 12 s
-    # of localization, then 6 s of reconstruction
-    "localize:coarse": (0.0, 0.03),
-    "localize:refine": (0.03, 0.15),
-    "localize:valley": (0.15, 0.53),
-    "localize:polish": (0.53, 0.54),
-    "localize:tv": (0.54, 0.85),
-    "reconstruct": (0.85, 1.0),
+    # measured on a full-size job (letters 1e6, 2 cores, this round): 1.2,
+    # 2.8, 13.3, 0 and 8.5 s of localization, then about 2.5 s of
+    # transport and reconstruction
+    "localize:coarse": (0.0, 0.04),
+    "localize:refine": (0.04, 0.14),
+    "localize:valley": (0.14, 0.61),
+    "localize:polish": (0.61, 0.62),
+    "localize:tv": (0.62, 0.91),
+    "reconstruct": (0.91, 1.0),
 }
 
 
