@@ -54,8 +54,8 @@ from the lowest. F alone is biased towards the wall at low photon counts
 (there the fit has more degrees of freedom with which to fit the noise), so
 it is corrected along depth by Stein's unbiased risk estimate, its
 divergence term estimated by Monte Carlo at the valley's floor. Its depth
-moves follow the ray from the scene's centre; for the flat plate a last
-round runs on a wall grid of the full width (52 × 126 for ``nature2019``),
+moves follow the ray from the scene's centre, and a last round runs on a
+wall grid of the full width (52 × 126 for ``nature2019``),
 where x — which a 52 × 52 grid barely determines — is pinned.
 """
 
@@ -223,8 +223,8 @@ class SearchSchedule:
         the current point (:func:`along_ray`) rather than a line of constant
         x and z, so that a step in depth does not undo the x found before it.
     tv_final_rounds, tv_final_wall_shape :
-        Coordinate rounds of F after ``tv_rounds`` (the flat plate), on a wall
-        grid of the full width (capped at the measurement's): 52 rows ×
+        Coordinate rounds of F after ``tv_rounds`` (``tv_mesh_rounds``), on a
+        wall grid of the full width (capped at the measurement's): 52 rows ×
         126 columns. The 52 × 52 grid of the rounds before barely
         determines x: on blobs at 1e6 (full size) F changes by less than
         0.15 % over 6 mm in x where 2 mm in y or z change it by 15–100 %,
@@ -233,7 +233,10 @@ class SearchSchedule:
         126 wall. The columns carry x: from the 52 × 52 estimate of blobs
         at 1e6 (x −3.5 mm) a local search on 52 × 126 ended at x −0.6 mm, on
         126 × 52 at −4.0 mm. One fit there costs about twice one on 52 × 52
-        (BᵀB); the round adds about 15 % to the localization.
+        (BᵀB); the round adds about 15 % to the localization. For the chair
+        (examples/chair, full size, mushroom 1e6) it took the PSNR at the
+        estimate from 3.83 to 1.29 dB below the truth's (0.17 → 0.27 cm off,
+        dz +0.16 → +0.07 cm).
     difference : bool
         Apply the vertical difference (background cancellation).
     """
@@ -946,8 +949,8 @@ def polish_by_tv_fit(
     y (:func:`depth_trend`); its slope b then enters every later
     evaluation as F(p) + b·y, so the coordinate rounds in y see the
     correction as well. Depth moves follow the ray from the scene's centre
-    (``tv_depth_along_ray``). For the flat plate, ``tv_final_rounds`` then
-    refine on a wall grid of full width (``tv_final_wall_shape``), where x is
+    (``tv_depth_along_ray``). ``tv_final_rounds`` then refine on a wall
+    grid of full width (``tv_final_wall_shape``), where x is
     far better determined; b carries over, the Stein term relative to ‖d‖²
     being the same on any wall grid to first order. Returns the position,
     the trace (its first entry, axis ``"start"``, holds the corrected F, the
@@ -966,7 +969,7 @@ def polish_by_tv_fit(
     )
     plate = setup.occluder.is_flat_plate
     rounds = schedule.tv_rounds if plate else schedule.tv_mesh_rounds
-    final_rounds = schedule.tv_final_rounds if plate else ()
+    final_rounds = schedule.tv_final_rounds
     ray_centre = scene_centre(setup) if schedule.tv_depth_along_ray else None
     first = np.asarray(start, dtype=np.float64)
     trace: list[dict] = []
