@@ -426,11 +426,19 @@ def _axis_candidates(
     lo, hi = box[axis]
     values = np.linspace(centre[axis] - span, centre[axis] + span, n)
     values = np.unique(np.clip(values, lo, hi))
+    return np.array([_moved(centre, axis, float(v), ray_centre) for v in values])
+
+
+def _moved(
+    p: NDArray, axis: int, value: float, ray_centre: NDArray | None = None
+) -> NDArray[np.float64]:
+    """``p`` with coordinate ``axis`` set to ``value`` (a new array); with
+    ``ray_centre``, a depth (axis 1) move keeps to the ray from it (:func:`along_ray`)."""
     if axis == 1 and ray_centre is not None:
-        return np.array([along_ray(centre, ray_centre, float(v)) for v in values])
-    cands = np.repeat(centre[None, :], values.size, axis=0)
-    cands[:, axis] = values
-    return cands
+        return along_ray(p, ray_centre, value)
+    q = np.array(p, dtype=np.float64)
+    q[axis] = value
+    return q
 
 
 def localize_occluder(
@@ -958,15 +966,19 @@ def polish_by_tv_fit(
     final rounds have ``wall``, their grid) and the number of evaluations.
     """
     schedule = schedule or SearchSchedule()
-    crit = _TVFitCriterion(
-        setup,
-        measurement,
-        schedule.tv_lambda,
-        schedule.difference,
-        iterations=schedule.tv_iterations,
-        inner_iterations=schedule.tv_inner_iterations,
-        probes=schedule.tv_stein_probes,
-    )
+
+    def criterion(grid: Setup, probes: int = 0) -> _TVFitCriterion:
+        return _TVFitCriterion(
+            grid,
+            measurement,
+            schedule.tv_lambda,
+            schedule.difference,
+            iterations=schedule.tv_iterations,
+            inner_iterations=schedule.tv_inner_iterations,
+            probes=probes,
+        )
+
+    crit = criterion(setup, schedule.tv_stein_probes)
     plate = setup.occluder.is_flat_plate
     rounds = schedule.tv_rounds if plate else schedule.tv_mesh_rounds
     final_rounds = schedule.tv_final_rounds
@@ -1027,14 +1039,7 @@ def polish_by_tv_fit(
         wall = np.asarray(measurement).shape[:2]
         shape = schedule.tv_final_wall_shape
         final_setup = setup.with_wall_shape((min(shape[0], wall[0]), min(shape[1], wall[1])))
-        final = _TVFitCriterion(
-            final_setup,
-            measurement,
-            schedule.tv_lambda,
-            schedule.difference,
-            iterations=schedule.tv_iterations,
-            inner_iterations=schedule.tv_inner_iterations,
-        )
+        final = criterion(final_setup)
         # the Stein term relative to ‖d‖² does not depend on the wall grid
         # (finer pixels: more of them, each noisier), so the slope carries over
         final.depth_slope = crit.depth_slope
@@ -1094,10 +1099,7 @@ def _coordinate_search(
             value, cands, vals = _line_minimum(
                 crit, current, axis, spans[axis], points, box, ray_centre=ray_centre
             )
-            if axis == 1 and ray_centre is not None:
-                current = along_ray(current, ray_centre, value)
-            else:
-                current[axis] = value
+            current = _moved(current, axis, value, ray_centre)
             trace.append(
                 {
                     "round": r,
@@ -1127,9 +1129,10 @@ def _line_minimum(
     the lowest value sits on its edge (at most ``max_shifts`` times, never out of
     ``box``), then a parabolic step. Returns the value and all candidates and residuals.
     """
-    p = np.asarray(centre, dtype=np.float64).copy()
     lo, hi = box[axis]
-    cands = _axis_candidates(p, axis, span, points, box, ray_centre)
+    cands = _axis_candidates(
+        np.asarray(centre, dtype=np.float64), axis, span, points, box, ray_centre
+    )
     vals = crit.values(cands)
     for _ in range(max_shifts):
         if not np.isfinite(vals).any():
@@ -1139,10 +1142,7 @@ def _line_minimum(
         at_edge = (i == 0 and edge > lo + 1e-12) or (i == len(cands) - 1 and edge < hi - 1e-12)
         if not at_edge:
             break
-        p = cands[i].copy()
-        p[axis] = edge + (span if i else -span)
-        if axis == 1 and ray_centre is not None:
-            p = along_ray(cands[i], ray_centre, p[axis])
+        p = _moved(cands[i], axis, edge + (span if i else -span), ray_centre)
         more = _axis_candidates(p, axis, span, points, box, ray_centre)
         new = ~np.isin(more[:, axis], cands[:, axis])
         cands = np.concatenate([cands, more[new]])
