@@ -14,7 +14,28 @@ room light sloping in z (:class:`~periscope.engine.operators.BackgroundProjector
 uniform scene giving the channel's mean wall irradiance, so that λ is
 dimensionless and comparable across channels and exposures.
 
-λ rule (``choose_lambda``): a discrepancy principle with the noise measured
+λ rule (``choose_lambda``): the λ whose image has the least estimated
+error. From the discrepancy principle's λ (below), the grid of λ is descended
+to the nearest local minimum of a Stein estimate of the error ‖ĝ_λ − g‖² in
+the scene domain, weighted towards the directions the data determine
+(:mod:`periscope.engine.risk`: W = G(G + μI)⁻¹, μ the noise variance per
+normalized measurement, the trace term by four Monte-Carlo noise probes).
+Measured on full-size finer-model captures at the true position (four
+scenes, 1e5 and 1e6 photo-electrons, three noise seeds, 24 captures): within
+0.8 dB of the best of a λ sweep on all 24, against 11 of 24 for the
+discrepancy rule alone (blobs at 1e5: 17.8 → 26.0 dB, the sweep's best 26.1).
+The risk needs the truth only through its expectation; it is a fit to no
+capture, and μ has no tuned constant. Tried on the same captures: the
+unweighted estimate (μ = 0, Eldar's generalized SURE) and its global
+minimum picked λ 10⁻⁶–10⁻⁴ (the noisiest images) in five of 24 channels,
+its noise being that of the least-squares solution in directions the data
+do not determine; the weighted estimate's global minimum, with two probes,
+missed by 2.9–3.3 dB on two of eight captures (a spurious minimum on the
+plateau below the discrepancy λ, where ĝ is barely regularized), hence the
+descent from the discrepancy λ and four probes.
+
+The discrepancy principle (``discrepancy_lambda``), the start: a
+discrepancy principle with the noise measured
 from the data. Model mismatch on real photos keeps the residual far above
 the photon noise, so a discrepancy target computed from the photon noise
 alone is unreachable (and picks the smallest λ). Instead the noise variance
@@ -27,19 +48,15 @@ a fraction α of the N degrees of freedom the least-squares fit used (counted
 from the non-negative fit's own floor where that lies above the target).
 α = 0.3 was calibrated on simulations with a finer model than the
 inversion's, four scenes, 1e5 and 1e6 photo-electrons (the best-PSNR λ of
-each channel had R/R_LS between 1.016 and 1.053, median 1.022, i.e. α ≈ 0.3);
-``periscope bench pipeline`` reports the auto-λ PSNR beside the best of a
-sweep. The L-curve corner and quasi-optimality were tried on the same data
-and picked λ 1–2 decades off; Mallows' C_p and generalized cross-validation,
-with the degrees of freedom of the TV solution estimated by a Monte-Carlo
-divergence (one perturbed solve per λ), picked λ 3–10× too large on the
-eight full-size captures (1.1–4.6 dB below the best of the sweep). The α
-that would have given the best PSNR differs between scenes (0.23 for
-letters to 0.36 for blobs at full size),
-so a single α cannot be within 1 dB of the best everywhere: with α = 0.3 the
-gap is 0.0–0.9 dB on bars, letters and mushroom at 1e6 and letters at 1e5,
-and 1.6–8 dB on blobs and at 1e5 on bars and mushroom (smooth or noisy
-captures want more regularization than the rule gives).
+each channel had R/R_LS between 1.016 and 1.053, median 1.022, i.e. α ≈ 0.3).
+On its own it is within 1 dB of the best of a sweep on only 11 of the 24
+captures above: the α that would give the best PSNR differs between scenes
+(0.23 for letters to 0.36 for blobs), and smooth or noisy captures want far
+more regularization than any discrepancy budget resolves. The L-curve
+corner and quasi-optimality picked λ 1–2 decades off; Mallows' C_p and
+generalized cross-validation, which estimate the error of the fit to the
+data rather than of the image, picked λ 3–10× too large (1.1–4.6 dB below
+the best of the sweep).
 
 Colour balance: A is the same for the three channels, so f̂_c are in the
 channel's own radiometric units; a capture's white-balance gains (from raw
@@ -58,6 +75,7 @@ import numpy as np
 from numpy.typing import DTypeLike, NDArray
 from periscope.engine.errors import InputError
 from periscope.engine.operators import BackgroundProjector, VerticalDifference
+from periscope.engine.risk import RISK_PROBES, descend_risk, noise_probes
 from periscope.engine.tv import solve_tv_normal
 
 #: λ values of the automatic sweep (dimensionless, see module docstring).
@@ -345,13 +363,71 @@ def choose_lambda(
     system: NormalSystem,
     data: Sequence[ChannelData],
     shape: tuple[int, int],
+    probes: Sequence[NDArray],
+    *,
+    grid: Sequence[float] = tuple(LAMBDA_GRID),
+    nonneg: bool = True,
+) -> tuple[list[float], NDArray, list[dict]]:
+    """The automatic λ per channel (see module docstring) and its solutions.
+
+    The discrepancy principle (:func:`discrepancy_lambda`) gives the start;
+    from there the grid is descended to the nearest local minimum of the
+    weighted Stein risk of :mod:`periscope.engine.risk`, with ``probes``
+    (K arrays (N, C), :func:`~periscope.engine.risk.noise_probes`) for its
+    Monte-Carlo trace and μ = σ̂² = R_LS/(M − N) per channel. Without probes
+    the discrepancy λ is returned.
+
+    Returns
+    -------
+    lams : list of float, one per channel
+    images : ndarray (rows, cols, channels), normalized solutions at those λ
+    info : list of dict per channel: the discrepancy rule's λ tried, their
+        residuals and target, its λ, and the risk at each λ evaluated
+    """
+    grid_arr = np.asarray(sorted(grid), dtype=np.float64)
+    lams, images, infos = discrepancy_lambda(
+        system, data, shape, grid=tuple(grid_arr), nonneg=nonneg
+    )
+    for lam, info in zip(lams, infos, strict=True):
+        info["discrepancy_lambda"] = lam
+    if not probes:
+        return lams, images, infos
+    start = [int(np.argmin(np.abs(np.log(grid_arr / lam)))) for lam in lams]
+    mu = [system.least_squares(d)[1] / max(system.m - system.n, 1) for d in data]
+    # every λ of a channel starts from the discrepancy rule's solution
+    picks, solutions, risks = descend_risk(
+        system,
+        data,
+        shape,
+        start,
+        grid_arr,
+        probes,
+        mu,
+        x0=images.reshape(-1, len(data)),
+        nonneg=nonneg,
+    )
+    for c, info in enumerate(infos):
+        order = sorted(risks[c])
+        info["risk"] = {
+            "lambda": [float(grid_arr[k]) for k in order],
+            "value": [risks[c][k] for k in order],
+            "mu": float(mu[c]),
+        }
+    out = np.stack([g.reshape(shape) for g in solutions], axis=-1)
+    return [float(grid_arr[i]) for i in picks], out, infos
+
+
+def discrepancy_lambda(
+    system: NormalSystem,
+    data: Sequence[ChannelData],
+    shape: tuple[int, int],
     *,
     grid: Sequence[float] = tuple(LAMBDA_GRID),
     alpha: float = 0.3,
     nonneg: bool = True,
     max_iter: int = 300,
 ) -> tuple[list[float], NDArray, list[dict]]:
-    """The automatic λ per channel (see module docstring) and its solutions.
+    """The discrepancy principle's λ per channel (see module docstring) and its solutions.
 
     The rule picks the largest λ of ``grid`` whose residual R(λ) meets the
     target. R grows with λ, so that λ is found by bisection over the grid:
@@ -494,7 +570,8 @@ def reconstruct_scene(
     data = [system.channel(y[:, :, c]) for c in range(3)]
     infos: list[dict] = [{}, {}, {}]
     if lam is None:
-        lams, g0, infos = choose_lambda(system, data, scene_shape, nonneg=nonneg)
+        probes = noise_probes(system, y, data, count=RISK_PROBES)
+        lams, g0, infos = choose_lambda(system, data, scene_shape, probes, nonneg=nonneg)
         x0 = g0.reshape(-1, 3)
     else:
         lams = channel_lambdas(lam)

@@ -353,12 +353,12 @@ def _sweep_psnr(bench: Bench, name: str) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("name", ["letters", "blobs"])
 def test_lambda_bisection_picks_what_the_full_sweep_picks(bench: Bench, name: str) -> None:
     """The largest grid λ meeting the target, found by bisection = found by solving all."""
-    from periscope.engine.reconstruct import LAMBDA_GRID, choose_lambda
+    from periscope.engine.reconstruct import LAMBDA_GRID, discrepancy_lambda
 
     y = bench.capture(name)
     data = [bench.system.channel(y[:, :, c]) for c in range(3)]
     shape = bench.setup.scene.shape
-    lams, _, infos = choose_lambda(bench.system, data, shape)
+    lams, _, infos = discrepancy_lambda(bench.system, data, shape)
     assert all(len(info["lambda"]) <= 5 for info in infos)  # ⌈log2(24)⌉ solves, not 23
     grid = np.sort(LAMBDA_GRID)
     rhs = np.stack([d.rhs for d in data], axis=1)
@@ -582,7 +582,7 @@ def test_lambda_budget_counts_from_the_non_negative_floor_when_that_misses_the_t
     rule must not fall back to the smallest λ (the noisiest image) but give
     the same budget from the non-negative fit's own floor.
     """
-    from periscope.engine.reconstruct import LAMBDA_GRID, choose_lambda
+    from periscope.engine.reconstruct import LAMBDA_GRID, discrepancy_lambda
 
     rng = np.random.default_rng(3)
     wall, shape = (8, 10), (3, 4)
@@ -593,7 +593,7 @@ def test_lambda_budget_counts_from_the_non_negative_floor_when_that_misses_the_t
     data = [system.channel(y)]
     _, r_ls = system.least_squares(data[0])
     budget = 0.3 * system.n * r_ls / (system.m - system.n)
-    lams, image, infos = choose_lambda(system, data, shape)
+    lams, image, infos = discrepancy_lambda(system, data, shape)
     tried = dict(zip(infos[0]["lambda"], infos[0]["residual"], strict=True))
     floor = tried[float(np.min(LAMBDA_GRID))]
     assert floor > r_ls + budget  # the old target is out of reach

@@ -1,0 +1,218 @@
+"""λ by the reconstruction's risk in the scene domain: a weighted Stein estimate.
+
+What a λ should minimize is the error of the image, ‖ĝ_λ − g‖², not the
+fit to the data. For Gaussian noise n of covariance Σ on the normalized data
+d = Bg + n (``reconstruct`` module), h = Bᵀd and G = BᵀB, the risk in the
+metric W = G(G + μI)⁻¹ has an unbiased estimate from the data alone
+(Stein 1981; the generalized SURE of Eldar, IEEE TSP 57:471, 2009, which is
+the case μ = 0):
+
+.. math::
+
+    \\hat R(\\lambda) = \\hat g^T W \\hat g - 2\\,\\hat g^T t
+    + 2\\,\\mathrm{tr}\\big(\\Sigma B (G + \\mu I)^{-1} J\\big),
+    \\qquad t = (G + \\mu I)^{-1} h,\\quad J = \\partial \\hat g / \\partial d,
+
+with E R̂ = E‖ĝ − g‖²_W − ‖g‖²_W (the last term does not depend on λ): t is
+the Tikhonov solution, whose mean is W g, and Stein's lemma turns the
+correlation of ĝ with the noise into the trace. The trace is estimated by
+Monte Carlo (Ramani, Blu & Unser, IEEE TIP 17:1540, 2008) with K probes
+b_k ~ N(0, Σ), pixel noise of the measurement's own level (Immerkær's
+estimator, :mod:`periscope.engine.noise`) passed through P D_v like the
+data, u_k = Bᵀb_k:
+
+.. math::
+
+    \\mathrm{tr}(\\dots) \\approx \\frac1K \\sum_k u_k^T (G + \\mu I)^{-1}
+    \\big(\\hat g(h + u_k) - \\hat g(h)\\big),
+
+each perturbed problem solved in the same batch and from the same start as
+the unperturbed one, so the difference is the solver's response to that
+noise alone.
+
+μ, the weighting. In the eigenbasis of G (eigenvalues w_i) W weights
+direction i by w_i/(w_i + μ); with μ = σ̂², the noise variance per normalized
+measurement (R_LS/(M − N), as the discrepancy rule measures it), that is
+the Wiener gain of a direction whose signal has unit variance — the
+normalization makes g = 1 for a uniform scene of the channel's mean
+brightness. Directions whose signal-to-noise ratio is below one, where the
+data cannot tell the error of any estimate, then count little. Unweighted
+(μ = 0) the estimate is dominated by noise amplified in those directions
+and, measured on eight full-size finer-model captures at the true position,
+picked λ of 10⁻⁶–10⁻⁴ (the noisiest images) in five of the 24 channels.
+
+The search. R̂ is evaluated on the grid of λ starting from the
+discrepancy principle's choice and moving one grid step at a time towards
+the lower neighbour while R̂ falls. Below the discrepancy λ R̂ has a
+plateau where ĝ is barely regularized; its Monte-Carlo noise can put a
+spurious global minimum there (two of eight captures with K = 2), while the
+descent from the discrepancy λ, which is within a decade of the best,
+never reached it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+from periscope.engine.noise import estimate_noise_sigma
+from periscope.engine.tv import solve_tv_normal
+
+if TYPE_CHECKING:
+    from periscope.engine.reconstruct import ChannelData, NormalSystem
+
+#: Noise probes of the risk estimate (K).
+RISK_PROBES = 4
+
+
+def noise_probes(
+    system: NormalSystem,
+    y: NDArray,
+    data: Sequence[ChannelData],
+    *,
+    count: int = RISK_PROBES,
+    seed: int = 0,
+    sigma: Sequence[float] | None = None,
+) -> list[NDArray[np.float64]]:
+    """K right-hand sides u_k = Bᵀb_k of pixel noise at the measurement's level.
+
+    b_k = P D_v n_k / (σ₁ s_c), n_k independent Gaussian pixel noise of the
+    standard deviation :func:`estimate_noise_sigma` finds in each channel
+    of ``y`` (rows, cols, C), or of ``sigma`` (one per channel, the image's
+    units) where the noise level is known. Returns K arrays (N, C).
+    """
+    y = np.asarray(y, dtype=np.float64)
+    level = estimate_noise_sigma(y) if sigma is None else np.asarray(sigma, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    probes = []
+    for _ in range(int(count)):
+        z = rng.standard_normal(y.shape)
+        probes.append(
+            np.stack(
+                [
+                    system.channel_at_scale(level[c] * z[:, :, c], d.scale).rhs
+                    for c, d in enumerate(data)
+                ],
+                axis=1,
+            )
+        )
+    return probes
+
+
+def weighted_risk(
+    system: NormalSystem,
+    h: NDArray,
+    g: NDArray,
+    perturbed: Sequence[NDArray],
+    probes: Sequence[NDArray],
+    mu: float,
+) -> float:
+    """R̂ of the module docstring for one channel (up to a constant).
+
+    Parameters
+    ----------
+    system : NormalSystem
+        With its spectrum (eigenvectors of G).
+    h : ndarray (N,)
+        Bᵀd.
+    g : ndarray (N,)
+        ĝ(h).
+    perturbed : K arrays (N,)
+        ĝ(h + u_k), solved from the same start as ``g``.
+    probes : K arrays (N,)
+        u_k.
+    mu : float
+        The weighting μ (normalized units).
+    """
+    v, w = system.eigvecs, system.eigvals
+    inv = 1.0 / (np.maximum(w, 0.0) + mu)
+    gc = v.T @ g
+    value = float(gc @ (w * inv * gc) - 2.0 * gc @ (inv * (v.T @ h)))
+    trace = 0.0
+    for gk, u in zip(perturbed, probes, strict=True):
+        trace += float((inv * (v.T @ u)) @ (v.T @ (gk - g)))
+    return value + 2.0 * trace / max(len(probes), 1)
+
+
+def descend_risk(
+    system: NormalSystem,
+    data: Sequence[ChannelData],
+    shape: tuple[int, int],
+    start: Sequence[int],
+    grid: NDArray,
+    probes: Sequence[NDArray],
+    mu: Sequence[float],
+    *,
+    x0: NDArray | None = None,
+    nonneg: bool = True,
+    max_iter: int = 300,
+) -> tuple[list[int], list[NDArray], list[dict[int, float]]]:
+    """Grid indices of the risk's local minimum nearest ``start``, per channel.
+
+    Each round solves, in one batch, the unperturbed and the K perturbed
+    problems of every channel's λ still to evaluate (first the start and
+    its two neighbours, then one step in the falling direction), all of a
+    channel from the same start ``x0[:, c]`` (N, C; default a uniform
+    image); a channel stops where neither neighbour is lower.
+
+    Returns
+    -------
+    picks : grid index per channel
+    images : ĝ (N,) at each pick
+    risks : per channel, R̂ at each grid index evaluated
+    """
+    nc, nl = len(data), len(grid)
+    risks: list[dict[int, float]] = [{} for _ in range(nc)]
+    solved: list[dict[int, NDArray]] = [{} for _ in range(nc)]
+    current = [int(i) for i in start]
+    todo = [sorted({j for j in (i - 1, i, i + 1) if 0 <= j < nl}) for i in current]
+    if x0 is None:
+        x0 = np.stack(
+            [np.full(system.n, max(float(d.rhs.sum() / system.gram.sum()), 0.0)) for d in data],
+            axis=1,
+        )
+    copies = 1 + len(probes)
+    while any(todo):
+        jobs = [(c, i) for c in range(nc) for i in todo[c]]
+        rhs = np.empty((system.n, copies * len(jobs)))
+        lam = np.empty(copies * len(jobs))
+        starts = np.empty_like(rhs)
+        for j, (c, i) in enumerate(jobs):
+            for k in range(copies):
+                col = k * len(jobs) + j
+                rhs[:, col] = data[c].rhs + (probes[k - 1][:, c] if k else 0.0)
+                lam[col] = grid[i]
+                starts[:, col] = x0[:, c]
+        result = solve_tv_normal(
+            system.gram32,
+            rhs,
+            lam,
+            shape,
+            lipschitz=2.0,
+            x0=starts,
+            nonneg=nonneg,
+            max_iter=max_iter,
+            tol=1e-4,
+            inner_iter=5,
+        )
+        images = result.images.reshape(system.n, copies * len(jobs))
+        for j, (c, i) in enumerate(jobs):
+            g = images[:, j]
+            perturbed = [images[:, k * len(jobs) + j] for k in range(1, copies)]
+            risks[c][i] = weighted_risk(
+                system, data[c].rhs, g, perturbed, [u[:, c] for u in probes], mu[c]
+            )
+            solved[c][i] = g
+        for c in range(nc):
+            todo[c] = []
+            i = current[c]
+            lower = [j for j in (i - 1, i + 1) if j in risks[c] and risks[c][j] < risks[c][i]]
+            if not lower:
+                continue
+            current[c] = min(lower, key=lambda j: risks[c][j])
+            nxt = current[c] + (current[c] - i)
+            if 0 <= nxt < nl and nxt not in risks[c]:
+                todo[c] = [nxt]
+    return current, [solved[c][current[c]] for c in range(nc)], risks

@@ -1,0 +1,106 @@
+"""The weighted Stein risk behind the automatic λ: unbiased, and its descent stops at a minimum."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from periscope.engine.reconstruct import NormalSystem
+from periscope.engine.risk import descend_risk, noise_probes, weighted_risk
+from periscope.engine.tv import solve_tv_normal
+
+WALL, SHAPE = (12, 14), (4, 5)
+
+
+def _problem(seed: int = 0) -> tuple[NormalSystem, np.ndarray, np.ndarray]:
+    """A positive, smooth-ish transport, its normal system and a piecewise-constant scene."""
+    rng = np.random.default_rng(seed)
+    rows, cols = WALL
+    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    centres = rng.uniform([0, 0], [rows, cols], size=(SHAPE[0] * SHAPE[1], 2))
+    a = np.stack(
+        [np.exp(-((r - y0) ** 2 + (c - x0) ** 2) / 18.0).ravel() for y0, x0 in centres], axis=1
+    )
+    a += 0.05 * rng.uniform(size=a.shape)
+    f = np.ones(SHAPE)
+    f[1:3, 2:] = 3.0
+    return NormalSystem.build(a, WALL), a, f.ravel()
+
+
+def _solve(system: NormalSystem, rhs: np.ndarray, lam: float) -> np.ndarray:
+    uniform = float(rhs[:, 0].sum() / system.gram.sum())
+    res = solve_tv_normal(
+        system.gram32,
+        rhs,
+        np.full(rhs.shape[1], lam),
+        SHAPE,
+        lipschitz=2.0,
+        x0=np.full(rhs.shape, uniform),
+        max_iter=300,
+        tol=1e-4,
+        inner_iter=5,
+    )
+    return res.images.reshape(system.n, rhs.shape[1])
+
+
+@pytest.mark.parametrize("lam", [1e-4, 1e-2, 1e-1])
+def test_weighted_risk_is_unbiased_for_the_error_of_the_image(lam: float) -> None:
+    """Mean of R̂ + ‖g‖²_W over noise draws = mean of ‖ĝ − g‖²_W, W = G(G + μI)⁻¹.
+
+    R̂ is computed from each draw's data alone (two probes of the known
+    pixel noise); ‖ĝ − g‖²_W needs the truth. Scale s = 1 keeps g = f.
+    """
+    system, a, f = _problem()
+    sigma, draws, mu = 0.05, 300, 1e-3
+    rng = np.random.default_rng(1)
+    v, w = system.eigvecs, system.eigvals
+    weight = w / (w + mu)
+    gc = v.T @ f
+    norm_g = float(gc @ (weight * gc))
+    estimates, truths = [], []
+    for _ in range(draws):
+        y = (a @ f).reshape(WALL) + sigma * rng.standard_normal(WALL)
+        data = system.channel_at_scale(y, 1.0)
+        probes = noise_probes(
+            system, y[:, :, None], [data], count=2, seed=int(rng.integers(1 << 30)), sigma=[sigma]
+        )
+        rhs = np.stack([data.rhs] + [data.rhs + u[:, 0] for u in probes], axis=1)
+        sol = _solve(system, rhs, lam)
+        g = sol[:, 0]
+        risk = weighted_risk(system, data.rhs, g, list(sol[:, 1:].T), [u[:, 0] for u in probes], mu)
+        estimates.append(risk + norm_g)
+        e = v.T @ (g - f)
+        truths.append(float(e @ (weight * e)))
+    est, true = np.mean(estimates), np.mean(truths)
+    se = np.std(np.asarray(estimates) - np.asarray(truths)) / np.sqrt(draws)
+    print(f"lambda {lam}: mean estimate {est:.4f}, mean true {true:.4f}, se {se:.4f}")
+    assert abs(est - true) <= 4 * se + 0.1 * true, (est, true, se)
+
+
+def test_risk_descent_stops_at_a_local_minimum_and_follows_the_truth() -> None:
+    """From either end of the grid the descent reaches the same minimum, near the true one."""
+    system, a, f = _problem(seed=2)
+    sigma = 0.05
+    rng = np.random.default_rng(5)
+    y = (a @ f).reshape(WALL) + sigma * rng.standard_normal(WALL)
+    data = [system.channel_at_scale(y, 1.0)]
+    probes = noise_probes(system, y[:, :, None], data, count=4, sigma=[sigma])
+    grid = np.logspace(-5, 0, 11)
+    mu = [system.least_squares(data[0])[1] / (system.m - system.n)]
+    ends = []
+    for start in (0, grid.size - 1):
+        picks, images, risks = descend_risk(system, data, SHAPE, [start], grid, probes, mu)
+        i = picks[0]
+        for j in (i - 1, i + 1):
+            if j in risks[0]:
+                assert risks[0][j] >= risks[0][i]
+        assert images[0].shape == (system.n,)
+        ends.append(i)
+    # the image error along the grid, from the truth
+    errors = []
+    for lam in grid:
+        g = _solve(system, data[0].rhs[:, None], float(lam))[:, 0]
+        errors.append(float(np.sum((g - f) ** 2)))
+    best = int(np.argmin(errors))
+    print(f"descent picks {ends}, true best {best}, errors {np.round(errors, 3)}")
+    for i in ends:
+        assert errors[i] <= 2.0 * errors[best] + 1e-3, (ends, best, errors)
