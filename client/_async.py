@@ -84,10 +84,17 @@ class AsyncClient:
         ensemble: bool = False,
         lam: float | None = None,
         meshes: Sequence[FileLike] = (),
+        flat_field: Sequence[FileLike] | FileLike | None = None,
     ) -> AsyncJob:
         """Submit a job (see :meth:`periscope.client.Client.submit`)."""
         data, files = submit_form(
-            captures, setup, occluder=occluder, ensemble=ensemble, lam=lam, meshes=meshes
+            captures,
+            setup,
+            occluder=occluder,
+            ensemble=ensemble,
+            lam=lam,
+            meshes=meshes,
+            flat_field=flat_field,
         )
         response = await self.request("POST", "/v1/jobs", data=data, files=files)
         return AsyncJob(self, response.json()["id"])

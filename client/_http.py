@@ -99,12 +99,20 @@ def submit_form(
     ensemble: bool = False,
     lam: float | None = None,
     meshes: Sequence[FileLike] = (),
+    flat_field: Sequence[FileLike] | FileLike | None = None,
 ) -> tuple[dict[str, str], list[tuple[str, tuple[str, bytes, str]]]]:
     """The multipart fields and files of ``POST /v1/jobs`` (read into memory, so retries resend)."""
     items = [captures] if isinstance(captures, (str, os.PathLike, tuple)) else list(captures)
     if not items:
         raise ClientError("file", "no capture files given")
     files = [("captures", (*_file(c), "application/octet-stream")) for c in items]
+    if flat_field is None:
+        flats: list[FileLike] = []
+    elif isinstance(flat_field, (str, os.PathLike, tuple)):
+        flats = [flat_field]
+    else:
+        flats = list(flat_field)
+    files += [("flat_field", (*_file(f), "application/octet-stream")) for f in flats]
     data: dict[str, str] = {}
     if is_setup_file(setup):
         files.append(("setup", (*_file(setup), "application/toml")))

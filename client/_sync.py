@@ -94,6 +94,7 @@ class Client:
         ensemble: bool = False,
         lam: float | None = None,
         meshes: Sequence[FileLike] = (),
+        flat_field: Sequence[FileLike] | FileLike | None = None,
     ) -> Job:
         """Submit a job: capture file(s), and a setup TOML file or a preset name.
 
@@ -111,9 +112,18 @@ class Client:
             TV weight; automatic when omitted.
         meshes : sequence of paths
             OBJ files the setup refers to.
+        flat_field : path, (name, bytes), or a sequence of them
+            Capture(s) of the bare, evenly lit wall from the same camera
+            position; the capture is divided by it (wall albedo, vignetting).
         """
         data, files = submit_form(
-            captures, setup, occluder=occluder, ensemble=ensemble, lam=lam, meshes=meshes
+            captures,
+            setup,
+            occluder=occluder,
+            ensemble=ensemble,
+            lam=lam,
+            meshes=meshes,
+            flat_field=flat_field,
         )
         body = self.request("POST", "/v1/jobs", data=data, files=files).json()
         return Job(self, body["id"])

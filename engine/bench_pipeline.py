@@ -36,9 +36,17 @@ import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.bench import peak_rss_bytes
 from periscope.engine.errors import InputError
+from periscope.engine.flatfield import flat_field_gain
 from periscope.engine.localize import SearchSchedule
 from periscope.engine.measurement import Measurement
-from periscope.engine.mismatch import GEOMETRIC, MISMATCHES, mismatched_setup, simulate_mismatched
+from periscope.engine.mismatch import (
+    FLAT_FIELD_KINDS,
+    GEOMETRIC,
+    MISMATCHES,
+    mismatched_setup,
+    simulate_flat_field,
+    simulate_mismatched,
+)
 from periscope.engine.pipeline import JobOptions, run_job
 from periscope.engine.reconstruct import NormalSystem, reconstruct_scene
 from periscope.engine.report import psnr, ssim
@@ -600,12 +608,18 @@ def bench_mismatch(
     capture: CaptureModel | None = None,
     progress: ProgressFn | None = None,
     on_case: Callable[[MismatchCase], None] | None = None,
+    flat_field: bool = True,
 ) -> MismatchBench:
     """Localize and reconstruct captures simulated with each model mismatch.
 
     The inversion always uses ``setup`` (the nominal model). ``none`` is run
     first whether or not ``kinds`` names it: the shifts are measured from its
     estimate. Every capture uses the same scene, photon level and noise seed.
+    With ``flat_field``, each kind of :data:`FLAT_FIELD_KINDS` is run a
+    second time as ``KIND+flat``: the same capture divided by a simulated
+    flat field (:func:`simulate_flat_field`, the bare wall evenly lit, as
+    many photo-electrons as the capture, noise seed + 1;
+    :func:`~periscope.engine.flatfield.flat_field_gain`).
 
     Parameters
     ----------
@@ -641,6 +655,8 @@ def bench_mismatch(
         if kind not in MISMATCHES:
             raise InputError(f"unknown mismatch '{kind}' (known: {', '.join(MISMATCHES)})")
     order = ["none"] + [k for k in dict.fromkeys(requested) if k != "none"]
+    if flat_field:
+        order = [m for k in order for m in ([k, f"{k}+flat"] if k in FLAT_FIELD_KINDS else [k])]
     if scene not in BUILTIN_SCENES:
         raise InputError(
             f"unknown built-in scene '{scene}' (built-in: {', '.join(BUILTIN_SCENES)})"
@@ -673,19 +689,23 @@ def bench_mismatch(
 
         stage("fine transport", 0.0)
         timings: dict[str, float] = {"fine_transport": 0.0}
-        transport = None if kind in GEOMETRIC else nominal_transport
+        mismatch = kind.removesuffix("+flat")
+        transport = None if mismatch in GEOMETRIC else nominal_transport
         if transport is None:
             t0 = time.perf_counter()
             transport = fine_transport(
-                mismatched_setup(setup, kind), truth_pos, model, scene_shape=fine_shape
+                mismatched_setup(setup, mismatch), truth_pos, model, scene_shape=fine_shape
             )
             timings["fine_transport"] = time.perf_counter() - t0
-            if kind not in GEOMETRIC:
+            if mismatch not in GEOMETRIC:
                 nominal_transport = transport
         t0 = time.perf_counter()
         y = simulate_mismatched(
-            setup, drawn, truth_pos, kind, model=model, seed=seed, transport=transport
+            setup, drawn, truth_pos, mismatch, model=model, seed=seed, transport=transport
         ).astype(np.float64)
+        if kind != mismatch:
+            flat = simulate_flat_field(setup, mismatch, photons=photons, seed=seed + 1)
+            y = y / flat_field_gain(flat)
         del transport  # a geometric kind's A renders one capture: freed before its search
         timings["simulate"] = time.perf_counter() - t0
         run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.95 * job_fraction(s, f)))
@@ -699,7 +719,8 @@ def bench_mismatch(
         bench.cases.append(
             MismatchCase(
                 kind=kind,
-                description=MISMATCHES[kind],
+                description=MISMATCHES[mismatch]
+                + (", divided by a flat field of the bare wall" if kind != mismatch else ""),
                 estimate=run.estimate,
                 subspace_estimate=run.subspace,
                 shift_cm=shift,

@@ -312,3 +312,26 @@ def simulate_mismatched(
         wall_gain=gain,
         extra_signal=extra,
     )
+
+
+#: Mismatches that are a gain on the wall image, which a flat field measures.
+FLAT_FIELD_KINDS = ("albedo", "vignetting")
+
+
+def simulate_flat_field(
+    setup: Setup, kind: str, *, photons: float, seed: int | None = None
+) -> NDArray[np.float32]:
+    """A flat-field capture of the bare wall for mismatch ``kind``.
+
+    The wall evenly lit (irradiance 1, grey) and seen through the kind's
+    wall gain (:func:`albedo_gain`, :func:`vignetting_gain`; 1 for the
+    others), Poisson noise at ``photons`` photo-electrons at the brightest
+    pixel. Returns (rows, cols, 3), float32, brightest pixel about 1
+    (:func:`periscope.engine.flatfield.flat_field_gain` normalizes it).
+    """
+    gain, _ = photometric_hooks(setup, kind)
+    rows, cols = setup.wall.shape
+    signal = np.ones((rows, cols, 3)) if gain is None else np.repeat(gain[:, :, None], 3, axis=2)
+    expected = float(photons) * signal / float(signal.max())
+    counts = np.random.default_rng(seed).poisson(expected)
+    return (counts / float(photons)).astype(np.float32)

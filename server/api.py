@@ -20,7 +20,6 @@ from typing import Any
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import FileResponse, JSONResponse, Response
 from periscope.engine.errors import InputError, LimitError, SetupError
-from periscope.engine.ingest import load_capture
 from periscope.engine.setup import check_occluder_position, list_presets, load_setup
 from periscope.server.auth import require_key
 from periscope.server.config import ServiceConfig
@@ -33,6 +32,9 @@ from periscope.server.uploads import (
     capture_paths,
     check_preset,
     display_name,
+    flat_field_file_name,
+    flat_field_paths,
+    load_job_measurement,
     load_job_setup,
     mesh_file_name,
     parse_options,
@@ -46,7 +48,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 router = APIRouter(prefix="/v1", dependencies=[Depends(require_key)])
 
-FIELDS = ("captures", "setup", "preset", "meshes", "occluder", "ensemble", "lambda")
+FIELDS = ("captures", "flat_field", "setup", "preset", "meshes", "occluder", "ensemble", "lambda")
 MAX_MESHES = 16
 #: Largest non-file form field, bytes.
 MAX_FIELD_BYTES = 64 * 1024
@@ -80,6 +82,13 @@ _SUBMIT_BODY = {
                             "type": "array",
                             "items": {"type": "string", "format": "binary"},
                             "description": "capture file(s): one photo or a burst",
+                        },
+                        "flat_field": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "optional flat field: capture(s) of the bare, "
+                            "evenly lit wall from the same camera position; the capture is "
+                            "divided by it (wall albedo, vignetting)",
                         },
                         "setup": {
                             "type": "string",
@@ -168,6 +177,9 @@ def _build_job(form: FormData, config: ServiceConfig, inputs: Path) -> dict[str,
     if not captures:
         raise ApiError(422, "invalid_request", "no capture: send one or more files in 'captures'")
     check_frames(len(captures), max_frames=config.max_frames)
+    flats = _files(form, "flat_field")
+    if flats:
+        check_frames(len(flats), max_frames=config.max_frames)
     setup_files = _files(form, "setup")
     preset = _text_field(form, "preset")
     meshes = _files(form, "meshes")
@@ -194,6 +206,12 @@ def _build_job(form: FormData, config: ServiceConfig, inputs: Path) -> dict[str,
         name = capture_file_name(i, upload.filename)
         _save(upload, inputs / name)
         spec["captures"].append({"file": name, "name": display_name(upload.filename, name)})
+    if flats:
+        spec["flat_field"] = []
+        for i, upload in enumerate(flats):
+            name = flat_field_file_name(i, upload.filename)
+            _save(upload, inputs / name)
+            spec["flat_field"].append({"file": name, "name": display_name(upload.filename, name)})
     if preset is not None:
         spec["setup"] = {"preset": preset}
     else:
@@ -214,14 +232,14 @@ def _build_job(form: FormData, config: ServiceConfig, inputs: Path) -> dict[str,
     except SetupError as exc:
         code = "unknown_preset" if preset is not None else "invalid_setup"
         raise ApiError(422, code, str(exc)) from None
-    paths = capture_paths(spec, inputs)
+    paths = capture_paths(spec, inputs) + flat_field_paths(spec, inputs)
     check_pixels(
         [Path(p) for p in paths],
-        [c["name"] for c in spec["captures"]],
+        [c["name"] for c in [*spec["captures"], *spec.get("flat_field", [])]],
         max_pixels=config.max_pixels,
     )
     try:
-        load_capture(paths, setup, limits=decode_limits(config.max_pixels))
+        load_job_measurement(spec, inputs, setup, limits=decode_limits(config.max_pixels))
     except LimitError as exc:
         raise ApiError(413, "too_many_pixels", user_names(str(exc), spec)) from None
     except InputError as exc:

@@ -54,6 +54,11 @@ def capture_file_name(index: int, filename: str | None) -> str:
     return f"capture-{index}{safe_suffix(filename)}"
 
 
+def flat_field_file_name(index: int, filename: str | None) -> str:
+    """The stored name of the ``index``-th flat-field file."""
+    return f"flat-{index}{safe_suffix(filename)}"
+
+
 def mesh_file_name(index: int) -> str:
     """The stored name of the ``index``-th mesh."""
     return f"mesh-{index}.obj"
@@ -174,13 +179,39 @@ def capture_paths(spec: dict[str, Any], inputs: Path) -> list[str | Path]:
     return [inputs / c["file"] for c in spec["captures"]]
 
 
+def flat_field_paths(spec: dict[str, Any], inputs: Path) -> list[str | Path]:
+    """The stored flat-field files, in upload order (none when the job has no flat field)."""
+    return [inputs / c["file"] for c in spec.get("flat_field", [])]
+
+
+def load_job_measurement(
+    spec: dict[str, Any], inputs: Path, setup: Setup, *, limits: Any = None
+) -> Measurement:
+    """The job's capture, divided by its flat field when it has one; InputError on bad files.
+
+    A flat field's problems are reported as ``flat field: ...``.
+    """
+    from periscope.engine.flatfield import apply_flat_field
+    from periscope.engine.ingest import load_capture
+
+    measurement = load_capture(capture_paths(spec, inputs), setup, limits=limits)
+    flats = flat_field_paths(spec, inputs)
+    if flats:
+        try:
+            flat = load_capture(flats, setup, limits=limits)
+        except InputError as exc:
+            raise InputError(f"flat field: {exc}") from None
+        measurement = apply_flat_field(measurement, flat)
+    return measurement
+
+
 def user_names(text: str, spec: dict[str, Any]) -> str:
     """``text`` with stored file names replaced by the names the client gave.
 
     One pass, longest stored name first, so that ``capture-1`` never eats the
     start of ``capture-10`` and a client's name is never replaced again.
     """
-    names = {c["file"]: c["name"] for c in spec["captures"]}
+    names = {c["file"]: c["name"] for c in [*spec["captures"], *spec.get("flat_field", [])]}
     if not names:
         return text
     stored = sorted(names, key=len, reverse=True)

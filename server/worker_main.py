@@ -100,13 +100,12 @@ def main(conn: Connection, parent_pid: int, device: str | None) -> None:
 def run_task(task: dict[str, Any], conn: Connection) -> tuple:
     """Run one job attempt; returns the final message for the server."""
     from periscope.engine.errors import InputError
-    from periscope.engine.ingest import load_capture
     from periscope.engine.pipeline import run_job
     from periscope.engine.report import write_measurement_png, write_result
     from periscope.server.limits import decode_limits
     from periscope.server.uploads import (
-        capture_paths,
         job_options,
+        load_job_measurement,
         load_job_setup,
         user_names,
         with_user_names,
@@ -130,7 +129,7 @@ def run_task(task: dict[str, Any], conn: Connection) -> tuple:
         setup = load_job_setup(spec, inputs)
         progress("ingest", 0.0)
         limits = decode_limits(task["max_pixels"])
-        captured = load_capture(capture_paths(spec, inputs), setup, limits=limits)
+        captured = load_job_measurement(spec, inputs, setup, limits=limits)
         measurement = with_user_names(captured, spec)
         result = run_job(setup, measurement, job_options(spec), progress=progress)
         summary = write_result(result, work)

@@ -154,3 +154,44 @@ def test_api_key_errors(server_factory, job_files: JobFiles) -> None:
     with Client(server.url, api_key="sesame") as client:
         job = client.submit(job_files.capture, job_files.setup, occluder=OCCLUDER)
         assert job.wait(timeout=120).occluder_position == pytest.approx(TRUE_POSITION)
+
+
+def test_flat_field_upload_gives_the_command_lines_result(
+    shared_server: Server, job_files: JobFiles, tmp_path: Path
+) -> None:
+    """A job with ``flat_field`` = ``periscope reconstruct --flat-field``; a bad flat is a 422."""
+    from conftest import run_cli
+    from periscope.engine.mismatch import simulate_flat_field
+    from periscope.engine.setup import load_setup
+
+    flat = tmp_path / "bare-wall.npy"
+    np.save(flat, simulate_flat_field(load_setup(job_files.setup), "albedo", photons=1e7, seed=3))
+    out = tmp_path / "cli"
+    proc = run_cli(
+        "reconstruct",
+        str(job_files.capture),
+        "--setup",
+        str(job_files.setup),
+        "--occluder",
+        OCCLUDER,
+        "--flat-field",
+        str(flat),
+        "--out",
+        str(out),
+    )
+    assert proc.returncode == 0, proc.stderr
+    with Client(shared_server.url) as client:
+        job = client.submit(
+            [job_files.capture], job_files.setup, occluder=TRUE_POSITION, flat_field=[flat]
+        )
+        result = job.wait(timeout=120)
+        np.testing.assert_allclose(result.scene, np.load(out / "scene.npy"), rtol=1e-5)
+        assert result.raw["capture"]["flat_field"]["sources"] == ["bare-wall.npy"]
+        plain = np.load(job_files.reconstruct_out / "scene.npy")
+        assert not np.allclose(result.scene, plain, rtol=1e-3)
+        black = tmp_path / "black.npy"
+        np.save(black, np.zeros_like(np.load(job_files.capture)))
+        with pytest.raises(InvalidRequestError) as info:
+            client.submit([job_files.capture], job_files.setup, flat_field=[black])
+        assert info.value.code == "invalid_capture" and "flat field" in info.value.message
+        assert "black.npy" in info.value.message

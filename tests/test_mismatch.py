@@ -289,12 +289,12 @@ def test_bench_mismatch_structure(bench_setup):
     setup = bench_setup
     r = bp.bench_mismatch(setup, kinds=["tilt", "albedo"], schedule=TINY_SCHEDULE)
     assert isinstance(r, bp.MismatchBench)
-    assert [c.kind for c in r.cases] == ["none", "tilt", "albedo"]
+    assert [c.kind for c in r.cases] == ["none", "tilt", "albedo", "albedo+flat"]
     assert r.true_position == TRUE_POSITION and r.scene == "mushroom"
     none = r.cases[0]
     assert none.shift_cm == (0.0, 0.0, 0.0) and none.shift_norm_cm == 0.0
     for c in r.cases:
-        assert c.description == MISMATCHES[c.kind]
+        assert c.description.startswith(MISMATCHES[c.kind.removesuffix("+flat")])
         shift = 100 * (np.array(c.estimate) - none.estimate)
         np.testing.assert_allclose(c.shift_cm, shift)
         assert c.shift_norm_cm == pytest.approx(np.linalg.norm(shift))
@@ -308,9 +308,12 @@ def test_bench_mismatch_structure(bench_setup):
     # the nominal fine transport is shared by the photometric kinds
     assert r.cases[2].timings["fine_transport"] == 0.0
     assert r.cases[1].timings["fine_transport"] > 0.0
+    assert "flat field" in r.cases[3].description
     data = json.loads(json.dumps(r.to_dict()))
     assert data["benchmark"] == "mismatch"
-    assert [c["kind"] for c in data["cases"]] == ["none", "tilt", "albedo"]
+    assert [c["kind"] for c in data["cases"]] == ["none", "tilt", "albedo", "albedo+flat"]
+    plain = bp.bench_mismatch(setup, kinds=["albedo"], schedule=TINY_SCHEDULE, flat_field=False)
+    assert [c.kind for c in plain.cases] == ["none", "albedo"]
 
 
 def test_bench_mismatch_rejects_unknown_kind(bench_setup):
@@ -350,7 +353,7 @@ def test_cli_bench_mismatch_prints_table_and_json(tiny_cli, tmp_path, capsys):
     for label in ("mismatch", "|moved|", "|error|", "none", "vignetting", "PSNR est"):
         assert label in text
     data = json.loads(out.read_text())
-    assert [c["kind"] for c in data["cases"]] == ["none", "vignetting"]
+    assert [c["kind"] for c in data["cases"]] == ["none", "vignetting", "vignetting+flat"]
 
 
 @pytest.mark.parametrize(

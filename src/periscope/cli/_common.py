@@ -45,15 +45,30 @@ CAPTURE_HELP = (
 
 
 def add_capture_argument(parser: argparse.ArgumentParser) -> None:
-    """``CAPTURE...``: one file or a burst of files of one capture."""
+    """``CAPTURE...``: one file or a burst of files of one capture; ``--flat-field FLAT...``."""
     parser.add_argument("capture", nargs="+", metavar="CAPTURE", help=CAPTURE_HELP)
+    parser.add_argument(
+        "--flat-field",
+        nargs="+",
+        metavar="FLAT",
+        help="capture(s) of the bare, evenly lit wall from the same camera position "
+        "(same formats as CAPTURE; a burst is averaged): the capture is divided by it, "
+        "removing the wall's albedo and the lens's vignetting",
+    )
 
 
 def load_capture_from_args(args: argparse.Namespace, setup: Setup) -> Measurement:
-    """Ingest ``args.capture`` and print the ingestion's warnings on standard error."""
+    """Ingest ``args.capture`` (and ``--flat-field``) and print the ingestion's warnings."""
+    from periscope.engine.flatfield import apply_flat_field
     from periscope.engine.ingest import load_capture
 
     measurement = load_capture(args.capture, setup)
+    if getattr(args, "flat_field", None):
+        try:
+            flat = load_capture(args.flat_field, setup)
+        except InputError as exc:
+            raise InputError(f"flat field: {exc}") from None
+        measurement = apply_flat_field(measurement, flat)
     for warning in measurement.metadata.get("warnings", []):
         print(f"periscope {args.command}: warning: {warning}", file=sys.stderr)
     rejected = measurement.metadata.get("frames_rejected") or []

@@ -181,6 +181,12 @@ def _add_mismatch(sub: argparse._SubParsersAction) -> None:
         help="mismatch kinds (default: all; 'none' always runs first)",
     )
     p.add_argument(
+        "--no-flat-field",
+        action="store_true",
+        help="skip the second run of albedo and vignetting with the capture divided by a "
+        "simulated flat field of the bare wall (KIND+flat)",
+    )
+    p.add_argument(
         "--scene",
         default="mushroom",
         choices=list(BUILTIN_SCENES),
@@ -668,6 +674,7 @@ def run_mismatch(args: argparse.Namespace) -> int:
             quick=args.quick,
             progress=update,
             on_case=done,
+            flat_field=not args.no_flat_field,
         )
     finally:
         bar.close()
