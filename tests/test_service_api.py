@@ -173,6 +173,30 @@ def test_submit_command_reports_a_bad_setup_in_one_line(
     assert "\n" not in err and "Traceback" not in err and "unknown_preset" in err, err
 
 
+def test_submit_command_sends_the_flat_field_and_reports_a_bad_one(
+    shared_server: Server, job_files: JobFiles, tmp_path: Path
+) -> None:
+    """``--flat-field`` reaches the service: a black frame is refused in one line, exit 2."""
+    black = tmp_path / "black.npy"
+    np.save(black, np.zeros_like(np.load(job_files.capture)))
+    proc = run_cli(
+        "submit",
+        str(job_files.capture),
+        "--setup",
+        str(job_files.setup),
+        "--server",
+        shared_server.url,
+        "--flat-field",
+        str(black),
+        "--out",
+        str(tmp_path / "o"),
+    )
+    assert proc.returncode == 2, proc.stderr
+    err = proc.stderr.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    assert "flat field" in err and "black.npy" in err and "invalid_capture" in err, err
+
+
 def test_list_is_newest_first_and_paginated(shared_server: Server, job_files: JobFiles) -> None:
     with shared_server.client() as http:
         ids = []

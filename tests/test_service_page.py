@@ -16,6 +16,7 @@ import base64
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 from service_harness import (  # noqa: F401  (fixtures)
     OCCLUDER,
@@ -157,3 +158,21 @@ def test_page_shows_a_refused_submission(page, shared_server: Server, name: str)
     page.wait_for_function("document.getElementById('form-error').textContent.length > 0")
     message = page.inner_text("#form-error")
     assert message.startswith(name + ":") and "invalid_capture" in message, message
+
+
+def test_page_sends_the_flat_field(
+    page, shared_server: Server, job_files: JobFiles, tmp_path: Path
+) -> None:
+    """The optional flat-field input reaches the service: a black one is refused on the page."""
+    black = tmp_path / "black.npy"
+    np.save(black, np.zeros_like(np.load(job_files.capture)))
+    page.goto(shared_server.url + "/")
+    page.wait_for_selector("#preset option[value=nature2019]", state="attached")
+    page.check("input[name=setup-kind][value=file]")
+    page.set_input_files("#setup-file", str(job_files.setup))
+    _drop(page, "#drop-zone", "wall.npy", job_files.capture.read_bytes())
+    page.set_input_files("#flat-field", str(black))
+    page.click("#submit")
+    page.wait_for_function("document.getElementById('form-error').textContent.length > 0")
+    message = page.inner_text("#form-error")
+    assert "flat field" in message and "black.npy" in message, message

@@ -92,6 +92,7 @@ async function submitJob(event) {
   }
   const form = new FormData();
   for (const f of state.files) form.append("captures", f, f.name);
+  for (const f of $("flat-field").files) form.append("flat_field", f, f.name);
   const kind = document.querySelector("input[name=setup-kind]:checked").value;
   if (kind === "file") {
     const setup = $("setup-file").files[0];

@@ -41,6 +41,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ensemble", action="store_true", help="49-position ensemble (equation 8)")
     p.add_argument("--lambda", dest="lam", type=float, metavar="L", help="TV weight")
     p.add_argument("--mesh", action="append", default=[], metavar="OBJ", help="mesh the setup uses")
+    p.add_argument(
+        "--flat-field",
+        nargs="+",
+        default=[],
+        metavar="FLAT",
+        help="capture(s) of the bare, evenly lit wall (divides out albedo and vignetting)",
+    )
     p.add_argument("--timeout", type=float, default=3600.0, metavar="S", help="wait at most S s")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=run)
@@ -59,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
                 ensemble=args.ensemble,
                 lam=args.lam,
                 meshes=args.mesh,
+                flat_field=args.flat_field,
             )
             result = job.wait(progress=not args.quiet, timeout=args.timeout)
     except ClientError as exc:
