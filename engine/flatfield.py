@@ -29,7 +29,11 @@ channel c the gain is that capture normalized to mean one,
 are normalized per channel). The flat's own noise enters y through the
 division, relative noise σ_F/F per pixel; a bright flat, or a burst of them
 (:func:`periscope.engine.ingest.load_capture` averages a burst), keeps it
-below the measurement's.
+below the measurement's. Measured (``periscope bench mismatch``, full size,
+mushroom 1e6, a simulated flat with as many photo-electrons as the
+capture): the albedo capture moves 0.05 cm from the nominal estimate
+instead of 1.29 cm, PSNR 17.4 instead of 7.7 dB; the vignetting capture
+0.22 instead of 0.42 cm, 20.1 instead of 15.8 dB.
 """
 
 from __future__ import annotations
