@@ -147,7 +147,7 @@ def descend_risk(
     *,
     x0: NDArray | None = None,
     nonneg: bool = True,
-    max_iter: int = 300,
+    max_iter: int = 150,
 ) -> tuple[list[int], list[NDArray], list[dict[int, float]]]:
     """Grid indices of the risk's local minimum nearest ``start``, per channel.
 
@@ -155,7 +155,11 @@ def descend_risk(
     problems of every channel's λ still to evaluate (first the start and
     its two neighbours, then one step in the falling direction), all of a
     channel from the same start ``x0[:, c]`` (N, C; default a uniform
-    image); a channel stops where neither neighbour is lower.
+    image); a channel stops where neither neighbour is lower. ``max_iter``
+    FISTA iterations at most per round: 150 left the eight full-size
+    captures of seed 0 where 300 did (PSNR to 0.01 dB) for 31 % less time,
+    and all 24 of seeds 0–2 within 0.79 dB of a λ sweep (mean gap +0.01
+    against −0.05 dB with 300); 100 cost letters 1e6 2.2 dB.
 
     Returns
     -------
