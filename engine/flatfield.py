@@ -39,11 +39,18 @@ instead of 1.29 cm, PSNR 17.4 instead of 7.7 dB; the vignetting capture
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
 from periscope.engine.measurement import Measurement
+
+if TYPE_CHECKING:
+    from periscope.engine.isolate import DecodeLimits
+    from periscope.engine.setup import Setup
 
 #: The smallest normalized gain accepted: a pixel darker than this fraction
 #: of the flat's mean is a black frame, a dark corner or a shadow, not a flat.
@@ -108,3 +115,27 @@ def apply_flat_field(measurement: Measurement, flat: Measurement) -> Measurement
         "gain_max": float(gain.max()),
     }
     return dataclasses.replace(measurement, data=measurement.data / gain, metadata=metadata)
+
+
+def load_flat_corrected(
+    paths: str | Path | Sequence[str | Path],
+    flat_paths: Sequence[str | Path],
+    setup: Setup,
+    *,
+    limits: DecodeLimits | None = None,
+) -> Measurement:
+    """:func:`~periscope.engine.ingest.load_capture`, divided by the flat field when given.
+
+    ``flat_paths`` (empty for none) are read like the capture (a burst is
+    averaged); their problems are reported as ``flat field: ...``.
+    """
+    from periscope.engine.ingest import load_capture
+
+    measurement = load_capture(paths, setup, limits=limits)
+    if not flat_paths:
+        return measurement
+    try:
+        flat = load_capture(flat_paths, setup, limits=limits)
+    except InputError as exc:
+        raise InputError(f"flat field: {exc}") from None
+    return apply_flat_field(measurement, flat)

@@ -258,6 +258,13 @@ class NormalSystem:
         rhs = (self.transport.T @ back).astype(np.float64)
         return ChannelData(rhs / (self.sigma1 * norm), float(d @ d) / norm**2, scale)
 
+    def uniform_level(self, data: ChannelData) -> float:
+        """c ≥ 0 of the uniform image g = c·1 fitting one channel best: 1ᵀh / 1ᵀG1.
+
+        What the λ searches start from when no nearer solution is known.
+        """
+        return max(float(data.rhs.sum() / self.gram.sum()), 0.0)
+
     def residual(self, g: NDArray, data: ChannelData) -> float:
         """‖B g − d‖² = gᵀGg − 2hᵀg + dᵀd for one channel."""
         g = g.ravel()
@@ -393,7 +400,8 @@ def choose_lambda(
     if not probes:
         return lams, images, infos
     start = [int(np.argmin(np.abs(np.log(grid_arr / lam)))) for lam in lams]
-    mu = [system.least_squares(d)[1] / max(system.m - system.n, 1) for d in data]
+    # σ̂² from the least-squares residual the discrepancy rule already measured
+    mu = [info["least_squares_residual"] / max(system.m - system.n, 1) for info in infos]
     # every λ of a channel starts from the discrepancy rule's solution
     picks, solutions, risks = descend_risk(
         system,
@@ -457,7 +465,7 @@ def discrepancy_lambda(
     lo = np.full(nc, -1)  # largest index known to meet the target
     hi = np.full(nc, nl)  # smallest index known to miss it
     tried: list[dict[int, tuple[float, NDArray]]] = [{} for _ in range(nc)]
-    uniform = [max(float(d.rhs.sum() / system.gram.sum()), 0.0) for d in data]
+    uniform = [system.uniform_level(d) for d in data]
     refloored = [False] * nc
     while True:
         for c in range(nc):

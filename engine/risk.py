@@ -126,13 +126,31 @@ def weighted_risk(
     mu : float
         The weighting μ (normalized units).
     """
-    v, w = system.eigvecs, system.eigvals
+    v = system.eigvecs
+    return _risk_in_eigenbasis(
+        system.eigvals,
+        mu,
+        v.T @ h,
+        v.T @ g,
+        [v.T @ gk for gk in perturbed],
+        [v.T @ u for u in probes],
+    )
+
+
+def _risk_in_eigenbasis(
+    w: NDArray,
+    mu: float,
+    hc: NDArray,
+    gc: NDArray,
+    perturbed: Sequence[NDArray],
+    probes: Sequence[NDArray],
+) -> float:
+    """:func:`weighted_risk` from coefficients on G's eigenvectors (eigenvalues ``w``)."""
     inv = 1.0 / (np.maximum(w, 0.0) + mu)
-    gc = v.T @ g
-    value = float(gc @ (w * inv * gc) - 2.0 * gc @ (inv * (v.T @ h)))
+    value = float(gc @ (w * inv * gc) - 2.0 * gc @ (inv * hc))
     trace = 0.0
     for gk, u in zip(perturbed, probes, strict=True):
-        trace += float((inv * (v.T @ u)) @ (v.T @ (gk - g)))
+        trace += float((inv * u) @ (gk - gc))
     return value + 2.0 * trace / max(len(probes), 1)
 
 
@@ -173,11 +191,12 @@ def descend_risk(
     current = [int(i) for i in start]
     todo = [sorted({j for j in (i - 1, i, i + 1) if 0 <= j < nl}) for i in current]
     if x0 is None:
-        x0 = np.stack(
-            [np.full(system.n, max(float(d.rhs.sum() / system.gram.sum()), 0.0)) for d in data],
-            axis=1,
-        )
+        x0 = np.stack([np.full(system.n, system.uniform_level(d)) for d in data], axis=1)
     copies = 1 + len(probes)
+    # h and the probes on G's eigenvectors, once per channel (not per λ)
+    v = system.eigvecs
+    h_coef = [v.T @ d.rhs for d in data]
+    probe_coef = [[v.T @ u[:, c] for u in probes] for c in range(nc)]
     while any(todo):
         jobs = [(c, i) for c in range(nc) for i in todo[c]]
         rhs = np.empty((system.n, copies * len(jobs)))
@@ -202,13 +221,13 @@ def descend_risk(
             inner_iter=5,
         )
         images = result.images.reshape(system.n, copies * len(jobs))
+        coef = v.T @ images  # every solution of the batch in one product
         for j, (c, i) in enumerate(jobs):
-            g = images[:, j]
-            perturbed = [images[:, k * len(jobs) + j] for k in range(1, copies)]
-            risks[c][i] = weighted_risk(
-                system, data[c].rhs, g, perturbed, [u[:, c] for u in probes], mu[c]
+            perturbed = [coef[:, k * len(jobs) + j] for k in range(1, copies)]
+            risks[c][i] = _risk_in_eigenbasis(
+                system.eigvals, mu[c], h_coef[c], coef[:, j], perturbed, probe_coef[c]
             )
-            solved[c][i] = g
+            solved[c][i] = images[:, j]
         for c in range(nc):
             todo[c] = []
             i = current[c]

@@ -187,22 +187,12 @@ def flat_field_paths(spec: dict[str, Any], inputs: Path) -> list[str | Path]:
 def load_job_measurement(
     spec: dict[str, Any], inputs: Path, setup: Setup, *, limits: Any = None
 ) -> Measurement:
-    """The job's capture, divided by its flat field when it has one; InputError on bad files.
+    """The job's capture, divided by its flat field when it has one; InputError on bad files."""
+    from periscope.engine.flatfield import load_flat_corrected
 
-    A flat field's problems are reported as ``flat field: ...``.
-    """
-    from periscope.engine.flatfield import apply_flat_field
-    from periscope.engine.ingest import load_capture
-
-    measurement = load_capture(capture_paths(spec, inputs), setup, limits=limits)
-    flats = flat_field_paths(spec, inputs)
-    if flats:
-        try:
-            flat = load_capture(flats, setup, limits=limits)
-        except InputError as exc:
-            raise InputError(f"flat field: {exc}") from None
-        measurement = apply_flat_field(measurement, flat)
-    return measurement
+    return load_flat_corrected(
+        capture_paths(spec, inputs), flat_field_paths(spec, inputs), setup, limits=limits
+    )
 
 
 def user_names(text: str, spec: dict[str, Any]) -> str:

@@ -59,16 +59,9 @@ def add_capture_argument(parser: argparse.ArgumentParser) -> None:
 
 def load_capture_from_args(args: argparse.Namespace, setup: Setup) -> Measurement:
     """Ingest ``args.capture`` (and ``--flat-field``) and print the ingestion's warnings."""
-    from periscope.engine.flatfield import apply_flat_field
-    from periscope.engine.ingest import load_capture
+    from periscope.engine.flatfield import load_flat_corrected
 
-    measurement = load_capture(args.capture, setup)
-    if getattr(args, "flat_field", None):
-        try:
-            flat = load_capture(args.flat_field, setup)
-        except InputError as exc:
-            raise InputError(f"flat field: {exc}") from None
-        measurement = apply_flat_field(measurement, flat)
+    measurement = load_flat_corrected(args.capture, getattr(args, "flat_field", None) or [], setup)
     for warning in measurement.metadata.get("warnings", []):
         print(f"periscope {args.command}: warning: {warning}", file=sys.stderr)
     rejected = measurement.metadata.get("frames_rejected") or []
