@@ -15,11 +15,12 @@ uniform scene giving the channel's mean wall irradiance, so that λ is
 dimensionless and comparable across channels and exposures.
 
 λ rule (``choose_lambda``): the λ whose image has the least estimated
-error. From the discrepancy principle's λ (below), the grid of λ is descended
-to the nearest local minimum of a Stein estimate of the error ‖ĝ_λ − g‖² in
-the scene domain, weighted towards the directions the data determine
-(:mod:`periscope.engine.risk`: W = G(G + μI)⁻¹, μ the noise variance per
-normalized measurement, the trace term by four Monte-Carlo noise probes).
+error. From the discrepancy principle's λ (below), the grid of λ is
+descended (one step down or up to two steps up at a time, while it falls)
+on a Stein estimate of the error ‖ĝ_λ − g‖² in the scene domain, weighted
+towards the directions the data determine (:mod:`periscope.engine.risk`:
+W = G(G + μI)⁻¹, μ the noise variance per normalized measurement, the trace
+term by four Monte-Carlo noise probes).
 Measured on full-size finer-model captures at the true position (four
 scenes, 1e5 and 1e6 photo-electrons, three noise seeds, 24 captures): within
 0.8 dB of the best of a λ sweep on all 24, against 11 of 24 for the
@@ -378,8 +379,8 @@ def choose_lambda(
     """The automatic λ per channel (see module docstring) and its solutions.
 
     The discrepancy principle (:func:`discrepancy_lambda`) gives the start;
-    from there the grid is descended to the nearest local minimum of the
-    weighted Stein risk of :mod:`periscope.engine.risk`, with ``probes``
+    from there the grid is descended (:func:`~periscope.engine.risk.descent_step`)
+    on the weighted Stein risk of :mod:`periscope.engine.risk`, with ``probes``
     (K arrays (N, C), :func:`~periscope.engine.risk.noise_probes`) for its
     Monte-Carlo trace and μ = σ̂² = R_LS/(M − N) per channel. Without probes
     the discrepancy λ is returned.

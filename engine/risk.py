@@ -42,12 +42,22 @@ and, measured on eight full-size finer-model captures at the true position,
 picked λ of 10⁻⁶–10⁻⁴ (the noisiest images) in five of the 24 channels.
 
 The search. R̂ is evaluated on the grid of λ starting from the
-discrepancy principle's choice and moving one grid step at a time towards
-the lower neighbour while R̂ falls. Below the discrepancy λ R̂ has a
-plateau where ĝ is barely regularized; its Monte-Carlo noise can put a
-spurious global minimum there (two of eight captures with K = 2), while the
-descent from the discrepancy λ, which is within a decade of the best,
-never reached it.
+discrepancy principle's choice and descending: at each step it moves to the
+lowest R̂ among the current λ, one grid step below it and two above it
+(:func:`descent_step`), and stops where none of those is lower. Below the
+discrepancy λ R̂ has a plateau where ĝ is barely regularized; its
+Monte-Carlo noise can put a spurious global minimum there (two of eight
+captures with K = 2), and a dim channel's R̂ can be as flat there as at the
+best λ (W discounts the directions where such a λ amplifies noise:
+mushroom at 1e5, blue, within 1 of its minimum from 10⁻⁵ to 2·10⁻²), so
+the descent goes down one step at a time, only while R̂ falls. Upwards it
+looks two steps ahead, over bumps of the estimate near the start: with a
+one-step window on both sides, blobs at 1e5 reconstructed 1.8 mm from the
+true position had a green R̂ higher at the discrepancy λ (3.2·10⁻³) than
+at both neighbours, descended to 5.6·10⁻⁴ and gave 10.6 dB, where R̂'s
+minimum (5.6·10⁻²) gives 25.3 dB. A two-step window on both sides fell
+into the plateau instead (mushroom at 1e5, seed 2: blue 10⁻³, 12.1 dB
+against 16.8).
 """
 
 from __future__ import annotations
@@ -166,14 +176,16 @@ def descend_risk(
     x0: NDArray | None = None,
     nonneg: bool = True,
     max_iter: int = 150,
+    reach_up: int = 2,
 ) -> tuple[list[int], list[NDArray], list[dict[int, float]]]:
-    """Grid indices of the risk's local minimum nearest ``start``, per channel.
+    """Grid indices where the descent of the risk from ``start`` ends, per channel.
 
     Each round solves, in one batch, the unperturbed and the K perturbed
-    problems of every channel's λ still to evaluate (first the start and
-    its two neighbours, then one step in the falling direction), all of a
-    channel from the same start ``x0[:, c]`` (N, C; default a uniform
-    image); a channel stops where neither neighbour is lower. ``max_iter``
+    problems of every channel's λ still to evaluate (first the start, one
+    step below and ``reach_up`` above it, then what the move of
+    :func:`descent_step` adds to the window), all of a channel from the
+    same start ``x0[:, c]`` (N, C; default a uniform image); a channel
+    stops where its window holds nothing lower. ``max_iter``
     FISTA iterations at most per round: 150 left the eight full-size
     captures of seed 0 where 300 did (PSNR to 0.01 dB) for 31 % less time,
     and all 24 of seeds 0–2 within 0.79 dB of a λ sweep (mean gap +0.01
@@ -189,7 +201,7 @@ def descend_risk(
     risks: list[dict[int, float]] = [{} for _ in range(nc)]
     solved: list[dict[int, NDArray]] = [{} for _ in range(nc)]
     current = [int(i) for i in start]
-    todo = [sorted({j for j in (i - 1, i, i + 1) if 0 <= j < nl}) for i in current]
+    todo = [_window(i, nl, reach_up) for i in current]
     if x0 is None:
         x0 = np.stack([np.full(system.n, system.uniform_level(d)) for d in data], axis=1)
     copies = 1 + len(probes)
@@ -229,13 +241,25 @@ def descend_risk(
             )
             solved[c][i] = images[:, j]
         for c in range(nc):
-            todo[c] = []
-            i = current[c]
-            lower = [j for j in (i - 1, i + 1) if j in risks[c] and risks[c][j] < risks[c][i]]
-            if not lower:
-                continue
-            current[c] = min(lower, key=lambda j: risks[c][j])
-            nxt = current[c] + (current[c] - i)
-            if 0 <= nxt < nl and nxt not in risks[c]:
-                todo[c] = [nxt]
+            current[c], todo[c] = descent_step(risks[c], current[c], nl, reach_up=reach_up)
     return current, [solved[c][current[c]] for c in range(nc)], risks
+
+
+def _window(i: int, n: int, reach_up: int) -> list[int]:
+    """Grid indices a descent at ``i`` compares: one step down, ``reach_up`` steps up."""
+    return [j for j in range(i - 1, i + reach_up + 1) if 0 <= j < n]
+
+
+def descent_step(
+    risks: dict[int, float], current: int, n: int, *, reach_up: int = 2
+) -> tuple[int, list[int]]:
+    """One move of the λ descent over a grid of ``n`` values.
+
+    Moves to the lowest R̂ evaluated (``risks``: grid index → R̂) among
+    ``current``, its lower neighbour and the ``reach_up`` indices above it,
+    and returns that index with the indices of its own window still to
+    evaluate; an empty list means ``current`` is the descent's end.
+    """
+    near = [j for j in _window(current, n, reach_up) if j in risks]
+    best = min(near, key=lambda j: risks[j])
+    return best, [j for j in _window(best, n, reach_up) if j not in risks]

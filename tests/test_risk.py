@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from periscope.engine.reconstruct import NormalSystem
-from periscope.engine.risk import descend_risk, noise_probes, weighted_risk
+from periscope.engine.risk import descend_risk, descent_step, noise_probes, weighted_risk
 from periscope.engine.tv import solve_tv_normal
 
 WALL, SHAPE = (12, 14), (4, 5)
@@ -104,3 +104,32 @@ def test_risk_descent_stops_at_a_local_minimum_and_follows_the_truth() -> None:
     print(f"descent picks {ends}, true best {best}, errors {np.round(errors, 3)}")
     for i in ends:
         assert errors[i] <= 2.0 * errors[best] + 1e-3, (ends, best, errors)
+
+
+def _walk(curve: list[float], start: int) -> tuple[int, list[int]]:
+    """Run :func:`descent_step` on a known R̂ curve; the end and the indices it evaluated."""
+    risks: dict[int, float] = {}
+    todo = [j for j in range(start - 1, start + 3) if 0 <= j < len(curve)]
+    current = start
+    while todo:
+        risks.update({j: curve[j] for j in todo})
+        current, todo = descent_step(risks, current, len(curve))
+    return current, sorted(risks)
+
+
+def test_risk_descent_steps_over_a_bump_above_the_start_but_not_below() -> None:
+    """Upwards the walk looks two steps ahead; downwards it moves only while R̂ falls."""
+    # measured shape (blobs 1e5, green, 1.8 mm off): start on a bump, the
+    # step below lower than the start, the minimum four steps above
+    bump = [24.0, 22.0, 21.0, 22.0, 24.0, 33.0, 32.0, 15.0, 5.0, 1.0, 0.0, 2.0, 5.0]
+    end, seen = _walk(bump, start=5)
+    assert end == 10, (end, seen)
+    # a flat plateau below the start, a shallow minimum just above it
+    # (mushroom 1e5, blue): the walk must not slide down the plateau
+    plateau = [0.0, 0.5, 0.0, 1.0, 5.5, 5.0, 3.0, 4.0, 8.0, 20.0]
+    end, seen = _walk(plateau, start=5)
+    assert end == 6, (end, seen)
+    assert min(seen) >= 4
+    # a plain descent downwards still reaches the minimum below the start
+    down = [9.0, 4.0, 1.0, 0.0, 2.0, 3.0, 5.0, 8.0, 12.0]
+    assert _walk(down, start=6)[0] == 3
