@@ -236,7 +236,16 @@ class SearchSchedule:
         (BᵀB); the round adds about 15 % to the localization. For the chair
         (examples/chair, full size, mushroom 1e6) it took the PSNR at the
         estimate from 3.83 to 1.29 dB below the truth's (0.17 → 0.27 cm off,
-        dz +0.16 → +0.07 cm).
+        dz +0.16 → +0.07 cm). The round runs twice: the estimate and the
+        truth often lie along a diagonal valley of F (x with depth; letters
+        at 1e6: F falls all the way along the line between them while x
+        alone changes it by < 0.3 %), which coordinate steps follow only a
+        zig-zag at a time. On 16 full-size captures (four scenes, 1e5 and
+        1e6, noise seeds 0 and 1) the second pass took the mean
+        localization error from 0.22 to 0.19 cm and the mean PSNR at the
+        estimate from 1.36 to 1.05 dB below the truth's (within 1 dB: 10
+        against 9 of 16), for 15 more fits (about 5 s) per job. A second
+        pass at half the spans gave 5 of 8 on seed 0 (mean −1.03 dB).
     difference : bool
         Apply the vertical difference (background cancellation).
     """
@@ -288,6 +297,7 @@ class SearchSchedule:
     tv_stein_probes: int = 2
     tv_depth_along_ray: bool = True
     tv_final_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = (
+        ((0.003, 0.004, 0.002), 5, "xzy"),
         ((0.003, 0.004, 0.002), 5, "xzy"),
     )
     tv_final_wall_shape: tuple[int, int] = (52, 126)
