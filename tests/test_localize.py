@@ -477,10 +477,12 @@ def full_size_transport() -> np.ndarray:
     )
 
 
-#: Where the estimate's reconstruction is known to miss the 1-dB target:
-#: blobs at 1e5 (seed 0) is 0.25 cm off (dy −2.2 mm) and 24.45 dB against
-#: 25.97 at the truth since λ minimizes the image's estimated error (with the
-#: discrepancy rule both were under-regularized: 17.13 against 17.78 dB).
+#: Where the estimate's reconstruction is at the edge of the 1-dB target:
+#: blobs at 1e5 (seed 0) is 0.19 cm off and 25.07 dB against 25.98 at the
+#: truth (``bench pipeline``) since stage 3's full-width round runs twice
+#: (one pass: 0.25 cm, dy −2.2 mm, 24.45 dB). The margin is 0.09 dB, so a
+#: miss here is recorded rather than failed; the assertions before it still
+#: hold.
 PSNR_KNOWN_MISS = {("blobs", 1e5)}
 
 
