@@ -298,8 +298,7 @@ class SearchSchedule:
     tv_depth_along_ray: bool = True
     tv_final_rounds: tuple[tuple[tuple[float, float, float], int, str], ...] = (
         ((0.003, 0.004, 0.002), 5, "xzy"),
-        ((0.003, 0.004, 0.002), 5, "xzy"),
-    )
+    ) * 2
     tv_final_wall_shape: tuple[int, int] = (52, 126)
     difference: bool = True
 

@@ -201,7 +201,7 @@ def descend_risk(
     risks: list[dict[int, float]] = [{} for _ in range(nc)]
     solved: list[dict[int, NDArray]] = [{} for _ in range(nc)]
     current = [int(i) for i in start]
-    todo = [_window(i, nl, reach_up) for i in current]
+    todo = [descent_step({}, i, nl, reach_up=reach_up)[1] for i in current]
     if x0 is None:
         x0 = np.stack([np.full(system.n, system.uniform_level(d)) for d in data], axis=1)
     copies = 1 + len(probes)
@@ -258,8 +258,12 @@ def descent_step(
     Moves to the lowest R̂ evaluated (``risks``: grid index → R̂) among
     ``current``, its lower neighbour and the ``reach_up`` indices above it,
     and returns that index with the indices of its own window still to
-    evaluate; an empty list means ``current`` is the descent's end.
+    evaluate; an empty list means ``current`` is the descent's end. With
+    nothing of that window evaluated yet (the start) it stays and returns
+    the whole window.
     """
     near = [j for j in _window(current, n, reach_up) if j in risks]
+    if not near:
+        return current, _window(current, n, reach_up)
     best = min(near, key=lambda j: risks[j])
     return best, [j for j in _window(best, n, reach_up) if j not in risks]

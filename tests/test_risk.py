@@ -109,8 +109,7 @@ def test_risk_descent_stops_at_a_local_minimum_and_follows_the_truth() -> None:
 def _walk(curve: list[float], start: int) -> tuple[int, list[int]]:
     """Run :func:`descent_step` on a known R̂ curve; the end and the indices it evaluated."""
     risks: dict[int, float] = {}
-    todo = [j for j in range(start - 1, start + 3) if 0 <= j < len(curve)]
-    current = start
+    current, todo = descent_step(risks, start, len(curve))
     while todo:
         risks.update({j: curve[j] for j in todo})
         current, todo = descent_step(risks, current, len(curve))
