@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.bench import peak_rss_bytes
+from periscope.engine.ensemble import image_shift, translate_image
 from periscope.engine.errors import InputError
 from periscope.engine.flatfield import flat_field_gain
 from periscope.engine.localize import SearchSchedule
@@ -177,6 +178,7 @@ class _Run:
     evaluations: int
     psnr_est: float
     ssim_est: float
+    psnr_est_displaced: float
     lam_est: list[float]
     timings: dict[str, float]
     system_est: NormalSystem
@@ -188,12 +190,16 @@ def _run(
     truth: NDArray,
     schedule: SearchSchedule,
     report: Callable[[str, float], None],
+    true_position: Sequence[float],
 ) -> _Run:
     measurement = Measurement(y.astype(np.float64), ground_truth=truth)
     result = run_job(setup, measurement, JobOptions(schedule=schedule), progress=report)
     est = result.estimate
     assert est is not None
     rec = result.reconstruction
+    # the truth where the estimate's (x, z) error puts the scene's image
+    v, h = image_shift(setup, result.position, true_position)
+    displaced = translate_image(truth, -v, -h)
     # the pipeline's own A at the estimate, for the λ sweep
     a = TransportModel(setup).matrix(result.position)
     return _Run(
@@ -203,6 +209,7 @@ def _run(
         evaluations=est.evaluations,
         psnr_est=psnr(rec.image, truth),
         ssim_est=ssim(rec.image, truth),
+        psnr_est_displaced=psnr(rec.image, displaced),
         lam_est=list(rec.lam),
         timings=dict(result.timings),
         system_est=NormalSystem.build(a, setup.wall.shape),
@@ -241,6 +248,12 @@ class PipelineCase:
         Automatic reconstruction at the estimate (what ``periscope run`` gives).
     psnr_true_db, ssim_true : float
         Automatic reconstruction at the true position.
+    psnr_est_displaced_db : float
+        A diagnostic, not a target: the PSNR at the estimate against the
+        truth translated by the image displacement that the estimate's x and
+        z errors imply (:func:`periscope.engine.ensemble.image_shift`, cubic
+        spline). Near ``psnr_true_db`` the image at the estimate is the
+        right one, displaced; far below it, it is also wrong.
     lambda_est, lambda_true : list of float
         Automatic λ per channel at the estimate and at the truth.
     sweep_est, sweep_true : LambdaSweep
@@ -268,6 +281,7 @@ class PipelineCase:
     ssim_est: float
     psnr_true_db: float
     ssim_true: float
+    psnr_est_displaced_db: float
     lambda_est: list[float]
     lambda_true: list[float]
     sweep_est: LambdaSweep
@@ -441,7 +455,9 @@ def bench_pipeline(
             setup, drawn, truth_pos, "none", model=model, seed=seed, transport=a_fine
         ).astype(np.float64)
         timings = {"simulate": time.perf_counter() - t0}
-        run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.9 * job_fraction(s, f)))
+        run = _run(
+            setup, y, truth, schedule, lambda s, f: stage(s, 0.9 * job_fraction(s, f)), truth_pos
+        )
         timings.update(run.timings)
         p_true, s_true, lam_true, t_true = true_rec.reconstruct(y, truth)
         timings["reconstruct_true"] = t_true
@@ -481,6 +497,7 @@ def bench_pipeline(
                 ssim_est=run.ssim_est,
                 psnr_true_db=p_true,
                 ssim_true=s_true,
+                psnr_est_displaced_db=run.psnr_est_displaced,
                 lambda_est=run.lam_est,
                 lambda_true=lam_true,
                 sweep_est=sweep_est,
@@ -708,7 +725,9 @@ def bench_mismatch(
             y = y / flat_field_gain(flat)
         del transport  # a geometric kind's A renders one capture: freed before its search
         timings["simulate"] = time.perf_counter() - t0
-        run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.95 * job_fraction(s, f)))
+        run = _run(
+            setup, y, truth, schedule, lambda s, f: stage(s, 0.95 * job_fraction(s, f)), truth_pos
+        )
         timings.update(run.timings)
         p_true, s_true, _, t_true = true_rec.reconstruct(y, truth)
         timings["reconstruct_true"] = t_true

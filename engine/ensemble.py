@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
+import scipy.ndimage
 from numpy.typing import NDArray
 from periscope.engine.reconstruct import NormalSystem, Reconstruction, reconstruct_scene
 from periscope.engine.setup import Setup
@@ -40,6 +41,40 @@ def shifted_position(setup: Setup, position: Sequence[float], h: float, v: float
             z + v * setup.scene.patch_height * (d - y) / d,
         ]
     )
+
+
+def image_shift(
+    setup: Setup, position: Sequence[float], reference: Sequence[float]
+) -> tuple[float, float]:
+    """(v, h): scene pixels by which an image reconstructed at ``position`` is displaced
+    from one reconstructed at ``reference`` (fractional; the inverse of
+    :func:`shifted_position`).
+
+    .. math::
+
+        h = \\frac{(x - x_r)\\,D}{(D - y)\\,W}, \\qquad
+        v = \\frac{(z - z_r)\\,D}{(D - y)\\,H}
+
+    with y the depth of ``position`` (m from the scene plane), D the wall's
+    distance and W × H a scene pixel (m). ``shift_image(image, v, h)``
+    registers the image back (for whole pixels). A difference in depth is
+    not a translation (it rescales the image about each wall point's view)
+    and is left out.
+    """
+    d = setup.wall.distance
+    scale = d / (d - float(position[1]))
+    h = (float(position[0]) - float(reference[0])) * scale / setup.scene.patch_width
+    v = (float(position[2]) - float(reference[2])) * scale / setup.scene.patch_height
+    return v, h
+
+
+def translate_image(image: NDArray, rows: float, cols: float) -> NDArray[np.float64]:
+    """image[i − rows, j − cols] at (i, j) for fractional shifts: cubic-spline
+    interpolation, the edge pixels continued outward (:func:`shift_image` for
+    whole pixels, with NaN outside)."""
+    a = np.asarray(image, dtype=np.float64)
+    shift = (float(rows), float(cols)) + (0.0,) * (a.ndim - 2)
+    return np.asarray(scipy.ndimage.shift(a, shift, order=3, mode="nearest"))
 
 
 def shift_image(image: NDArray, rows: int, cols: int) -> NDArray:

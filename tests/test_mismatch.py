@@ -259,7 +259,13 @@ def test_bench_pipeline_structure(bench_setup):
         err = 100 * (np.array(c.estimate) - TRUE_POSITION)
         np.testing.assert_allclose(c.error_axes_cm, err)
         assert c.error_cm == pytest.approx(np.linalg.norm(err))
-        for value in (c.psnr_est_db, c.psnr_true_db, c.ssim_est, c.ssim_true):
+        for value in (
+            c.psnr_est_db,
+            c.psnr_true_db,
+            c.ssim_est,
+            c.ssim_true,
+            c.psnr_est_displaced_db,
+        ):
             assert np.isfinite(value)
         assert len(c.lambda_est) == 3 and len(c.lambda_true) == 3
         _check_sweep(c.sweep_est, lambdas)
@@ -337,7 +343,15 @@ def test_cli_bench_pipeline_prints_tables_and_json(tiny_cli, tmp_path, capsys):
     argv = ["bench", "pipeline", "--setup", str(tiny_cli), "--scenes", "letters"]
     assert main([*argv, "--photons", "1e6", "--json", str(out)]) == 0
     text = capsys.readouterr().out
-    for label in ("err cm", "PSNR est", "PSNR true", "best lambda", "localize", "peak MiB"):
+    for label in (
+        "err cm",
+        "PSNR est",
+        "PSNR true",
+        "est displ.",
+        "best lambda",
+        "localize",
+        "peak MiB",
+    ):
         assert label in text
     data = json.loads(out.read_text())
     assert data["benchmark"] == "pipeline" and len(data["cases"]) == 1

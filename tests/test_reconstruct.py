@@ -13,7 +13,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import TRUE_POSITION, small_setup
-from periscope.engine.ensemble import shift_image, shifted_position, trimmed_mean
+from periscope.engine.ensemble import (
+    image_shift,
+    shift_image,
+    shifted_position,
+    translate_image,
+    trimmed_mean,
+)
 from periscope.engine.errors import InputError
 from periscope.engine.operators import total_variation
 from periscope.engine.reconstruct import (
@@ -484,6 +490,29 @@ def test_shifted_position_moves_the_shadow_by_whole_scene_pixels() -> None:
             np.testing.assert_allclose(delta[[0, 2]], [h * w, v * hgt], rtol=1e-12, atol=1e-12)
 
 
+def test_image_shift_inverts_shifted_position() -> None:
+    """image_shift(p_{h,v}, p) = (v, h) for fractional shifts; no shift for a depth change."""
+    setup = small_setup(wall=(32, 32), scene=(8, 10))
+    p = np.asarray(TRUE_POSITION)
+    for h, v in [(1, 0), (0, 1), (-6, 4), (2.5, -3), (0.3, 0.7)]:
+        assert image_shift(setup, shifted_position(setup, p, h, v), p) == pytest.approx((v, h))
+    assert image_shift(setup, p + np.array([0.0, 0.01, 0.0]), p) == (0.0, 0.0)
+
+
+def test_translate_image_agrees_with_shift_image_for_whole_pixels() -> None:
+    """Integer shifts move pixels exactly (inside); half a pixel moves a ramp by half a step."""
+    rng = np.random.default_rng(3)
+    a = rng.random((9, 11, 3))
+    for rows, cols in [(1, 2), (-2, 1), (0, -3)]:
+        ref = shift_image(a, rows, cols)
+        ok = np.isfinite(ref)
+        np.testing.assert_allclose(translate_image(a, rows, cols)[ok], ref[ok], atol=1e-12)
+    # cubic splines reproduce a ramp; the edges' continuation fades within a few pixels
+    ramp = np.tile(np.arange(11.0), (9, 1))
+    moved = translate_image(ramp, 0, 0.5)
+    np.testing.assert_allclose(moved[:, 4:-4], ramp[:, 4:-4] - 0.5, atol=2e-3)
+
+
 def test_shift_image_convention() -> None:
     a = np.arange(12.0).reshape(3, 4)
     out = shift_image(a, 1, 2)  # out[i, j] = a[i − 1, j − 2]
@@ -554,6 +583,21 @@ def test_registration_undoes_the_shift_of_a_shifted_position(bench: Bench, h: in
     assert (peak[0] - lag, peak[1] - lag) == (v, h), before
     assert after[lag, lag] > before[lag, lag] + 0.3
     assert after[lag, lag] > 0.6
+    # the other way round: the truth moved by image_shift matches the shifted image
+    dv, dh = image_shift(
+        bench.setup, shifted_position(bench.setup, TRUE_POSITION, h, v), TRUE_POSITION
+    )
+    assert (dv, dh) == pytest.approx((v, h))
+    inside = np.isfinite(shift_image(truth[:, :, 0], -v, -h))  # not filled in from the edge
+
+    def agreement(reference: np.ndarray) -> float:
+        a, b = rec.image.mean(axis=2)[inside], reference.mean(axis=2)[inside]
+        return float(np.corrcoef(a, b)[0, 1])
+
+    moved = agreement(translate_image(truth, -dv, -dh))
+    assert moved > agreement(truth) + 0.3
+    assert moved > agreement(translate_image(truth, dv, dh)) + 0.3
+    assert moved > 0.6
 
 
 def test_channel_at_scale_adds_perturbations_to_the_channel() -> None:

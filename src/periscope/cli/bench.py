@@ -531,6 +531,7 @@ def run_pipeline(args: argparse.Namespace) -> int:
             f"{c.psnr_est_db:.2f}",
             f"{c.psnr_true_db:.2f}",
             f"{c.psnr_est_db - c.psnr_true_db:+.2f}",
+            f"{c.psnr_est_displaced_db:.2f}",
             f"{c.ssim_est:.3f}",
             f"{c.ssim_true:.3f}",
         ]
@@ -547,11 +548,16 @@ def run_pipeline(args: argparse.Namespace) -> int:
                 "PSNR est",
                 "PSNR true",
                 "diff dB",
+                "est displ.",
                 "SSIM est",
                 "SSIM true",
             ],
             rows,
         )
+    )
+    print(
+        "(est displ.: the estimate's image against the truth moved by the displacement "
+        "its x, z error implies; a diagnostic)"
     )
     print("\nautomatic lambda against the best of a fixed-lambda sweep (PSNR, dB)")
     rows = [
