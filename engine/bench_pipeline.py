@@ -178,7 +178,7 @@ class _Run:
     evaluations: int
     psnr_est: float
     ssim_est: float
-    psnr_est_displaced: float
+    psnr_est_registered: float
     lam_est: list[float]
     timings: dict[str, float]
     system_est: NormalSystem
@@ -197,9 +197,9 @@ def _run(
     est = result.estimate
     assert est is not None
     rec = result.reconstruction
-    # the truth where the estimate's (x, z) error puts the scene's image
+    # the estimate's image moved back by the shift its (x, z) error implies
     v, h = image_shift(setup, result.position, true_position)
-    displaced = translate_image(truth, -v, -h)
+    registered = translate_image(rec.image, v, h)
     # the pipeline's own A at the estimate, for the λ sweep
     a = TransportModel(setup).matrix(result.position)
     return _Run(
@@ -209,7 +209,7 @@ def _run(
         evaluations=est.evaluations,
         psnr_est=psnr(rec.image, truth),
         ssim_est=ssim(rec.image, truth),
-        psnr_est_displaced=psnr(rec.image, displaced),
+        psnr_est_registered=psnr(registered, truth),
         lam_est=list(rec.lam),
         timings=dict(result.timings),
         system_est=NormalSystem.build(a, setup.wall.shape),
@@ -248,12 +248,13 @@ class PipelineCase:
         Automatic reconstruction at the estimate (what ``periscope run`` gives).
     psnr_true_db, ssim_true : float
         Automatic reconstruction at the true position.
-    psnr_est_displaced_db : float
-        A diagnostic, not a target: the PSNR at the estimate against the
-        truth translated by the image displacement that the estimate's x and
-        z errors imply (:func:`periscope.engine.ensemble.image_shift`, cubic
-        spline). Near ``psnr_true_db`` the image at the estimate is the
-        right one, displaced; far below it, it is also wrong.
+    psnr_est_registered_db : float
+        A diagnostic, not a target: the PSNR of the image at the estimate
+        moved back by the displacement that the estimate's x and z errors
+        imply (:func:`periscope.engine.ensemble.image_shift`, cubic-spline
+        :func:`~periscope.engine.ensemble.translate_image`), against the
+        unchanged truth. Near ``psnr_true_db`` the image at the estimate is
+        the right one, displaced; far below it, it is also wrong.
     lambda_est, lambda_true : list of float
         Automatic λ per channel at the estimate and at the truth.
     sweep_est, sweep_true : LambdaSweep
@@ -281,7 +282,7 @@ class PipelineCase:
     ssim_est: float
     psnr_true_db: float
     ssim_true: float
-    psnr_est_displaced_db: float
+    psnr_est_registered_db: float
     lambda_est: list[float]
     lambda_true: list[float]
     sweep_est: LambdaSweep
@@ -497,7 +498,7 @@ def bench_pipeline(
                 ssim_est=run.ssim_est,
                 psnr_true_db=p_true,
                 ssim_true=s_true,
-                psnr_est_displaced_db=run.psnr_est_displaced,
+                psnr_est_registered_db=run.psnr_est_registered,
                 lambda_est=run.lam_est,
                 lambda_true=lam_true,
                 sweep_est=sweep_est,

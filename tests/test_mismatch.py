@@ -264,7 +264,7 @@ def test_bench_pipeline_structure(bench_setup):
             c.psnr_true_db,
             c.ssim_est,
             c.ssim_true,
-            c.psnr_est_displaced_db,
+            c.psnr_est_registered_db,
         ):
             assert np.isfinite(value)
         assert len(c.lambda_est) == 3 and len(c.lambda_true) == 3
@@ -347,7 +347,7 @@ def test_cli_bench_pipeline_prints_tables_and_json(tiny_cli, tmp_path, capsys):
         "err cm",
         "PSNR est",
         "PSNR true",
-        "est displ.",
+        "est regist.",
         "best lambda",
         "localize",
         "peak MiB",

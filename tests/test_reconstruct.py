@@ -583,21 +583,21 @@ def test_registration_undoes_the_shift_of_a_shifted_position(bench: Bench, h: in
     assert (peak[0] - lag, peak[1] - lag) == (v, h), before
     assert after[lag, lag] > before[lag, lag] + 0.3
     assert after[lag, lag] > 0.6
-    # the other way round: the truth moved by image_shift matches the shifted image
+    # the shift as image_shift finds it from the two positions, undone by translate_image
     dv, dh = image_shift(
         bench.setup, shifted_position(bench.setup, TRUE_POSITION, h, v), TRUE_POSITION
     )
     assert (dv, dh) == pytest.approx((v, h))
-    inside = np.isfinite(shift_image(truth[:, :, 0], -v, -h))  # not filled in from the edge
+    inside = np.isfinite(registered[:, :, 0])  # not continued from the edge
 
-    def agreement(reference: np.ndarray) -> float:
-        a, b = rec.image.mean(axis=2)[inside], reference.mean(axis=2)[inside]
+    def agreement(image: np.ndarray) -> float:
+        a, b = image.mean(axis=2)[inside], truth.mean(axis=2)[inside]
         return float(np.corrcoef(a, b)[0, 1])
 
-    moved = agreement(translate_image(truth, -dv, -dh))
-    assert moved > agreement(truth) + 0.3
-    assert moved > agreement(translate_image(truth, dv, dh)) + 0.3
-    assert moved > 0.6
+    moved_back = agreement(translate_image(rec.image, dv, dh))
+    assert moved_back > agreement(rec.image) + 0.3
+    assert moved_back > agreement(translate_image(rec.image, -dv, -dh)) + 0.3
+    assert moved_back > 0.6
 
 
 def test_channel_at_scale_adds_perturbations_to_the_channel() -> None:

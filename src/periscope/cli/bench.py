@@ -531,7 +531,7 @@ def run_pipeline(args: argparse.Namespace) -> int:
             f"{c.psnr_est_db:.2f}",
             f"{c.psnr_true_db:.2f}",
             f"{c.psnr_est_db - c.psnr_true_db:+.2f}",
-            f"{c.psnr_est_displaced_db:.2f}",
+            f"{c.psnr_est_registered_db:.2f}",
             f"{c.ssim_est:.3f}",
             f"{c.ssim_true:.3f}",
         ]
@@ -548,7 +548,7 @@ def run_pipeline(args: argparse.Namespace) -> int:
                 "PSNR est",
                 "PSNR true",
                 "diff dB",
-                "est displ.",
+                "est regist.",
                 "SSIM est",
                 "SSIM true",
             ],
@@ -556,8 +556,8 @@ def run_pipeline(args: argparse.Namespace) -> int:
         )
     )
     print(
-        "(est displ.: the estimate's image against the truth moved by the displacement "
-        "its x, z error implies; a diagnostic)"
+        "(est regist.: the estimate's image moved back by the displacement its x, z error "
+        "implies, against the truth; a diagnostic)"
     )
     print("\nautomatic lambda against the best of a fixed-lambda sweep (PSNR, dB)")
     rows = [
