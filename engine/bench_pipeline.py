@@ -178,7 +178,7 @@ class _Run:
     evaluations: int
     psnr_est: float
     ssim_est: float
-    psnr_est_registered: float
+    image: NDArray
     lam_est: list[float]
     timings: dict[str, float]
     system_est: NormalSystem
@@ -190,16 +190,12 @@ def _run(
     truth: NDArray,
     schedule: SearchSchedule,
     report: Callable[[str, float], None],
-    true_position: Sequence[float],
 ) -> _Run:
     measurement = Measurement(y.astype(np.float64), ground_truth=truth)
     result = run_job(setup, measurement, JobOptions(schedule=schedule), progress=report)
     est = result.estimate
     assert est is not None
     rec = result.reconstruction
-    # the estimate's image moved back by the shift its (x, z) error implies
-    v, h = image_shift(setup, result.position, true_position)
-    registered = translate_image(rec.image, v, h)
     # the pipeline's own A at the estimate, for the λ sweep
     a = TransportModel(setup).matrix(result.position)
     return _Run(
@@ -209,7 +205,7 @@ def _run(
         evaluations=est.evaluations,
         psnr_est=psnr(rec.image, truth),
         ssim_est=ssim(rec.image, truth),
-        psnr_est_registered=psnr(registered, truth),
+        image=rec.image,
         lam_est=list(rec.lam),
         timings=dict(result.timings),
         system_est=NormalSystem.build(a, setup.wall.shape),
@@ -456,9 +452,7 @@ def bench_pipeline(
             setup, drawn, truth_pos, "none", model=model, seed=seed, transport=a_fine
         ).astype(np.float64)
         timings = {"simulate": time.perf_counter() - t0}
-        run = _run(
-            setup, y, truth, schedule, lambda s, f: stage(s, 0.9 * job_fraction(s, f)), truth_pos
-        )
+        run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.9 * job_fraction(s, f)))
         timings.update(run.timings)
         p_true, s_true, lam_true, t_true = true_rec.reconstruct(y, truth)
         timings["reconstruct_true"] = t_true
@@ -482,6 +476,9 @@ def bench_pipeline(
         timings["sweep_est"] = sweep_est.seconds
         timings["sweep_true"] = sweep_true.seconds
         err = _cm(run.estimate, truth_pos)
+        # the estimate's image moved back by the shift its (x, z) error implies
+        v, h = image_shift(setup, run.estimate, truth_pos)
+        registered = translate_image(run.image, v, h)
         bench.cases.append(
             PipelineCase(
                 scene=scene_name,
@@ -498,7 +495,7 @@ def bench_pipeline(
                 ssim_est=run.ssim_est,
                 psnr_true_db=p_true,
                 ssim_true=s_true,
-                psnr_est_registered_db=run.psnr_est_registered,
+                psnr_est_registered_db=psnr(registered, truth),
                 lambda_est=run.lam_est,
                 lambda_true=lam_true,
                 sweep_est=sweep_est,
@@ -726,9 +723,7 @@ def bench_mismatch(
             y = y / flat_field_gain(flat)
         del transport  # a geometric kind's A renders one capture: freed before its search
         timings["simulate"] = time.perf_counter() - t0
-        run = _run(
-            setup, y, truth, schedule, lambda s, f: stage(s, 0.95 * job_fraction(s, f)), truth_pos
-        )
+        run = _run(setup, y, truth, schedule, lambda s, f: stage(s, 0.95 * job_fraction(s, f)))
         timings.update(run.timings)
         p_true, s_true, _, t_true = true_rec.reconstruct(y, truth)
         timings["reconstruct_true"] = t_true
