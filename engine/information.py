@@ -45,6 +45,7 @@ import scipy.linalg
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
 from periscope.engine.setup import Setup, check_occluder_position
+from periscope.engine.simulate import ambient_pattern
 from periscope.engine.transport import TransportModel
 
 
@@ -149,10 +150,9 @@ def estimate_position_information(
     )
     plane = np.stack([np.ones(u.size), u.ravel(), v.ravel()], axis=1)
     signal = a @ f
-    if ambient > 0:
-        pattern = plane @ np.array([1.0, ambient_tilt[0], ambient_tilt[1]])
-        pattern = pattern / pattern.mean()
-        signal = signal + ambient * signal.mean(axis=0, keepdims=True) * pattern[:, None]
+    if ambient > 0:  # the simulator's background (simulate_capture)
+        pattern = ambient_pattern(setup, ambient_tilt).reshape(-1, 1)
+        signal = signal + ambient * signal.mean(axis=0, keepdims=True) * pattern
     peak = float(signal.max())
     if not peak > 0:
         raise InputError("the scene sends no light to the wall (all-black scene?)")
