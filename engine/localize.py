@@ -246,6 +246,25 @@ class SearchSchedule:
         estimate from 1.36 to 1.05 dB below the truth's (within 1 dB: 10
         against 9 of 16), for 15 more fits (about 5 s) per job. A second
         pass at half the spans gave 5 of 8 on seed 0 (mean −1.03 dB).
+    tv_lattice_hop, tv_lattice_iterations :
+        After the final rounds, compare F at the estimate with F one scene
+        patch row above and below it (:func:`lattice_step`: the occluder
+        move that shifts the shadow pattern by one patch, 4.9 mm in z for
+        ``nature2019``), each fit converged from a cold start
+        (``tv_lattice_iterations`` FISTA iterations); where a neighbour is
+        lower, the final rounds run again from it and the result is kept if
+        its converged F is lower than the estimate's. F has local minima
+        one patch apart, where the reconstruction's patches line up with
+        the scene again, and every round of stage 3 searches z over ± 2 mm
+        only: a z error of a whole patch row from stage 2 stays. Measured
+        on ten full-size captures (see README, Accuracy): letters at 1e5
+        with noise seed 1 had stage 2's valley floors at z +4.5 to +5.8 mm
+        and ended z +4.5 mm off (−5.33 dB); there F one row below is 0.9 %
+        lower, and on the nine others both neighbours are higher (by 0.6 %
+        to 2 ×). The same check in x would not be safe: x neighbours differ
+        from the estimate by 0.0–0.5 % only (the translation symmetry) and
+        one of them is lower on a capture the search got right (letters at
+        1e6, seed 1: +8 dB lost by the hop).
     difference : bool
         Apply the vertical difference (background cancellation).
     """
@@ -300,6 +319,8 @@ class SearchSchedule:
         ((0.003, 0.004, 0.002), 5, "xzy"),
     ) * 2
     tv_final_wall_shape: tuple[int, int] = (52, 126)
+    tv_lattice_hop: bool = True
+    tv_lattice_iterations: int = 300
     difference: bool = True
 
 
@@ -976,13 +997,13 @@ def polish_by_tv_fit(
     """
     schedule = schedule or SearchSchedule()
 
-    def criterion(grid: Setup, probes: int = 0) -> _TVFitCriterion:
+    def criterion(grid: Setup, probes: int = 0, iterations: int = 0) -> _TVFitCriterion:
         return _TVFitCriterion(
             grid,
             measurement,
             schedule.tv_lambda,
             schedule.difference,
-            iterations=schedule.tv_iterations,
+            iterations=iterations or schedule.tv_iterations,
             inner_iterations=schedule.tv_inner_iterations,
             probes=probes,
         )
@@ -1001,8 +1022,11 @@ def polish_by_tv_fit(
     start_cost = (3.0 if schedule.tv_stein_probes > 0 else 1.0) * n_starts
     round_cost = float(sum(len(axes) * points for _, points, axes in rounds))
     final_cost = 2.0 * sum(len(axes) * points for _, points, axes in final_rounds)
-    whole = max(start_cost + round_cost + final_cost, 1.0)
+    # three converged fits on the final grid, each about six of the rounds'
+    hop_cost = 2.0 * 3 * 6.0 if schedule.tv_lattice_hop else 0.0
+    whole = max(start_cost + round_cost + final_cost + hop_cost, 1.0)
     share, middle = start_cost / whole, (start_cost + round_cost) / whole
+    last = (start_cost + round_cost + final_cost) / whole
     if len(alternatives):
         starts = np.array([first, *[np.asarray(a, dtype=np.float64) for a in alternatives]])
         order = np.argsort(starts[:, 1])
@@ -1044,6 +1068,7 @@ def polish_by_tv_fit(
         ray_centre=ray_centre,
     )
     trace += more
+    final_setup, final = setup, crit
     if final_rounds:
         wall = np.asarray(measurement).shape[:2]
         shape = schedule.tv_final_wall_shape
@@ -1059,14 +1084,92 @@ def polish_by_tv_fit(
             position,
             final_rounds,
             "tv",
-            lambda name, fraction: report(name, middle + (1.0 - middle) * fraction),
+            lambda name, fraction: report(name, middle + (last - middle) * fraction),
             ray_centre=ray_centre,
         )
         trace += [
             dict(t, round=t["round"] + len(rounds), wall=list(final_setup.wall.shape)) for t in more
         ]
         n_eval += n_final
+    if schedule.tv_lattice_hop:
+        converged = criterion(final_setup, iterations=schedule.tv_lattice_iterations)
+        converged.depth_slope = crit.depth_slope
+        before = final.evaluations
+        position, hop = hop_patch_lattice(
+            converged,
+            final,
+            final_setup,
+            position,
+            final_rounds or rounds[-1:],
+            ray_centre=ray_centre,
+        )
+        trace.append(dict(hop, round=len(rounds) + len(final_rounds)))
+        n_eval += converged.evaluations + final.evaluations - before
+        report("tv", 1.0)
     return position, trace, n_eval
+
+
+def lattice_step(setup: Setup, position: NDArray | Sequence[float]) -> NDArray[np.float64]:
+    """Occluder moves (Δx, Δz) in metres that shift its shadow pattern by one scene patch.
+
+    A ray from the wall point w through the occluder point o meets the
+    scene plane at w + (o − w)·D/(D − y), so moving the occluder by δ
+    moves every ray's scene end by δ·D/(D − y); one patch (width w_p,
+    height h_p) is therefore δ = (w_p, h_p)·(D − y)/D, y the anchor's depth.
+    """
+    shrink = (setup.wall.distance - float(position[1])) / setup.wall.distance
+    return np.array([setup.scene.patch_width, setup.scene.patch_height]) * shrink
+
+
+def hop_patch_lattice(
+    converged: _TVFitCriterion,
+    search: _TVFitCriterion,
+    setup: Setup,
+    position: NDArray,
+    rounds: Sequence[tuple[tuple[float, float, float], int, str]],
+    *,
+    ray_centre: NDArray | None = None,
+) -> tuple[NDArray, dict]:
+    """Move to the neighbouring patch row in z where converged F is lower (``tv_lattice_hop``).
+
+    F (``converged``: fits from a cold start, iterated to convergence) is
+    evaluated at p and at p ± Δz e_z, Δz from :func:`lattice_step`. Where a
+    neighbour is lower, ``rounds`` of ``search`` (the final rounds'
+    warm-started criterion) refine from it and the refined point replaces
+    p if its converged F is below F(p). Returns the position and a trace
+    entry (axis ``"lattice"``: the z values tried, F at each, and the
+    refined point's F and position when a hop was tried).
+    """
+
+    images: list[NDArray | None] = []
+
+    def cold(q: NDArray) -> float:
+        converged.warm = None
+        value = float(converged.values(q[None])[0])
+        images.append(converged.warm)
+        return value
+
+    p = np.asarray(position, dtype=np.float64)
+    f0 = cold(p)
+    dz = lattice_step(setup, p)[1]
+    cands = [p - np.array([0.0, 0.0, dz]), p + np.array([0.0, 0.0, dz])]
+    values = [cold(q) for q in cands]
+    entry: dict = {
+        "axis": "lattice",
+        "values": [float(p[2]), float(cands[0][2]), float(cands[1][2])],
+        "residual": [v if np.isfinite(v) else float("nan") for v in (f0, *values)],
+        "wall": list(setup.wall.shape),
+    }
+    i = int(np.argmin(values))
+    if not values[i] < f0:
+        return p, entry
+    search.warm = images[1 + i]  # the neighbour's converged images
+    moved, _, _ = _coordinate_search(
+        search, setup, cands[i], rounds, "tv", None, ray_centre=ray_centre
+    )
+    f1 = cold(moved)
+    entry.update(hop_position=moved.tolist(), hop_residual=f1)
+    return (moved if f1 < f0 else p), entry
 
 
 def depth_trend(depths: NDArray, stein: NDArray) -> float:

@@ -48,6 +48,8 @@ from periscope.engine.localize import (
     _axis_candidates,
     _TVFitCriterion,
     depth_trend,
+    hop_patch_lattice,
+    lattice_step,
     localize_occluder,
     polish_position,
     scene_centre,
@@ -571,3 +573,54 @@ def test_full_size_chair_localizes_within_a_centimetre() -> None:
         f"PSNR {psnr(result.reconstruction.image, truth):.2f} dB"
     )
     assert err <= 1.0, f"{err:.2f} cm > 1 cm"
+
+
+def test_lattice_step_moves_every_ray_by_one_scene_patch() -> None:
+    """Moved by :func:`lattice_step`, the plate's rays from any wall point meet the
+    scene plane one patch further in x and z (independent ray formula)."""
+    setup = base_setup()
+    rng = np.random.default_rng(7)
+    position = np.add(TRUE_POSITION, rng.uniform(-0.03, 0.03, 3))
+    step = lattice_step(setup, position)
+    moved = position + np.array([step[0], 0.0, step[1]])
+    d = setup.wall.distance
+    for _ in range(5):
+        wall_point = np.array(
+            [rng.uniform(*setup.wall.x_range), d, rng.uniform(*setup.wall.z_range)]
+        )
+        # a vertex of the plate (the stand's foot stays on the floor)
+        tris = setup.occluder.triangles(position).reshape(-1, 3)
+        k = rng.choice(np.flatnonzero(tris[:, 2] > tris[:, 2].min()))
+        before, after = tris[k], setup.occluder.triangles(moved).reshape(-1, 3)[k]
+        ends = []
+        for o in (before, after):
+            t = d / (d - o[1])  # where w + t (o − w) reaches y = 0
+            ends.append(wall_point + t * (o - wall_point))
+        shift = ends[1] - ends[0]
+        np.testing.assert_allclose(
+            shift, [setup.scene.patch_width, 0.0, setup.scene.patch_height], atol=1e-12
+        )
+
+
+def test_lattice_hop_returns_from_one_patch_row_off() -> None:
+    """Started one patch row (the lattice step) above or below the truth, the hop of
+    stage 3 comes back; started at the truth, it stays."""
+    setup = base_setup()
+    y = capture(setup, "letters", TRUE_POSITION, photons=1e6)
+    step = lattice_step(setup, TRUE_POSITION)[1]
+    rounds = (((0.004, 0.006, 0.004), 5, "xzy"),)
+
+    def hop(start):
+        converged = _TVFitCriterion(setup, y, 1e-3, True, iterations=300, inner_iterations=3)
+        search = _TVFitCriterion(setup, y, 1e-3, True, iterations=50, inner_iterations=3)
+        return hop_patch_lattice(converged, search, setup, np.asarray(start, float), rounds)
+
+    for sign in (-1.0, 1.0):
+        start = np.add(TRUE_POSITION, (0.0, 0.0, sign * step))
+        pos, entry = hop(start)
+        print(f"from {sign * step * 100:+.2f} cm in z: {error_cm(pos, TRUE_POSITION):.2f} cm")
+        assert entry["axis"] == "lattice" and "hop_position" in entry
+        assert error_cm(pos, TRUE_POSITION) <= 0.3 * step * 100
+    pos, entry = hop(TRUE_POSITION)
+    assert "hop_position" not in entry
+    np.testing.assert_array_equal(pos, TRUE_POSITION)
