@@ -261,10 +261,10 @@ class SearchSchedule:
         with noise seed 1 had stage 2's valley floors at z +4.5 to +5.8 mm
         and ended z +4.5 mm off (−5.33 dB); there F one row below is 0.9 %
         lower, and on the nine others both neighbours are higher (by 0.6 %
-        to 2 ×). The same check in x would not be safe: x neighbours differ
+        to 83 %). The same check in x would not be safe: x neighbours differ
         from the estimate by 0.0–0.5 % only (the translation symmetry) and
-        one of them is lower on a capture the search got right (letters at
-        1e6, seed 1: +8 dB lost by the hop).
+        one of them is lower on a capture whose x is right (letters at 1e6,
+        seed 1, x +0.2 mm: the hop would lose 4.7 dB more).
     difference : bool
         Apply the vertical difference (background cancellation).
     """
