@@ -1137,8 +1137,8 @@ def hop_patch_lattice(
     neighbour is lower, ``rounds`` of ``search`` (the final rounds'
     warm-started criterion) refine from it and the refined point replaces
     p if its converged F is below F(p). Returns the position and a trace
-    entry (axis ``"lattice"``: the z values tried, F at each, and the
-    refined point's F and position when a hop was tried).
+    entry (axis ``"lattice"``: the point checked, the z values tried, F at
+    each, and the refined point's F and position when a hop was tried).
     """
 
     images: list[NDArray | None] = []
@@ -1156,6 +1156,7 @@ def hop_patch_lattice(
     values = [cold(q) for q in cands]
     entry: dict = {
         "axis": "lattice",
+        "position": p.tolist(),
         "values": [float(p[2]), float(cands[0][2]), float(cands[1][2])],
         "residual": [v if np.isfinite(v) else float("nan") for v in (f0, *values)],
         "wall": list(setup.wall.shape),

@@ -299,13 +299,18 @@ def test_estimate_structure_progress_and_search_box() -> None:
     np.testing.assert_allclose(est.subspace_position, np.mean(est.per_channel, axis=0))
     assert {"coarse", "rounds", "valley", "valley_rescan", "polish", "tv"} <= set(est.landscape)
     # stage 3 first ranks the re-scanned depths' valley floors (and the start) by F
-    # then its rounds, then the two final rounds on a wall grid of full width
+    # then its rounds, then the two final rounds on a wall grid of full width, then
+    # the patch-lattice check there (F at the estimate and one patch row either side)
     axes = [t["axis"] for t in est.landscape["tv"]]
-    assert axes == ["start", "x", "x", "z", "y", "x", "z", "y", "x", "z", "y"]
+    assert axes == ["start", "x", "x", "z", "y", "x", "z", "y", "x", "z", "y", "lattice"]
     final_wall = [min(52, setup.wall.shape[0]), min(126, setup.wall.shape[1])]
-    assert [t.get("wall") for t in est.landscape["tv"][-6:]] == [final_wall] * 6
-    assert "wall" not in est.landscape["tv"][-7]
-    assert [t["round"] for t in est.landscape["tv"][1:]] == [0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
+    assert [t.get("wall") for t in est.landscape["tv"][-7:]] == [final_wall] * 7
+    assert "wall" not in est.landscape["tv"][-8]
+    assert [t["round"] for t in est.landscape["tv"][1:]] == [0, 1, 1, 1, 2, 2, 2, 3, 3, 3, 4]
+    lattice = est.landscape["tv"][-1]
+    assert len(lattice["values"]) == len(lattice["residual"]) == 3
+    step = lattice_step(setup, lattice["position"])[1]
+    np.testing.assert_allclose(np.diff(lattice["values"]), [-step, 2 * step])
     assert len(est.landscape["tv"][0]["values"]) == len(est.landscape["valley_rescan"]) + 1
     depths = [t["depth"] for t in est.landscape["valley"]]
     assert len(depths) >= 3 and depths == sorted(depths)
