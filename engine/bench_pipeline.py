@@ -51,7 +51,7 @@ from periscope.engine.mismatch import (
 from periscope.engine.pipeline import JobOptions, run_job
 from periscope.engine.reconstruct import NormalSystem, reconstruct_scene
 from periscope.engine.report import psnr, ssim
-from periscope.engine.scenes import BUILTIN_SCENES
+from periscope.engine.scenes import BUILTIN_SCENES, SYNTHETIC_SCENES
 from periscope.engine.setup import Setup
 from periscope.engine.simulate import (
     CaptureModel,
@@ -358,7 +358,7 @@ def _true_position(setup: Setup, position: Sequence[float] | None) -> Vec3:
 def bench_pipeline(
     setup: Setup,
     *,
-    scenes: Sequence[str] = tuple(BUILTIN_SCENES),
+    scenes: Sequence[str] = SYNTHETIC_SCENES,
     photons: Sequence[float] = (1e6, 1e5),
     ambient: float = 0.2,
     seed: int = 0,
@@ -378,7 +378,8 @@ def bench_pipeline(
         Geometry of the simulation and of the inversion (e.g.
         ``load_setup("nature2019")``).
     scenes : sequence of str
-        Built-in scene names (:data:`BUILTIN_SCENES`).
+        Built-in scene names (:data:`BUILTIN_SCENES`; default the drawn ones,
+        :data:`SYNTHETIC_SCENES`).
     photons : sequence of float
         Photo-electrons at the brightest pixel.
     ambient : float

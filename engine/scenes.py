@@ -1,14 +1,18 @@
-"""Built-in hidden scenes, drawn by code (no copied images).
+"""Built-in hidden scenes: four drawn by code and four natural photographs.
 
 Each function returns a linear-radiance RGB image, float64 in [0, 1], of
 shape (rows, cols, 3) in scene-image orientation (row 0 at the top, column 0
 at the largest x, i.e. as seen from the wall). Shapes are arbitrary: the
 drawings are defined on normalized coordinates or as small bitmaps scaled by
-nearest-neighbour sampling.
+nearest-neighbour sampling; the photographs (:data:`PHOTOGRAPHS`) are the
+colour sample images that scikit-image ships with its wheel (no copy in
+this repository, nothing downloaded), each released into the public domain
+or under CC0 by its photographer (see their docstrings in ``skimage.data``).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import numpy as np
@@ -93,11 +97,43 @@ def smooth_blobs(shape: tuple[int, int], seed: int = 0) -> Image:
     return np.clip(img, 0.0, 1.0)
 
 
+def photograph(name: str, shape: tuple[int, int]) -> Image:
+    """scikit-image's sample photograph ``name`` as linear radiance at ``shape``.
+
+    The 8-bit sRGB values are decoded with the sRGB curve (IEC 61966-2-1),
+    the picture is cropped about its centre to the aspect ratio of ``shape``
+    (cols / rows) and then area-averaged to it, so that no part of it is
+    stretched and every output pixel is the mean radiance over its area.
+    """
+    import skimage.data
+    from periscope.engine.scene_io import resize_area, srgb_to_linear
+
+    picture = np.asarray(getattr(skimage.data, name)())[:, :, :3]
+    h, w = picture.shape[:2]
+    aspect = shape[1] / shape[0]
+    if w / h > aspect:
+        keep = max(1, round(h * aspect))
+        picture = picture[:, (w - keep) // 2 : (w - keep) // 2 + keep]
+    else:
+        keep = max(1, round(w / aspect))
+        picture = picture[(h - keep) // 2 : (h - keep) // 2 + keep]
+    linear = srgb_to_linear(picture.astype(np.float64) / 255.0)
+    return np.clip(resize_area(linear, (int(shape[0]), int(shape[1]))), 0.0, 1.0)
+
+
+#: The drawn scenes: what ``periscope bench pipeline`` reports by default.
+SYNTHETIC_SCENES = ("bars", "letters", "mushroom", "blobs")
+
+#: Natural photographs (:func:`photograph`): an astronaut's portrait, a
+#: coffee cup, a cat and a rocket launch.
+PHOTOGRAPHS = ("astronaut", "coffee", "chelsea", "rocket")
+
 BUILTIN_SCENES: dict[str, Callable[[tuple[int, int]], Image]] = {
     "bars": colour_bars,
     "letters": letters,
     "mushroom": pixel_figure,
     "blobs": smooth_blobs,
+    **{name: functools.partial(photograph, name) for name in PHOTOGRAPHS},
 }
 
 

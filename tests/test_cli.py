@@ -16,7 +16,8 @@ from conftest import (
 )
 from periscope.engine.errors import InputError
 from periscope.engine.oracle import oracle_area_transport
-from periscope.engine.scenes import BUILTIN_SCENES, builtin_scene
+from periscope.engine.scene_io import resize_area
+from periscope.engine.scenes import BUILTIN_SCENES, PHOTOGRAPHS, builtin_scene
 from periscope.engine.setup import load_setup
 from periscope.engine.simulate import (
     CaptureModel,
@@ -352,3 +353,35 @@ def test_builtin_scenes_are_drawn_at_any_shape() -> None:
             img = builtin_scene(name, shape)
             assert img.shape == (*shape, 3)
             assert img.min() >= 0 and img.max() <= 1 and img.max() > img.min()
+
+
+@pytest.mark.parametrize("name", PHOTOGRAPHS)
+def test_photographs_are_centre_cropped_linear_and_area_averaged(name: str) -> None:
+    """A photograph keeps its proportions (cropped about its centre, not stretched),
+    is decoded from sRGB to linear radiance, and keeps the mean radiance of the crop."""
+    import skimage.data
+
+    picture = np.asarray(getattr(skimage.data, name)())[:, :, :3] / 255.0
+    h, w = picture.shape[:2]
+    for shape in ((29, 36), (12, 12), (8, 20)):
+        aspect = shape[1] / shape[0]
+        if w / h > aspect:  # too wide: keep the middle columns
+            keep = round(h * aspect)
+            crop = picture[:, (w - keep) // 2 : (w - keep) // 2 + keep]
+        else:
+            keep = round(w / aspect)
+            crop = picture[(h - keep) // 2 : (h - keep) // 2 + keep]
+        # the sRGB decoding curve, written out here independently of scene_io
+        linear = np.where(crop <= 0.04045, crop / 12.92, ((crop + 0.055) / 1.055) ** 2.4)
+        img = builtin_scene(name, shape)
+        assert img.shape == (*shape, 3)
+        np.testing.assert_allclose(img.mean(axis=(0, 1)), linear.mean(axis=(0, 1)), rtol=1e-9)
+        # left and right halves (top and bottom) of the crop stay where they were
+        half = shape[1] // 2
+        if shape[1] % 2 == 0 and crop.shape[1] % 2 == 0:
+            np.testing.assert_allclose(
+                img[:, :half].mean(), linear[:, : crop.shape[1] // 2].mean(), rtol=1e-9
+            )
+    # drawn twice as fine and area-averaged, the same image (area averaging all the way)
+    fine, coarse = builtin_scene(name, (58, 72)), builtin_scene(name, (29, 36))
+    np.testing.assert_allclose(resize_area(fine, (29, 36)), coarse, atol=1e-12)

@@ -125,7 +125,7 @@ def _add_common_job_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_pipeline(sub: argparse._SubParsersAction) -> None:
-    from periscope.engine.scenes import BUILTIN_SCENES
+    from periscope.engine.scenes import BUILTIN_SCENES, PHOTOGRAPHS, SYNTHETIC_SCENES
 
     p = sub.add_parser(
         "pipeline",
@@ -135,16 +135,17 @@ def _add_pipeline(sub: argparse._SubParsersAction) -> None:
         "(localize, reconstruct) and print the localization error (cm), PSNR/SSIM of the "
         "reconstruction at the estimated and at the true position, the automatic lambda "
         "against the best of a fixed-lambda sweep, seconds per stage and the peak resident "
-        "memory. Default: nature2019 at full size, four scenes at 1e6 and 1e5 "
+        "memory. Default: nature2019 at full size, the four drawn scenes at 1e6 and 1e5 "
         "photo-electrons with 20 %% ambient light (tens of minutes on a few CPU cores).",
     )
     p.add_argument(
         "--scenes",
         nargs="+",
-        default=list(BUILTIN_SCENES),
+        default=list(SYNTHETIC_SCENES),
         choices=list(BUILTIN_SCENES),
         metavar="NAME",
-        help=f"built-in scenes (default: all: {', '.join(BUILTIN_SCENES)})",
+        help=f"built-in scenes (default: the drawn ones, {', '.join(SYNTHETIC_SCENES)}; "
+        f"photographs: {', '.join(PHOTOGRAPHS)})",
     )
     p.add_argument(
         "--photons",
