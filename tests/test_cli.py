@@ -17,7 +17,7 @@ from conftest import (
 from periscope.engine.errors import InputError
 from periscope.engine.oracle import oracle_area_transport
 from periscope.engine.scene_io import resize_area
-from periscope.engine.scenes import BUILTIN_SCENES, PHOTOGRAPHS, builtin_scene
+from periscope.engine.scenes import BUILTIN_SCENES, PHOTOGRAPHS, SYNTHETIC_SCENES, builtin_scene
 from periscope.engine.setup import load_setup
 from periscope.engine.simulate import (
     CaptureModel,
@@ -385,3 +385,12 @@ def test_photographs_are_centre_cropped_linear_and_area_averaged(name: str) -> N
     # drawn twice as fine and area-averaged, the same image (area averaging all the way)
     fine, coarse = builtin_scene(name, (58, 72)), builtin_scene(name, (29, 36))
     np.testing.assert_allclose(resize_area(fine, (29, 36)), coarse, atol=1e-12)
+
+
+def test_bench_pipeline_reports_the_drawn_scenes_by_default_and_takes_photographs() -> None:
+    parser = build_parser()
+    assert parser.parse_args(["bench", "pipeline"]).scenes == list(SYNTHETIC_SCENES)
+    args = parser.parse_args(["bench", "pipeline", "--scenes", *PHOTOGRAPHS])
+    assert args.scenes == list(PHOTOGRAPHS)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["bench", "pipeline", "--scenes", "lena"])
