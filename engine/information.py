@@ -44,6 +44,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
+from periscope.engine.operators import BackgroundProjector
 from periscope.engine.setup import Setup, check_occluder_position
 from periscope.engine.simulate import ambient_pattern
 from periscope.engine.transport import TransportModel
@@ -144,11 +145,8 @@ def estimate_position_information(
         ahead = model.matrix(tuple(p + offset)).astype(np.float64) @ f
         behind = model.matrix(tuple(p - offset)).astype(np.float64) @ f
         derivative[axis] = (ahead - behind) / (2.0 * step)
-    wall_rows, wall_cols = setup.wall.shape
-    v, u = np.meshgrid(
-        np.linspace(1.0, -1.0, wall_rows), np.linspace(-1.0, 1.0, wall_cols), indexing="ij"
-    )
-    plane = np.stack([np.ones(u.size), u.ravel(), v.ravel()], axis=1)
+    # the background plane {1, u, v} on the wall grid, as the inversion removes it
+    plane = BackgroundProjector(setup.wall.shape).basis
     signal = a @ f
     if ambient > 0:  # the simulator's background (simulate_capture)
         pattern = ambient_pattern(setup, ambient_tilt).reshape(-1, 1)

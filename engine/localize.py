@@ -997,13 +997,13 @@ def polish_by_tv_fit(
     """
     schedule = schedule or SearchSchedule()
 
-    def criterion(grid: Setup, probes: int = 0, iterations: int = 0) -> _TVFitCriterion:
+    def criterion(grid: Setup, probes: int = 0, iterations: int | None = None) -> _TVFitCriterion:
         return _TVFitCriterion(
             grid,
             measurement,
             schedule.tv_lambda,
             schedule.difference,
-            iterations=iterations or schedule.tv_iterations,
+            iterations=schedule.tv_iterations if iterations is None else iterations,
             inner_iterations=schedule.tv_inner_iterations,
             probes=probes,
         )
@@ -1141,19 +1141,16 @@ def hop_patch_lattice(
     each, and the refined point's F and position when a hop was tried).
     """
 
-    images: list[NDArray | None] = []
-
-    def cold(q: NDArray) -> float:
+    def cold(q: NDArray) -> tuple[float, NDArray | None]:
+        """Converged F at q and the images fitted there."""
         converged.warm = None
-        value = float(converged.values(q[None])[0])
-        images.append(converged.warm)
-        return value
+        return float(converged.values(q[None])[0]), converged.warm
 
     p = np.asarray(position, dtype=np.float64)
-    f0 = cold(p)
+    f0, _ = cold(p)
     dz = lattice_step(setup, p)[1]
     cands = [p - np.array([0.0, 0.0, dz]), p + np.array([0.0, 0.0, dz])]
-    values = [cold(q) for q in cands]
+    values, images = zip(*(cold(q) for q in cands), strict=True)
     entry: dict = {
         "axis": "lattice",
         "position": p.tolist(),
@@ -1164,11 +1161,11 @@ def hop_patch_lattice(
     i = int(np.argmin(values))
     if not values[i] < f0:
         return p, entry
-    search.warm = images[1 + i]  # the neighbour's converged images
+    search.warm = images[i]  # start the refinement from the neighbour's converged images
     moved, _, _ = _coordinate_search(
         search, setup, cands[i], rounds, "tv", None, ray_centre=ray_centre
     )
-    f1 = cold(moved)
+    f1, _ = cold(moved)
     entry.update(hop_position=moved.tolist(), hop_residual=f1)
     return (moved if f1 < f0 else p), entry
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 from periscope.engine.localize import localize_occluder
+from periscope.engine.scenes import SYNTHETIC_SCENES
 from periscope.engine.setup import load_setup
 from periscope.engine.simulate import (
     CaptureModel,
@@ -42,7 +43,7 @@ def main() -> None:
     for label, (fine, oversample, k) in VARIANTS.items():
         model = CaptureModel(photons=np.inf, ambient=0.2, fine=fine, wall_oversample=oversample)
         a = fine_transport(setup, truth, model, scene_shape=oversampled_shape(setup, k))
-        for name in ("bars", "letters", "mushroom", "blobs"):
+        for name in SYNTHETIC_SCENES:
             drawn, _ = draw_builtin_scene(name, setup, oversample=k)
             y = simulate_capture(setup, drawn, truth, model=model, transport=a)
             error = (np.asarray(localize_occluder(setup, y).position) - truth) * 1e3

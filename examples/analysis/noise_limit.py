@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 from periscope.engine.information import estimate_position_information
+from periscope.engine.scenes import SYNTHETIC_SCENES
 from periscope.engine.setup import load_setup
 from periscope.engine.simulate import draw_builtin_scene
 
@@ -27,7 +28,7 @@ def main() -> None:
     setup = load_setup("nature2019")
     position = setup.occluder.position
     print("scene     photons   sd x, y, z (mm)   correlation x-y   information kept x, y, z")
-    for name in ("bars", "letters", "mushroom", "blobs"):
+    for name in SYNTHETIC_SCENES:
         drawn, _ = draw_builtin_scene(name, setup)
         info = estimate_position_information(setup, position, drawn, photons=1e6, ambient=0.2)
         corr = info.covariance[0, 1] / np.sqrt(info.covariance[0, 0] * info.covariance[1, 1])
