@@ -20,11 +20,16 @@ descended (one step down or up to two steps up at a time, while it falls)
 on a Stein estimate of the error ‖ĝ_λ − g‖² in the scene domain, weighted
 towards the directions the data determine (:mod:`periscope.engine.risk`:
 W = G(G + μI)⁻¹, μ the noise variance per normalized measurement, the trace
-term by four Monte-Carlo noise probes).
-Measured on full-size finer-model captures at the true position (four
-scenes, 1e5 and 1e6 photo-electrons, three noise seeds, 24 captures): within
-0.8 dB of the best of a λ sweep on all 24, against 11 of 24 for the
-discrepancy rule alone (blobs at 1e5: 17.8 → 26.0 dB, the sweep's best 26.1).
+term by four Monte-Carlo noise probes), summed over the three channels at
+one shared λ; each channel then takes its own lowest estimate within one
+grid step of the shared λ.
+Measured at the true position on 64 full-size finer-model captures (four
+drawn scenes and four photographs, 1e5 and 1e6 photo-electrons, noise
+seeds 0–3): within 1 dB of the best of a λ sweep on all 64 (mean gap
+0.13 dB, worst 0.88), against 59 of 64 for a descent per channel (worst
+4.6 dB, rocket 1e5: :mod:`periscope.engine.risk`), and, on the 24 drawn
+captures of seeds 0–2, 11 of 24 for the discrepancy rule alone (blobs at
+1e5: 17.8 → 26.0 dB, the sweep's best 26.1).
 The risk needs the truth only through its expectation; it is a fit to no
 capture, and μ has no tuned constant. Tried on the same captures: the
 unweighted estimate (μ = 0, Eldar's generalized SURE) and its global
@@ -379,8 +384,10 @@ def choose_lambda(
     """The automatic λ per channel (see module docstring) and its solutions.
 
     The discrepancy principle (:func:`discrepancy_lambda`) gives the start;
-    from there the grid is descended (:func:`~periscope.engine.risk.descent_step`)
-    on the weighted Stein risk of :mod:`periscope.engine.risk`, with ``probes``
+    from their geometric mean the grid is descended
+    (:func:`~periscope.engine.risk.descend_risk`) on the weighted Stein risk
+    of :mod:`periscope.engine.risk` summed over channels, each channel then
+    taking its lowest risk within one step of the shared λ, with ``probes``
     (K arrays (N, C), :func:`~periscope.engine.risk.noise_probes`) for its
     Monte-Carlo trace and μ = σ̂² = R_LS/(M − N) per channel. Without probes
     the discrepancy λ is returned.
@@ -400,7 +407,8 @@ def choose_lambda(
         info["discrepancy_lambda"] = lam
     if not probes:
         return lams, images, infos
-    start = [int(np.argmin(np.abs(np.log(grid_arr / lam)))) for lam in lams]
+    # the shared descent starts at the geometric mean of the channels' discrepancy λ
+    start = int(np.argmin(np.abs(np.log(grid_arr) - np.mean(np.log(lams)))))
     # σ̂² from the least-squares residual the discrepancy rule already measured
     mu = [info["least_squares_residual"] / max(system.m - system.n, 1) for info in infos]
     # every λ of a channel starts from the discrepancy rule's solution

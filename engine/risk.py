@@ -58,6 +58,30 @@ at both neighbours, descended to 5.6·10⁻⁴ and gave 10.6 dB, where R̂'s
 minimum (5.6·10⁻²) gives 25.3 dB. A two-step window on both sides fell
 into the plateau instead (mushroom at 1e5, seed 2: blue 10⁻³, 12.1 dB
 against 16.8).
+
+One λ for the colour image, then a band per channel. The descent runs on
+Σ_c R̂_c(λ), the three channels at one shared λ (each channel normalized
+to its own mean brightness, so the sum is the risk of the normalized
+colour image), from the geometric mean of the channels' discrepancy λ;
+where it ends each channel takes the λ of its lowest R̂_c within one grid
+step (a factor 10^±0.25) of the shared one (:func:`channel_picks`).
+Descending each channel on its own R̂_c lets a bias of that channel's
+estimate carry it far: where the model cannot fit the data, h = Bᵀd holds
+the mismatch's back-projection and a smaller λ follows it. On rocket at
+1e5 (a finer-model capture at the true position) the red R̂ was lowest at
+1.8·10⁻³, with 4 probes or 16, where the true weighted risk (from the
+known scene) is lowest at 1–1.8·10⁻² and 2.2 times as high at 1.8·10⁻³:
+2.2 dB below a λ sweep, 4.6 dB with noise seed 2. Three channels give
+three estimates of the shared λ's risk whose errors partly cancel, and
+the band keeps a channel's own preference where its signal-to-noise
+differs (bars at 1e5: one λ for all channels 0.9–1.0 dB below the sweep,
+with the band 0.1–0.2 dB above it). Measured at the true position on 64
+full-size finer-model captures (eight scenes, four drawn and four
+photographs, 1e5 and 1e6 photo-electrons, noise seeds 0–3) against a
+sweep of 15 λ shared by the channels: within 1 dB on all 64 (mean gap
+0.13 dB, worst 0.88), against 59 of 64 for the per-channel descent
+(worst 4.6 dB, rocket 1e5) and 63 for a band of two steps; the shared λ
+alone was within 1 dB on all 64 but 0.9–1.0 dB below on bars 1e5.
 """
 
 from __future__ import annotations
@@ -75,6 +99,9 @@ if TYPE_CHECKING:
 
 #: Noise probes of the risk estimate (K).
 RISK_PROBES = 4
+
+#: Grid steps a channel's λ may move from the shared λ of the colour image.
+CHANNEL_BAND = 1
 
 
 def noise_probes(
@@ -168,7 +195,7 @@ def descend_risk(
     system: NormalSystem,
     data: Sequence[ChannelData],
     shape: tuple[int, int],
-    start: Sequence[int],
+    start: int,
     grid: NDArray,
     probes: Sequence[NDArray],
     mu: Sequence[float],
@@ -177,19 +204,23 @@ def descend_risk(
     nonneg: bool = True,
     max_iter: int = 150,
     reach_up: int = 2,
+    band: int = CHANNEL_BAND,
 ) -> tuple[list[int], list[NDArray], list[dict[int, float]]]:
-    """Grid indices where the descent of the risk from ``start`` ends, per channel.
+    """Grid indices of λ per channel: a shared descent, then each channel's band.
+
+    The descent (:func:`descent_step`, from grid index ``start``) runs on
+    the colour image's risk, the sum over channels of R̂_c at one shared λ.
+    Where it ends, at index j, each channel takes the λ of lowest R̂_c
+    among j − ``band`` … j + ``band`` (:func:`channel_picks`; the descent's
+    last window has evaluated them all for ``band`` ≤ 1).
 
     Each round solves, in one batch, the unperturbed and the K perturbed
-    problems of every channel's λ still to evaluate (first the start, one
-    step below and ``reach_up`` above it, then what the move of
-    :func:`descent_step` adds to the window), all of a channel from the
-    same start ``x0[:, c]`` (N, C; default a uniform image); a channel
-    stops where its window holds nothing lower. ``max_iter``
-    FISTA iterations at most per round: 150 left the eight full-size
-    captures of seed 0 where 300 did (PSNR to 0.01 dB) for 31 % less time,
-    and all 24 of seeds 0–2 within 0.79 dB of a λ sweep (mean gap +0.01
-    against −0.05 dB with 300); 100 cost letters 1e6 2.2 dB.
+    problems of every channel at each λ still to evaluate (first the start,
+    one step below and ``reach_up`` above it, then what the move adds to
+    the window), all of a channel from the same start ``x0[:, c]`` (N, C;
+    default a uniform image). ``max_iter`` FISTA iterations at most per
+    round: 150 left the eight full-size captures of seed 0 where 300 did
+    (PSNR to 0.01 dB) for 31 % less time; 100 cost letters 1e6 2.2 dB.
 
     Returns
     -------
@@ -200,8 +231,9 @@ def descend_risk(
     nc, nl = len(data), len(grid)
     risks: list[dict[int, float]] = [{} for _ in range(nc)]
     solved: list[dict[int, NDArray]] = [{} for _ in range(nc)]
-    current = [int(i) for i in start]
-    todo = [descent_step({}, i, nl, reach_up=reach_up)[1] for i in current]
+    total: dict[int, float] = {}
+    current, todo = descent_step({}, int(start), nl, reach_up=reach_up)
+    todo = sorted(set(todo) | set(_band(current, nl, band)))
     if x0 is None:
         x0 = np.stack([np.full(system.n, system.uniform_level(d)) for d in data], axis=1)
     copies = 1 + len(probes)
@@ -209,8 +241,8 @@ def descend_risk(
     v = system.eigvecs
     h_coef = [v.T @ d.rhs for d in data]
     probe_coef = [[v.T @ u[:, c] for u in probes] for c in range(nc)]
-    while any(todo):
-        jobs = [(c, i) for c in range(nc) for i in todo[c]]
+    while todo:
+        jobs = [(c, i) for c in range(nc) for i in todo]
         rhs = np.empty((system.n, copies * len(jobs)))
         lam = np.empty(copies * len(jobs))
         starts = np.empty_like(rhs)
@@ -240,9 +272,30 @@ def descend_risk(
                 system.eigvals, mu[c], h_coef[c], coef[:, j], perturbed, probe_coef[c]
             )
             solved[c][i] = images[:, j]
-        for c in range(nc):
-            current[c], todo[c] = descent_step(risks[c], current[c], nl, reach_up=reach_up)
-    return current, [solved[c][current[c]] for c in range(nc)], risks
+        for i in todo:
+            total[i] = sum(risks[c][i] for c in range(nc))
+        current, todo = descent_step(total, current, nl, reach_up=reach_up)
+        todo = sorted(set(todo) | {i for i in _band(current, nl, band) if i not in total})
+    picks = channel_picks(risks, current, band=band)
+    return picks, [solved[c][picks[c]] for c in range(nc)], risks
+
+
+def channel_picks(risks: Sequence[dict[int, float]], shared: int, *, band: int) -> list[int]:
+    """Per channel, the grid index of lowest R̂ within ``band`` steps of ``shared``.
+
+    ``risks``: per channel, grid index → R̂ (indices not evaluated are
+    skipped; ``shared`` itself must be evaluated).
+    """
+    picks = []
+    for r in risks:
+        near = [i for i in range(shared - band, shared + band + 1) if i in r]
+        picks.append(min(near, key=r.__getitem__))
+    return picks
+
+
+def _band(i: int, n: int, band: int) -> list[int]:
+    """Grid indices within ``band`` steps of ``i``."""
+    return [j for j in range(i - band, i + band + 1) if 0 <= j < n]
 
 
 def _window(i: int, n: int, reach_up: int) -> list[int]:

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from periscope.engine.reconstruct import NormalSystem
-from periscope.engine.risk import descend_risk, descent_step, noise_probes, weighted_risk
+from periscope.engine.risk import (
+    channel_picks,
+    descend_risk,
+    descent_step,
+    noise_probes,
+    weighted_risk,
+)
 from periscope.engine.tv import solve_tv_normal
 
 WALL, SHAPE = (12, 14), (4, 5)
@@ -88,7 +94,7 @@ def test_risk_descent_stops_at_a_local_minimum_and_follows_the_truth() -> None:
     mu = [system.least_squares(data[0])[1] / (system.m - system.n)]
     ends = []
     for start in (0, grid.size - 1):
-        picks, images, risks = descend_risk(system, data, SHAPE, [start], grid, probes, mu)
+        picks, images, risks = descend_risk(system, data, SHAPE, start, grid, probes, mu)
         i = picks[0]
         for j in (i - 1, i + 1):
             if j in risks[0]:
@@ -132,3 +138,50 @@ def test_risk_descent_steps_over_a_bump_above_the_start_but_not_below() -> None:
     # a plain descent downwards still reaches the minimum below the start
     down = [9.0, 4.0, 1.0, 0.0, 2.0, 3.0, 5.0, 8.0, 12.0]
     assert _walk(down, start=6)[0] == 3
+
+
+def test_shared_descent_ends_at_the_colour_risk_minimum_and_channels_stay_in_its_band() -> None:
+    """Three channels of one scene at different brightness and noise.
+
+    The descent's end j has the lowest summed R̂ of its window (one step
+    down, two up); each channel's pick is its own lowest R̂ within one step
+    of j, and its image is the solution at that λ.
+    """
+    system, a, f = _problem(seed=3)
+    rng = np.random.default_rng(7)
+    gains, sigmas = (1.0, 0.6, 0.3), (0.03, 0.05, 0.08)
+    y = np.stack(
+        [
+            g * (a @ f).reshape(WALL) + s * rng.standard_normal(WALL)
+            for g, s in zip(gains, sigmas, strict=True)
+        ],
+        axis=-1,
+    )
+    data = [system.channel_at_scale(y[:, :, c], gains[c]) for c in range(3)]
+    probes = noise_probes(system, y, data, count=4, sigma=list(sigmas))
+    grid = np.logspace(-5, 0, 11)
+    mu = [system.least_squares(d)[1] / (system.m - system.n) for d in data]
+    picks, images, risks = descend_risk(system, data, SHAPE, 3, grid, probes, mu)
+    total = {i: sum(r[i] for r in risks) for i in risks[0]}
+    assert all(set(r) == set(total) for r in risks)
+    # the shared end: the summed risk is lowest over its window
+    ends = [
+        j for j in total if all(total[j] <= total[i] for i in range(j - 1, j + 3) if i in total)
+    ]
+    assert any(all(abs(p - j) <= 1 for p in picks) for j in ends), (picks, total)
+    j = next(j for j in ends if all(abs(p - j) <= 1 for p in picks))
+    assert picks == channel_picks(risks, j, band=1)
+    for c, p in enumerate(picks):
+        assert all(risks[c][p] <= risks[c][i] for i in (j - 1, j, j + 1) if i in risks[c])
+        assert images[c].shape == (system.n,)
+    print(f"shared end {j}, picks {picks}")
+
+
+def test_channel_picks_take_each_channel_lowest_risk_within_the_band() -> None:
+    """Known curves: a channel whose own minimum is far off moves one step only."""
+    red = {3: 5.0, 4: 4.0, 5: 3.0, 6: 2.0, 7: 1.0}  # falls towards 7
+    green = {3: 2.0, 4: 1.0, 5: 3.0, 6: 4.0, 7: 5.0}  # minimum at 4
+    blue = {4: 2.0, 5: 1.0, 6: 2.0}  # minimum at the shared index
+    assert channel_picks([red, green, blue], 5, band=1) == [6, 4, 5]
+    assert channel_picks([red, green, blue], 5, band=0) == [5, 5, 5]
+    assert channel_picks([red], 5, band=2) == [7]
