@@ -211,8 +211,8 @@ def descend_risk(
     The descent (:func:`descent_step`, from grid index ``start``) runs on
     the colour image's risk, the sum over channels of R̂_c at one shared λ.
     Where it ends, at index j, each channel takes the λ of lowest R̂_c
-    among j − ``band`` … j + ``band`` (:func:`channel_picks`; the descent's
-    last window has evaluated them all for ``band`` ≤ 1).
+    among j − ``band`` … j + ``band`` (:func:`channel_picks`; each round
+    evaluates the band about the current index with the window).
 
     Each round solves, in one batch, the unperturbed and the K perturbed
     problems of every channel at each λ still to evaluate (first the start,

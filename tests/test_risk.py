@@ -145,7 +145,7 @@ def test_shared_descent_ends_at_the_colour_risk_minimum_and_channels_stay_in_its
 
     The descent's end j has the lowest summed R̂ of its window (one step
     down, two up); each channel's pick is its own lowest R̂ within one step
-    of j, and its image is the solution at that λ.
+    of j; every channel was evaluated at every λ the descent visited.
     """
     system, a, f = _problem(seed=3)
     rng = np.random.default_rng(7)
