@@ -232,8 +232,13 @@ def descend_risk(
     risks: list[dict[int, float]] = [{} for _ in range(nc)]
     solved: list[dict[int, NDArray]] = [{} for _ in range(nc)]
     total: dict[int, float] = {}
-    current, todo = descent_step({}, int(start), nl, reach_up=reach_up)
-    todo = sorted(set(todo) | set(_band(current, nl, band)))
+
+    def pending(window: list[int]) -> list[int]:
+        """The descent's window and the band about ``current``, less what is evaluated."""
+        return sorted(set(window) | {i for i in _span(current, nl, band, band) if i not in total})
+
+    current, window = descent_step(total, int(start), nl, reach_up=reach_up)
+    todo = pending(window)
     if x0 is None:
         x0 = np.stack([np.full(system.n, system.uniform_level(d)) for d in data], axis=1)
     copies = 1 + len(probes)
@@ -274,8 +279,8 @@ def descend_risk(
             solved[c][i] = images[:, j]
         for i in todo:
             total[i] = sum(risks[c][i] for c in range(nc))
-        current, todo = descent_step(total, current, nl, reach_up=reach_up)
-        todo = sorted(set(todo) | {i for i in _band(current, nl, band) if i not in total})
+        current, window = descent_step(total, current, nl, reach_up=reach_up)
+        todo = pending(window)
     picks = channel_picks(risks, current, band=band)
     return picks, [solved[c][picks[c]] for c in range(nc)], risks
 
@@ -293,14 +298,14 @@ def channel_picks(risks: Sequence[dict[int, float]], shared: int, *, band: int) 
     return picks
 
 
-def _band(i: int, n: int, band: int) -> list[int]:
-    """Grid indices within ``band`` steps of ``i``."""
-    return [j for j in range(i - band, i + band + 1) if 0 <= j < n]
+def _span(i: int, n: int, below: int, above: int) -> list[int]:
+    """Indices of a grid of ``n`` from ``below`` steps under ``i`` to ``above`` steps over it."""
+    return [j for j in range(i - below, i + above + 1) if 0 <= j < n]
 
 
 def _window(i: int, n: int, reach_up: int) -> list[int]:
     """Grid indices a descent at ``i`` compares: one step down, ``reach_up`` steps up."""
-    return [j for j in range(i - 1, i + reach_up + 1) if 0 <= j < n]
+    return _span(i, n, 1, reach_up)
 
 
 def descent_step(
