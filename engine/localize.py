@@ -48,7 +48,8 @@ true depth), then again on a finer scene grid (22 × 27, capped at the
 setup's) at 1 cm steps over ± 3 cm around that depth (the re-scan).
 
 Stage 3 — :func:`polish_by_tv_fit`: the data fit F of the TV-regularized,
-non-negative reconstruction, first at the valley floor of each re-scanned
+non-negative reconstruction, the channels' misfits in units of their noise
+variance (:func:`channel_weights`), first at the valley floor of each re-scanned
 depth (F ranks depths that R barely separates), then by coordinate rounds
 from the lowest. F alone is biased towards the wall at low photon counts
 (there the fit has more degrees of freedom with which to fit the noise), so
@@ -703,6 +704,8 @@ class _Criterion(abc.ABC):
 class _TVFitCriterion(_Criterion):
     """F(p) of stage 3: the data misfit of the TV-regularized, non-negative fit, over channels.
 
+    Each channel's relative misfit is weighted by :func:`channel_weights`
+    (its misfit then counts in units of its own noise variance).
     Successive evaluations warm-start FISTA from the previous images (the
     positions of a line search are millimetres apart). :meth:`values` adds
     ``depth_slope``·y, the linear depth trend of the Stein correction
@@ -733,6 +736,7 @@ class _TVFitCriterion(_Criterion):
         # σ per channel of the pixel noise on the stage's wall grid, from the
         # measurement alone (a model fit's residual would count mismatch as noise)
         self.noise = estimate_noise_sigma(self.y)
+        self.weights = channel_weights(self.y, self.noise, difference)
 
     def values(
         self, positions: NDArray, on_each: Callable[[], None] | None = None
@@ -787,16 +791,54 @@ class _TVFitCriterion(_Criterion):
         )
         images = result.images.reshape(-1, nch * copies)
         self.warm = images[:, :nch]
+        w = self.weights
         misfit = sum(
-            system.residual(images[:, c], d) / max(d.dd, 1e-300) for c, d in enumerate(data)
+            w[c] * system.residual(images[:, c], d) / max(d.dd, 1e-300) for c, d in enumerate(data)
         )
         stein = 0.0
         for k, h in enumerate(probe_rhs, start=1):
             change = images[:, k * nch : (k + 1) * nch] - images[:, :nch]
             stein += sum(
-                2.0 * float(h[:, c] @ change[:, c]) / max(d.dd, 1e-300) for c, d in enumerate(data)
+                w[c] * 2.0 * float(h[:, c] @ change[:, c]) / max(d.dd, 1e-300)
+                for c, d in enumerate(data)
             )
         return float(misfit), stein / max(len(probe_rhs), 1)
+
+
+def channel_weights(y: NDArray, noise: NDArray, difference: bool = True) -> NDArray[np.float64]:
+    """Weights w_c of the channels' relative misfits in F, mean 1.
+
+    .. math::
+
+        w_c \\propto \\lVert d_c \\rVert^2 / \\hat\\sigma_c^2, \\qquad
+        \\sum_c w_c \\frac{\\lVert B \\hat g_c - d_c \\rVert^2}{\\lVert d_c \\rVert^2}
+        \\propto \\sum_c \\frac{\\lVert B \\hat g_c - d_c \\rVert^2}{\\hat\\sigma_c^2},
+
+    d_c = P D_v y_c the channel's projected data and σ̂_c its pixel noise
+    (both on the stage's wall grid): the Gaussian log-likelihood summed
+    over channels, in which a channel counts by its signal-to-noise ratio.
+    Unweighted, a dim channel's misfit, mostly its own noise, counted as
+    much as a bright one's (on 18 full-size captures the weighting took
+    mushroom at 1e6 from 1.7 to 0.5 mm and coffee at 1e6 from 2.7 to
+    1.4 mm). Where σ̂ is zero for every channel (a noise-free capture),
+    the weights are all 1.
+
+    Parameters
+    ----------
+    y : ndarray, (rows, cols, C)
+        The measurement on the stage's wall grid.
+    noise : ndarray, (C,)
+        σ̂_c, in y's units.
+    difference : bool
+        Whether d is taken after the vertical difference (equation 7).
+    """
+    rows, cols, nch = y.shape
+    d = background_model(y.reshape(-1, nch), (rows, cols), difference=difference)
+    var = np.asarray(noise, dtype=np.float64) ** 2
+    if not np.all(var > 0):
+        return np.ones(nch)
+    w = (d**2).sum(axis=0) / var
+    return w / w.mean()
 
 
 class _ResidualCriterion(_Criterion):
@@ -945,11 +987,12 @@ def polish_by_tv_fit(
 
     .. math::
 
-        F(p) = \\sum_c \\lVert B(p) \\hat g_c(p) - d_c \\rVert^2 / \\lVert d_c \\rVert^2,
+        F(p) = \\sum_c w_c \\lVert B(p) \\hat g_c(p) - d_c \\rVert^2 / \\lVert d_c \\rVert^2,
         \\qquad \\hat g_c(p) = \\arg\\min_{g \\ge 0}
         \\lVert B(p) g - d_c \\rVert^2 + \\lambda \\, \\mathrm{TV}(g)
 
-    (λ = ``tv_lambda``, dimensionless, B normalized to σ₁ = 1). The Tikhonov
+    (λ = ``tv_lambda``, dimensionless, B normalized to σ₁ = 1; w_c the
+    channels' weights by signal-to-noise, :func:`channel_weights`). The Tikhonov
     residual of stage 2 fits a shifted scene with negative values at the
     field's edge about as well as the true one, which leaves x a centimetre
     off on some scenes (letters, full size: 1.45 cm); non-negativity and TV

@@ -47,6 +47,7 @@ from periscope.engine.localize import (
     SearchSchedule,
     _axis_candidates,
     _TVFitCriterion,
+    channel_weights,
     depth_trend,
     hop_patch_lattice,
     lattice_step,
@@ -58,7 +59,12 @@ from periscope.engine.localize import (
 from periscope.engine.measurement import Measurement
 from periscope.engine.mismatch import simulate_mismatched
 from periscope.engine.pipeline import JobOptions, run_job
-from periscope.engine.reconstruct import NormalSystem, discrepancy_lambda, reconstruct_scene
+from periscope.engine.reconstruct import (
+    NormalSystem,
+    background_model,
+    discrepancy_lambda,
+    reconstruct_scene,
+)
 from periscope.engine.report import psnr
 from periscope.engine.scenes import builtin_scene
 from periscope.engine.setup import SearchBox, Setup, load_setup
@@ -351,6 +357,29 @@ def test_depth_trend_is_the_slope_of_the_fitted_line() -> None:
     assert depth_trend(depths, stein) == pytest.approx(0.3)
     assert depth_trend(depths[:2], stein[:2]) == 0.0
     assert depth_trend(np.array([0.5, 0.5, 0.5]), np.array([1.0, 2.0, 3.0])) == 0.0
+
+
+def test_channel_weights_count_each_channel_by_its_signal_to_noise() -> None:
+    rng = np.random.default_rng(5)
+    base = rng.random((12, 10))
+    # channel 2 twice as bright as channel 1 with the same noise: four times
+    # the weight; channel 3 as bright as 2 with twice its noise: channel 1's
+    y = np.stack([base, 2 * base, 2 * base], axis=-1)
+    w = channel_weights(y, np.array([0.1, 0.1, 0.2]))
+    assert w.mean() == pytest.approx(1.0)
+    assert w[1] / w[0] == pytest.approx(4.0)
+    assert w[2] / w[0] == pytest.approx(1.0)
+    # the weighted relative misfits are then the misfits over σ² (up to one factor)
+    misfit = rng.random(3)
+    projected = [
+        (background_model(y[:, :, c].reshape(-1, 1), (12, 10), difference=True) ** 2).sum()
+        for c in range(3)
+    ]
+    chi2 = misfit * np.array(projected) / np.array([0.1, 0.1, 0.2]) ** 2
+    weighted = w * misfit
+    assert weighted / weighted.sum() == pytest.approx(chi2 / chi2.sum())
+    # no noise estimate (a noise-free capture): the channels count alike
+    assert channel_weights(y, np.zeros(3)).tolist() == [1.0, 1.0, 1.0]
 
 
 def test_depth_candidates_along_the_ray_keep_the_shadow_of_the_scene_centre() -> None:
