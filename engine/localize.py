@@ -820,8 +820,9 @@ def channel_weights(y: NDArray, noise: NDArray, difference: bool = True) -> NDAr
     Unweighted, a dim channel's misfit, mostly its own noise, counted as
     much as a bright one's (on 18 full-size captures the weighting took
     mushroom at 1e6 from 1.7 to 0.5 mm and coffee at 1e6 from 2.7 to
-    1.4 mm; on 16 captures of another noise seed it changed no image by
-    1 dB either way in count, README, Accuracy). Where σ̂ is not positive
+    1.4 mm; on 16 captures of another noise seed as many images stayed
+    within 1 dB of the truth's as without it: README, Accuracy). Where σ̂
+    is not positive
     for every channel, the weights are all 1.
 
     Parameters
