@@ -822,8 +822,7 @@ def channel_weights(y: NDArray, noise: NDArray, difference: bool = True) -> NDAr
     mushroom at 1e6 from 1.7 to 0.5 mm and coffee at 1e6 from 2.7 to
     1.4 mm; on 16 captures of another noise seed as many images stayed
     within 1 dB of the truth's as without it: README, Accuracy). Where σ̂
-    is not positive
-    for every channel, the weights are all 1.
+    is not positive for every channel, the weights are all 1.
 
     Parameters
     ----------
