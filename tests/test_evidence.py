@@ -1,0 +1,93 @@
+"""The evidence of an occluder position (engine/evidence.py) against dense formulas."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from periscope.engine.evidence import SceneEvidence, room_light_basis, smoothness_precision
+
+WALL = (9, 7)
+SCENE = (3, 4)
+
+
+def test_room_light_basis_is_orthonormal_and_holds_the_room_light() -> None:
+    q = room_light_basis(WALL)
+    rows, cols = WALL
+    assert q.shape == (rows * cols, cols + 3)
+    np.testing.assert_allclose(q.T @ q, np.eye(cols + 3), atol=1e-12)
+    z, x = np.meshgrid(np.linspace(-1, 1, rows), np.linspace(-1, 1, cols), indexing="ij")
+    rng = np.random.default_rng(0)
+    light = rng.normal(size=cols)[None, :] + 0.3 * z - 0.2 * x * z + 0.1 * z * z
+    rest = light.ravel() - q @ (q.T @ light.ravel())
+    assert np.abs(rest).max() < 1e-12
+    # a light varying along x within a row is not room light: it stays
+    slope = np.tile(np.linspace(0, 1, cols), rows) * np.repeat(np.linspace(0, 1, rows) ** 3, cols)
+    assert np.linalg.norm(slope - q @ (q.T @ slope)) > 0.01 * np.linalg.norm(slope)
+
+
+def test_smoothness_precision_penalizes_differences_between_neighbours() -> None:
+    eps = 0.1
+    q = smoothness_precision(SCENE, eps)
+    g = np.random.default_rng(1).normal(size=SCENE)
+    diffs = np.sum(np.diff(g, axis=0) ** 2) + np.sum(np.diff(g, axis=1) ** 2)
+    assert g.ravel() @ q @ g.ravel() == pytest.approx(diffs + eps * np.sum(g * g))
+    assert np.linalg.eigvalsh(q).min() == pytest.approx(eps)  # the constant image
+
+
+def _dense_minus_two_log_p(a, y, sigma, alpha, q_prec) -> float:
+    """−2 log N(d; m B1, σ²I + s²BQ⁻¹Bᵀ) on the complement of the room light, m at its
+    generalized-least-squares value, with explicit M × M matrices."""
+    basis = room_light_basis(WALL)
+    full, _ = np.linalg.qr(np.column_stack([basis, np.eye(basis.shape[0])]))
+    comp = full[:, basis.shape[1] :]  # orthonormal complement of the room light
+    d, b = comp.T @ y, comp.T @ a
+    s2 = sigma**2 / alpha
+    cov = sigma**2 * np.eye(len(d)) + s2 * b @ np.linalg.solve(q_prec, b.T)
+    inv = np.linalg.inv(cov)
+    b1 = b.sum(axis=1)
+    m = (b1 @ inv @ d) / (b1 @ inv @ b1)
+    r = d - m * b1
+    return float(r @ inv @ r + np.linalg.slogdet(cov)[1])
+
+
+def test_value_equals_the_dense_gaussian_likelihood() -> None:
+    rng = np.random.default_rng(2)
+    m, n = WALL[0] * WALL[1], SCENE[0] * SCENE[1]
+    a = rng.uniform(0.0, 1.0, size=(m, n))
+    y = rng.normal(size=(*WALL, 2)) + 3.0
+    ev = SceneEvidence(y, SCENE, smoothness=0.2, noise=np.array([0.5, 0.8]))
+    ev.alpha = np.array([0.3, 2.0])
+    k = room_light_basis(WALL).shape[1]
+    expected = sum(
+        _dense_minus_two_log_p(a, y[:, :, c].ravel(), s, al, ev.precision) - (m - k) * np.log(s**2)
+        for c, (s, al) in enumerate(zip(ev.noise, ev.alpha, strict=True))
+    )
+    assert ev.value(a) == pytest.approx(expected, rel=1e-10)
+
+
+def test_calibrate_finds_the_scene_s_signal_to_noise() -> None:
+    """Scenes drawn from the prior itself: the most likely α is the true σ²/s²."""
+    rng = np.random.default_rng(3)
+    wall, scene = (40, 40), (10, 12)
+    n = scene[0] * scene[1]
+    a = rng.uniform(0.0, 1.0, size=(wall[0] * wall[1], n))
+    prec = smoothness_precision(scene, 0.1)
+    chol = np.linalg.cholesky(np.linalg.inv(prec))
+    sigma, s = 0.05, np.array([0.02, 0.2])
+    scenes = 1.0 + s[None, :] * (chol @ rng.normal(size=(n, 2)))
+    y = (a @ scenes + sigma * rng.normal(size=(wall[0] * wall[1], 2))).reshape(*wall, 2)
+    ev = SceneEvidence(y, scene, smoothness=0.1, noise=np.full(2, sigma))
+    alpha = ev.calibrate(a)
+    np.testing.assert_allclose(np.log(alpha), np.log(sigma**2 / s**2), atol=np.log(2.0))
+
+
+def test_the_true_transport_is_the_more_likely() -> None:
+    rng = np.random.default_rng(4)
+    wall, scene = (30, 30), (6, 8)
+    a = rng.uniform(0.0, 1.0, size=(wall[0] * wall[1], scene[0] * scene[1]))
+    other = a + 0.05 * rng.normal(size=a.shape)
+    g = rng.uniform(0.5, 1.5, size=(a.shape[1], 3))
+    y = (a @ g + 0.02 * rng.normal(size=(a.shape[0], 3))).reshape(*wall, 3)
+    ev = SceneEvidence(y, scene)
+    ev.calibrate(a)
+    assert ev.value(a) < ev.value(other)
