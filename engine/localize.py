@@ -68,9 +68,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 import scipy.sparse.linalg
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
+from periscope.engine.evidence import SceneEvidence
 from periscope.engine.noise import estimate_noise_sigma
 from periscope.engine.operators import gradient
 from periscope.engine.reconstruct import (
@@ -266,6 +268,22 @@ class SearchSchedule:
         from the estimate by 0.0–0.5 % only (the translation symmetry) and
         one of them is lower on a capture whose x is right (letters at 1e6,
         seed 1, x +0.2 mm: the hop would lose 4.7 dB more).
+    evidence_polish : bool
+        Run stage 4 (:func:`polish_by_evidence`) after stage 3: Nelder–Mead
+        on the evidence of the position, the scene integrated out under a
+        Gaussian smoothness prior (:mod:`periscope.engine.evidence`).
+    evidence_wall_shape, evidence_subsamples, evidence_mesh_subsamples :
+        Its grids (the scene grid is the setup's): the full-width wall of
+        stage 3's final rounds, 4 × 4 exact-area cells per patch for the
+        plate and 8 × 8 point samples for the ray-cast occluders.
+    evidence_smoothness : float
+        ε of the prior's precision ∇ᵀ∇ + ε I (correlations over about
+        ε^{-1/2} patches). On 16 full-size captures, ε = 0.01, 0.1 and 1
+        all made the truth more likely than stage 3's estimate, except ε = 1
+        on rocket at 1e6 (α set at each point there; see README, Accuracy).
+    evidence_simplex, evidence_tolerance, evidence_max_evaluations :
+        The first simplex's steps (m in x, y, z), the size (m) at which the
+        simplex stops and the cap on evaluations (about 70 are used).
     difference : bool
         Apply the vertical difference (background cancellation).
     """
@@ -322,6 +340,14 @@ class SearchSchedule:
     tv_final_wall_shape: tuple[int, int] = (52, 126)
     tv_lattice_hop: bool = True
     tv_lattice_iterations: int = 300
+    evidence_polish: bool = True
+    evidence_wall_shape: tuple[int, int] = (52, 126)
+    evidence_subsamples: int | None = 4
+    evidence_mesh_subsamples: int | None = 8
+    evidence_smoothness: float = 0.1
+    evidence_simplex: tuple[float, float, float] = (0.001, 0.0015, 0.001)
+    evidence_tolerance: float = 2e-5
+    evidence_max_evaluations: int = 150
     difference: bool = True
 
 
@@ -634,6 +660,22 @@ def _localize(
             tv_setup, y, position, schedule=schedule, progress=report, alternatives=alternatives
         )
         landscape["tv"] = tv_trace
+        evaluations += n_eval
+    if schedule.polish and schedule.evidence_polish:
+        sub = (
+            schedule.evidence_subsamples
+            if setup.occluder.is_flat_plate
+            else schedule.evidence_mesh_subsamples
+        )
+        wall = y.shape[:2]
+        shape = schedule.evidence_wall_shape
+        evidence_setup = _stage_setup(
+            setup, (min(shape[0], wall[0]), min(shape[1], wall[1])), None, sub
+        )
+        position, evidence_trace, n_eval = polish_by_evidence(
+            evidence_setup, y, position, schedule=schedule, progress=report
+        )
+        landscape["evidence"] = evidence_trace
         evaluations += n_eval
     return OccluderEstimate(
         position=_tuple3(position),
@@ -1151,6 +1193,80 @@ def polish_by_tv_fit(
         n_eval += converged.evaluations + final.evaluations - before
         report("tv", 1.0)
     return position, trace, n_eval
+
+
+def polish_by_evidence(
+    setup: Setup,
+    measurement: NDArray,
+    start: NDArray | Sequence[float],
+    *,
+    schedule: SearchSchedule | None = None,
+    progress: ProgressFn | None = None,
+) -> tuple[NDArray, dict, int]:
+    """Stage 4: maximize the evidence of the position, the scene integrated out.
+
+    .. math::
+
+        \\hat p = \\arg\\min_p \\; -2 \\log p(y \\mid p) = \\arg\\min_p \\sum_c
+        \\lVert d_c - m_c B 1 \\rVert^2_{\\Sigma_c(p)^{-1}} + \\log\\det \\Sigma_c(p),
+
+    Σ_c(p) = σ_c² I + s_c² B(p) Q⁻¹ B(p)ᵀ under a Gaussian smoothness prior
+    on the scene (:class:`periscope.engine.evidence.SceneEvidence`, its
+    α_c = σ_c²/s_c² calibrated at ``start``), on the setup's grids (here
+    the full-width wall, ``evidence_wall_shape``). Nelder–Mead from
+    ``start`` with a first simplex of ``evidence_simplex`` (m per axis),
+    until the simplex is within ``evidence_tolerance`` (m) or after
+    ``evidence_max_evaluations``; the start is one of its vertices, so the
+    result is never less likely than the start. The evidence is smooth in p
+    for the flat plate (exact-area visibility) and needs no warm start, so
+    a simplex fits it better than coordinate rounds. Returns the position,
+    the trace (``start`` and ``end`` positions, −2 log p at both, the
+    calibrated α per channel and the simplex's path) and the number of
+    evaluations.
+    """
+    schedule = schedule or SearchSchedule()
+    report = progress or (lambda stage_name, fraction: None)
+    model = TransportModel(setup)
+    y = block_resize(np.asarray(measurement, dtype=np.float64), setup.wall.shape)
+    evidence = SceneEvidence(y, setup.scene.shape, smoothness=schedule.evidence_smoothness)
+    origin = np.asarray(start, dtype=np.float64)
+    scale = np.asarray(schedule.evidence_simplex, dtype=np.float64)
+    path: list[tuple[list[float], float]] = []
+
+    def value(u: NDArray) -> float:
+        p = origin + u * scale
+        v = evidence.value(model.matrix(_tuple3(p))) if _valid(setup, p) else float("inf")
+        path.append((p.tolist(), v if np.isfinite(v) else float("nan")))
+        report("evidence", min(len(path) / schedule.evidence_max_evaluations, 1.0))
+        return v
+
+    evidence.calibrate(model.matrix(_tuple3(origin)))
+    result = scipy.optimize.minimize(
+        value,
+        np.zeros(3),
+        method="Nelder-Mead",
+        options={
+            "initial_simplex": np.vstack([np.zeros(3), np.eye(3)]),
+            "xatol": schedule.evidence_tolerance / float(scale.min()),
+            "fatol": 0.5,
+            "maxfev": schedule.evidence_max_evaluations,
+        },
+    )
+    best = origin + np.asarray(result.x) * scale
+    first, last = path[0][1], float(result.fun)  # the simplex's first vertex is the start
+    if not np.isfinite(last) or last > first:
+        best, last = origin, first
+    report("evidence", 1.0)
+    assert evidence.alpha is not None
+    trace = {
+        "start": origin.tolist(),
+        "end": best.tolist(),
+        "start_value": first,
+        "end_value": last,
+        "alpha": evidence.alpha.tolist(),
+        "path": path,
+    }
+    return best, trace, len(path)
 
 
 def lattice_step(setup: Setup, position: NDArray | Sequence[float]) -> NDArray[np.float64]:

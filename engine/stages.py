@@ -5,15 +5,17 @@ from __future__ import annotations
 #: Share of a whole job's progress per stage, as (start, end) fractions:
 #: what progress bars and the service's progress field report.
 STAGE_SHARES: dict[str, tuple[float, float]] = {
-    # measured on a full-size job (letters 1e6, 2 cores, this round): 1.2,
-    # 2.8, 13.3, 0 and 8.5 s of localization, then about 2.5 s of
+    # measured on a full-size job (bars 1e6, 2 cores): about 28 s for stages
+    # 1-3 (split as measured in an earlier round: 1.2, 2.8, 13.3, 0 and 8.5 s),
+    # 24 s for stage 4 (the evidence, ~70 evaluations), then about 2.5 s of
     # transport and reconstruction
-    "localize:coarse": (0.0, 0.04),
-    "localize:refine": (0.04, 0.14),
-    "localize:valley": (0.14, 0.61),
-    "localize:polish": (0.61, 0.62),
-    "localize:tv": (0.62, 0.91),
-    "reconstruct": (0.91, 1.0),
+    "localize:coarse": (0.0, 0.02),
+    "localize:refine": (0.02, 0.08),
+    "localize:valley": (0.08, 0.34),
+    "localize:polish": (0.34, 0.35),
+    "localize:tv": (0.35, 0.51),
+    "localize:evidence": (0.51, 0.95),
+    "reconstruct": (0.95, 1.0),
 }
 
 

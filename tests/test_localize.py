@@ -303,7 +303,9 @@ def test_estimate_structure_progress_and_search_box() -> None:
     for p in [est.position, est.subspace_position, *est.per_channel]:
         assert all(lo <= v <= hi for v, (lo, hi) in zip(p, box, strict=True))
     np.testing.assert_allclose(est.subspace_position, np.mean(est.per_channel, axis=0))
-    assert {"coarse", "rounds", "valley", "valley_rescan", "polish", "tv"} <= set(est.landscape)
+    assert {"coarse", "rounds", "valley", "valley_rescan", "polish", "tv", "evidence"} <= set(
+        est.landscape
+    )
     # stage 3 first ranks the re-scanned depths' valley floors (and the start) by F
     # then its rounds, then the two final rounds on a wall grid of full width, then
     # the patch-lattice check there (F at the estimate and one patch row either side)
@@ -323,15 +325,24 @@ def test_estimate_structure_progress_and_search_box() -> None:
     assert len(est.landscape["rounds"]) == 3 * 1 * 3  # channels × rounds × axes
     assert est.evaluations > 27
     stages = [s for s, _ in calls]
-    assert stages[0] == "coarse" and "refine" in stages and stages[-1] == "tv"
+    assert stages[0] == "coarse" and "refine" in stages and stages[-1] == "evidence"
     assert stages.index("valley") > max(i for i, s in enumerate(stages) if s == "refine")
     assert stages.index("tv") > max(i for i, s in enumerate(stages) if s == "polish")
-    for stage in ("coarse", "refine", "valley", "polish", "tv"):
+    assert stages.index("evidence") > max(i for i, s in enumerate(stages) if s == "tv")
+    for stage in ("coarse", "refine", "valley", "polish", "tv", "evidence"):
         fractions = [f for s, f in calls if s == stage]
         assert fractions == sorted(fractions) and fractions[-1] == pytest.approx(1.0)
     # stage 3 reports each starting point's fit, not only its coordinate rounds
     n_starts = len(est.landscape["tv"][0]["values"])
     assert len([s for s, _ in calls if s == "tv"]) >= n_starts + 4
+    # stage 4 starts where stage 3 ended, ends at the most likely point of its path
+    # and is never less likely than its start
+    ev = est.landscape["evidence"]
+    np.testing.assert_allclose(ev["end"], est.position)
+    values = [v for _, v in ev["path"]]
+    assert ev["path"][0][0] == pytest.approx(ev["start"])
+    assert ev["start_value"] == values[0] and ev["end_value"] == pytest.approx(np.nanmin(values))
+    assert len(ev["alpha"]) == 3 and min(ev["alpha"]) > 0
 
 
 def test_search_box_without_a_valid_position_is_an_input_error() -> None:
@@ -453,11 +464,13 @@ def test_stein_term_is_reproducible_and_scales_with_the_noise_variance() -> None
 #: residual jagged: the chair lands 0.8–2.0 cm off, the box about 2 cm (on 8 x 8
 #: samples in stage 3; 5.24 cm on 4 x 4).
 MISSES: dict[str, str] = {
-    "box-1e6": "10.02 cm (dx -6.95, dy -7.21 cm: a wrong depth) with the valley on 4 x 4 point "
+    "box-1e6": "4.27 cm (dx -3.10, dy -2.94 cm) with stage 4 (the evidence), 10.02 cm without it "
+    "(dx -6.95, dy -7.21 cm: a wrong depth), with the valley on 4 x 4 point "
     "samples per patch for meshes (1.87 cm on 2 x 2, which left the full-size chair's estimate "
     "to the last bits; at full size the box lands 0.33-0.48 cm off either way): point-sampled "
     "visibility, jagged residual on this 8 x 10 scene grid",
-    "chair-1e6": "2.57 cm (dz +1.52 cm; 1.84 cm with the valley on 2 x 2 samples per patch, "
+    "chair-1e6": "1.08 cm (dy +0.91 cm) with stage 4 (the evidence); without it 2.57 cm "
+    "(dz +1.52 cm; 1.84 cm with the valley on 2 x 2 samples per patch, "
     "1.95 cm with stage 3's x scan at 1 mm): on this 8 x 10 scene grid the jagged residual "
     "amplifies last-bit differences",
 }
@@ -514,15 +527,6 @@ def full_size_transport() -> np.ndarray:
     )
 
 
-#: Where the estimate's reconstruction is at the edge of the 1-dB target:
-#: blobs at 1e5 (seed 0) is 0.19 cm off and 25.07 dB against 25.98 at the
-#: truth (``bench pipeline``) since stage 3's full-width round runs twice
-#: (one pass: 0.25 cm, dy −2.2 mm, 24.45 dB). The margin is 0.09 dB, so a
-#: miss here is recorded rather than failed; the assertions before it still
-#: hold.
-PSNR_KNOWN_MISS = {("blobs", 1e5)}
-
-
 @pytest.mark.parametrize(
     "scene, photons, limit",
     [
@@ -540,9 +544,10 @@ def test_full_size_job_on_a_scene_finer_than_the_reconstruction_grid(
     the simulator's finer model, 20 % tilted ambient light: the whole job
     (``run_job``, the default search) lands within 1 cm of the truth at 1e6
     photo-electrons, 2 cm at 1e5, and its reconstruction is within 1 dB PSNR
-    of the one at the true position (``periscope bench pipeline``, seed 0:
-    bars 1e6 0.05 cm, 18.98 against 19.00 dB), except where
-    ``PSNR_KNOWN_MISS`` says. The smooth blobs at 1e5 are the case the Stein
+    of the one at the true position (here, with stage 4: bars 1e6 0.08 cm,
+    18.81 against 18.90 dB; blobs 1e5 0.06 cm, 25.83 against 25.98 dB, which
+    without stage 4 was 0.19 cm and 0.91 dB short, so this test recorded it
+    as a known miss). The smooth blobs at 1e5 are the case the Stein
     correction of stage 3 is for: 2.38 cm off without it (F keeps falling
     towards the wall), 0.25 cm with it.
     """
@@ -570,8 +575,6 @@ def test_full_size_job_on_a_scene_finer_than_the_reconstruction_grid(
     p_disc = psnr(at_truth_disc.image, truth)
     print(f"discrepancy rule's lambda at the truth: {p_disc:.2f} dB")
     assert p_est >= p_disc - 1.0
-    if p_est < p_true - 1.0 and (scene, photons) in PSNR_KNOWN_MISS:
-        pytest.xfail(f"PSNR {p_est:.2f} dB at the estimate, {p_true:.2f} at the truth")
     assert p_est >= p_true - 1.0, f"PSNR {p_est:.2f} dB at the estimate, {p_true:.2f} at the truth"
 
 

@@ -13,6 +13,7 @@ ORDER = [
     "localize:valley",
     "localize:polish",
     "localize:tv",
+    "localize:evidence",
     "reconstruct",
 ]
 
