@@ -273,15 +273,9 @@ class SearchSchedule:
         on the evidence of the position, the scene integrated out under a
         Gaussian smoothness prior (:mod:`periscope.engine.evidence`).
     evidence_wall_shape, evidence_subsamples, evidence_mesh_subsamples :
-        Its wall grid (the full width of stage 3's final rounds) and cells
-        per patch (exact-area cells for the plate, point samples for the
-        ray-cast occluders).
-    evidence_column_factor : int
-        Its scene grid: the setup's rows and this many times its columns
-        (29 × 72 for ``nature2019``). See README, Accuracy: on the setup's
-        own 29 × 36 grid the evidence was lowest 3.8 mm off in x on the
-        rocket photograph at 1e6 (the image 6.5 dB worse than at the
-        truth), at 29 × 72 0.1 mm off.
+        Its grids (the scene grid is the setup's): the full-width wall of
+        stage 3's final rounds, 4 × 4 exact-area cells per patch for the
+        plate and 8 × 8 point samples for the ray-cast occluders.
     evidence_smoothness : float
         ε of the prior's precision ∇ᵀ∇ + ε I (correlations over about
         ε^{-1/2} patches). On 16 full-size captures, ε = 0.01, 0.1 and 1
@@ -348,9 +342,8 @@ class SearchSchedule:
     tv_lattice_iterations: int = 300
     evidence_polish: bool = True
     evidence_wall_shape: tuple[int, int] = (52, 126)
-    evidence_subsamples: int | None = 2
+    evidence_subsamples: int | None = 4
     evidence_mesh_subsamples: int | None = 8
-    evidence_column_factor: int = 2
     evidence_smoothness: float = 0.1
     evidence_simplex: tuple[float, float, float] = (0.001, 0.0015, 0.001)
     evidence_tolerance: float = 2e-5
@@ -678,10 +671,6 @@ def _localize(
         shape = schedule.evidence_wall_shape
         evidence_setup = _stage_setup(
             setup, (min(shape[0], wall[0]), min(shape[1], wall[1])), None, sub
-        )
-        rows, cols = setup.scene.shape
-        evidence_setup = evidence_setup.with_scene_shape(
-            (rows, cols * schedule.evidence_column_factor)
         )
         position, evidence_trace, n_eval = polish_by_evidence(
             evidence_setup, y, position, schedule=schedule, progress=report
@@ -1223,9 +1212,8 @@ def polish_by_evidence(
 
     Σ_c(p) = σ_c² I + s_c² B(p) Q⁻¹ B(p)ᵀ under a Gaussian smoothness prior
     on the scene (:class:`periscope.engine.evidence.SceneEvidence`, its
-    α_c = σ_c²/s_c² calibrated at ``start``), on the setup's grids (in the
-    search, the full-width wall of ``evidence_wall_shape`` and a scene grid
-    with ``evidence_column_factor`` times the columns). Nelder–Mead from
+    α_c = σ_c²/s_c² calibrated at ``start``), on the setup's grids (here
+    the full-width wall, ``evidence_wall_shape``). Nelder–Mead from
     ``start`` with a first simplex of ``evidence_simplex`` (m per axis),
     until the simplex is within ``evidence_tolerance`` (m) or after
     ``evidence_max_evaluations``; the start is one of its vertices, so the
@@ -1233,8 +1221,8 @@ def polish_by_evidence(
     for the flat plate (exact-area visibility) and needs no warm start, so
     a simplex fits it better than coordinate rounds. Returns the position,
     the trace (``start`` and ``end`` positions, −2 log p at both, the
-    calibrated α per channel, the scene grid and the simplex's path) and
-    the number of evaluations.
+    calibrated α per channel and the simplex's path) and the number of
+    evaluations.
     """
     schedule = schedule or SearchSchedule()
     report = progress or (lambda stage_name, fraction: None)
@@ -1276,7 +1264,6 @@ def polish_by_evidence(
         "start_value": first,
         "end_value": last,
         "alpha": evidence.alpha.tolist(),
-        "scene": list(setup.scene.shape),
         "path": path,
     }
     return best, trace, len(path)

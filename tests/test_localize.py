@@ -343,7 +343,6 @@ def test_estimate_structure_progress_and_search_box() -> None:
     assert ev["path"][0][0] == pytest.approx(ev["start"])
     assert ev["start_value"] == values[0] and ev["end_value"] == pytest.approx(np.nanmin(values))
     assert len(ev["alpha"]) == 3 and min(ev["alpha"]) > 0
-    assert ev["scene"] == [setup.scene.shape[0], 2 * setup.scene.shape[1]]
 
 
 def test_search_box_without_a_valid_position_is_an_input_error() -> None:
