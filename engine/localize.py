@@ -1237,7 +1237,8 @@ def polish_by_evidence(
         p = origin + u * scale
         v = evidence.value(model.matrix(_tuple3(p))) if _valid(setup, p) else float("inf")
         path.append((p.tolist(), v if np.isfinite(v) else float("nan")))
-        report("evidence", min(len(path) / schedule.evidence_max_evaluations, 1.0))
+        # Nelder-Mead ends after about 70 evaluations on full-size captures
+        report("evidence", min(len(path) / 80.0, 0.99))
         return v
 
     evidence.calibrate(model.matrix(_tuple3(origin)))
