@@ -58,6 +58,13 @@ divergence term estimated by Monte Carlo at the valley's floor. Its depth
 moves follow the ray from the scene's centre, and a last round runs on a
 wall grid of the full width (52 × 126 for ``nature2019``),
 where x — which a 52 × 52 grid barely determines — is pinned.
+
+Stage 4 — :func:`polish_by_evidence`: Nelder–Mead from stage 3's estimate
+on the evidence −2 log p(y | p), the scene integrated out under a Gaussian
+smoothness prior (:mod:`periscope.engine.evidence`), on stage 3's
+full-width wall. F's plug-in image and Monte-Carlo Stein term are biased
+by as much as the differences between its basins a millimetre apart; the
+evidence's complexity term is exact.
 """
 
 from __future__ import annotations
