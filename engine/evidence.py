@@ -135,9 +135,9 @@ class SceneEvidence:
 
         The generalized eigenpairs BᵀB w_i = λ_i Q w_i (w_iᵀ Q w_j = δ_ij)
         make the evidence a cheap function of α: −2 log p = [‖r‖² −
-        Σ t_i²/(λ_i + α)]/σ² + Σ log(1 + λ_i/α), t_i = w_iᵀ Bᵀ r. It is minimized over
-        log α on a grid of 10⁻¹² … 10⁶ σ₁(G) and then by a bounded line
-        search around the grid's best.
+        Σ t_i²/(λ_i + α)]/σ² + Σ log(1 + λ_i/α), t_i = w_iᵀ Bᵀ r. It is
+        minimized over log α on a grid of 10⁻¹² … 10⁶ times the largest λ_i
+        and then by a bounded line search around the grid's best.
         """
         b = self._project(a)
         gram = self._gram(b)
