@@ -147,18 +147,23 @@ class SceneEvidence:
         top = float(lam[-1])
         tb = w.T @ gram.sum(axis=1)
         b1 = b.sum(axis=1)
+        b1b1 = b1 @ b1
         alphas = []
         for c in range(self.data.shape[1]):
             d = self.data[:, c]
             td = w.T @ (b.T @ d)
             s2 = float(self.noise[c]) ** 2
+            dd, b1d = float(d @ d), float(b1 @ d)
 
-            def value(log_alpha: float, d: NDArray = d, td: NDArray = td, s2: float = s2) -> float:
-                w = 1.0 / (lam + top * np.exp(log_alpha))
-                m = (b1 @ d - np.sum(td * tb * w)) / (b1 @ b1 - np.sum(tb * tb * w))
-                rr = d @ d - 2.0 * m * (b1 @ d) + m * m * (b1 @ b1)
+            def value(
+                log_alpha: float, td: NDArray = td, s2: float = s2, dd: float = dd, b1d: float = b1d
+            ) -> float:
+                alpha = top * np.exp(log_alpha)
+                w = 1.0 / (lam + alpha)
+                m = (b1d - np.sum(td * tb * w)) / (b1b1 - np.sum(tb * tb * w))
+                rr = dd - 2.0 * m * b1d + m * m * b1b1
                 quad = rr - np.sum((td - m * tb) ** 2 * w)
-                return float(quad / s2 + np.sum(np.log1p(lam / (top * np.exp(log_alpha)))))
+                return float(quad / s2 + np.sum(np.log1p(lam / alpha)))
 
             grid = np.linspace(-12.0, 6.0, 37) * np.log(10.0)
             k = int(np.argmin([value(g) for g in grid]))

@@ -382,14 +382,15 @@ class OccluderEstimate:
     evaluations: int = 0
 
 
+def at_most(shape: tuple[int, int], limit: tuple[int, int]) -> tuple[int, int]:
+    """``shape`` capped at ``limit`` along each axis."""
+    return (min(shape[0], limit[0]), min(shape[1], limit[1]))
+
+
 def _stage_setup(
     setup: Setup, wall: tuple[int, int] | None, scene: tuple[int, int] | None, sub: int | None
 ) -> Setup:
     """The setup on a stage's reduced grids, each capped at the setup's own."""
-
-    def at_most(shape: tuple[int, int], limit: tuple[int, int]) -> tuple[int, int]:
-        return (min(shape[0], limit[0]), min(shape[1], limit[1]))
-
     s = setup
     if wall is not None:
         s = s.with_wall_shape(at_most(wall, setup.wall.shape))
@@ -674,11 +675,8 @@ def _localize(
             if setup.occluder.is_flat_plate
             else schedule.evidence_mesh_subsamples
         )
-        wall = y.shape[:2]
-        shape = schedule.evidence_wall_shape
-        evidence_setup = _stage_setup(
-            setup, (min(shape[0], wall[0]), min(shape[1], wall[1])), None, sub
-        )
+        evidence_wall = at_most(schedule.evidence_wall_shape, y.shape[:2])
+        evidence_setup = _stage_setup(setup, evidence_wall, None, sub)
         position, evidence_trace, n_eval = polish_by_evidence(
             evidence_setup, y, position, schedule=schedule, progress=report
         )
@@ -1164,8 +1162,7 @@ def polish_by_tv_fit(
     final_setup, final = setup, crit
     if final_rounds:
         wall = np.asarray(measurement).shape[:2]
-        shape = schedule.tv_final_wall_shape
-        final_setup = setup.with_wall_shape((min(shape[0], wall[0]), min(shape[1], wall[1])))
+        final_setup = setup.with_wall_shape(at_most(schedule.tv_final_wall_shape, wall))
         final = criterion(final_setup)
         # the Stein term relative to ‖d‖² does not depend on the wall grid
         # (finer pixels: more of them, each noisier), so the slope carries over
