@@ -121,9 +121,17 @@ class SceneEvidence:
     def _project(self, a: NDArray) -> NDArray[np.float64]:
         """Π a for a (M, k): a with its room light (:func:`room_light_basis`) removed."""
         rows, cols = self.wall_shape
-        b = np.asarray(a, dtype=np.float64).reshape(rows, cols, -1)
-        b = (b - b.mean(axis=0, keepdims=True)).reshape(rows * cols, -1)
-        return b - self._planes @ (self._planes.T @ b)
+        # in place: for A (6,552 × 2,088 in float64, 109 MB) each fresh array
+        # costs a pass of page faults
+        b = np.array(a, dtype=np.float64, order="C").reshape(rows, cols, -1)
+        b -= b.mean(axis=0, keepdims=True)
+        b = b.reshape(rows * cols, -1)
+        coefficients = self._planes.T @ b
+        # bᵀ (Fortran-ordered: updated in place) −= coefficientsᵀ planesᵀ
+        updated = scipy.linalg.blas.dgemm(
+            -1.0, coefficients.T, self._planes.T, beta=1.0, c=b.T, overwrite_c=True
+        )
+        return np.asarray(updated.T)
 
     def _gram(self, b: NDArray) -> NDArray[np.float64]:
         """BᵀB by the symmetric rank-k update (half a general product's work)."""
@@ -178,6 +186,27 @@ class SceneEvidence:
 
         One Cholesky factorization of H_c = BᵀB + α_c Q per channel.
         """
+        return self._evaluate(a, misfit=False)[0]
+
+    def misfit(self, a: NDArray) -> NDArray[np.float64]:
+        """χ²_c/ν of the posterior-mean fit at A, per channel (dimensionless).
+
+        .. math::
+
+            \\chi^2_c = \\lVert d_c - B \\hat g_c \\rVert^2 / \\sigma_c^2, \\qquad
+            \\hat g_c = m_c \\mathbf 1 + H_c^{-1} B^T (d_c - m_c B \\mathbf 1),
+
+        ν = M − cols − 3, the pixels less the room light's basis. About 1
+        (a little above: σ̂ and the model are not exact; 1.03–1.3 on the
+        benchmark's scenes at the truth) when the scene grid can hold what
+        the wall shows, well above when the scene has detail its patches
+        cannot represent (3.1 on the rocket photograph at 1e6 photons).
+        """
+        misfit = self._evaluate(a, misfit=True)[1]
+        assert misfit is not None
+        return misfit
+
+    def _evaluate(self, a: NDArray, *, misfit: bool) -> tuple[float, NDArray[np.float64] | None]:
         if self.alpha is None:
             self.calibrate(a)
         assert self.alpha is not None
@@ -187,12 +216,15 @@ class SceneEvidence:
         g1 = gram.sum(axis=1)
         n = gram.shape[0]
         total = 0.0
-        for c in range(self.data.shape[1]):
+        channels = self.data.shape[1]
+        chi2 = np.full(channels, np.inf)
+        dof = self.data.shape[0] - self.wall_shape[1] - self._planes.shape[1]
+        for c in range(channels):
             alpha = float(self.alpha[c])
             try:
                 factor = scipy.linalg.cho_factor(gram + alpha * self.precision, check_finite=False)
             except np.linalg.LinAlgError:
-                return float("inf")
+                return float("inf"), chi2 if misfit else None
             u, v = scipy.linalg.cho_solve(factor, np.column_stack([bd[:, c], g1])).T
             d = self.data[:, c]
             one_bd = float(bd[:, c].sum())
@@ -201,5 +233,9 @@ class SceneEvidence:
             br = bd[:, c] - m * g1
             quad = rr - br @ (u - m * v)
             logdet = 2.0 * np.log(np.diag(factor[0])).sum() - n * np.log(alpha) - self._logdet_q
-            total += quad / float(self.noise[c]) ** 2 + logdet
-        return float(total)
+            s2 = float(self.noise[c]) ** 2
+            total += quad / s2 + logdet
+            if misfit:
+                residual = d - m * b.sum(axis=1) - b @ (u - m * v)
+                chi2[c] = float(residual @ residual) / s2 / dof
+        return float(total), chi2 if misfit else None

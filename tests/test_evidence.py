@@ -91,3 +91,31 @@ def test_the_true_transport_is_the_more_likely() -> None:
     ev = SceneEvidence(y, scene)
     ev.calibrate(a)
     assert ev.value(a) < ev.value(other)
+
+
+def test_misfit_is_one_where_the_grid_holds_the_scene_and_large_where_it_cannot() -> None:
+    """χ²/ν of the posterior-mean fit: about 1 (between 1 − N/ν and 1.1) for data
+    the transport can explain at the known noise,
+    several times that when the scene has a column pattern the model's columns
+    cannot represent (the data made with twice the scene columns)."""
+    rng = np.random.default_rng(6)
+    wall, scene = (40, 40), (6, 8)
+    fine_cols = 2 * scene[1]
+    m = wall[0] * wall[1]
+    fine = rng.uniform(0.0, 1.0, size=(m, scene[0] * fine_cols))
+    # the coarse transport: each coarse patch is two neighbouring fine columns
+    coarse = fine.reshape(m, scene[0], scene[1], 2).sum(axis=3).reshape(m, -1)
+    sigma = 0.01
+    smooth = rng.uniform(0.5, 1.5, size=(scene[0], scene[1], 3))
+    fine_smooth = np.repeat(smooth, 2, axis=1).reshape(-1, 3) * 0.5
+    stripes = fine_smooth * (1.0 + 0.8 * np.tile([1.0, -1.0], scene[0] * scene[1])[:, None])
+    dof = m - wall[1] - 3
+    n = scene[0] * scene[1]
+    for image, low, high in ((fine_smooth, 1.0 - n / dof - 0.1, 1.1), (stripes, 3.0, np.inf)):
+        y = (fine @ image + sigma * rng.normal(size=(m, 3))).reshape(*wall, 3)
+        ev = SceneEvidence(y, scene, noise=np.full(3, sigma))
+        ev.calibrate(coarse)
+        chi2 = ev.misfit(coarse)
+        assert chi2.shape == (3,)
+        print(f"misfit {chi2}")
+        assert np.all((chi2 > low) & (chi2 < high)), chi2
