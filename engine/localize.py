@@ -62,14 +62,19 @@ where x — which a 52 × 52 grid barely determines — is pinned.
 Stage 4 — :func:`polish_by_evidence`: Nelder–Mead from stage 3's estimate
 on the evidence −2 log p(y | p), the scene integrated out under a Gaussian
 smoothness prior (:mod:`periscope.engine.evidence`), on stage 3's
-full-width wall. F's plug-in image and Monte-Carlo Stein term are biased
-by as much as the differences between its basins a millimetre apart; the
-evidence's complexity term is exact.
+full-width wall, its scene grid moved with the occluder
+(:func:`follow_occluder`) so that the patches' edges cast the same shadows
+at every point tried. F's plug-in image and Monte-Carlo Stein term are
+biased by as much as the differences between its basins a millimetre apart;
+the evidence's complexity term is exact. On the fixed grid the evidence
+ripples along x with the patch lattice (by thousands in −2 log p on a
+detailed photograph), on the moving grid it is a smooth bowl.
 """
 
 from __future__ import annotations
 
 import abc
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -291,6 +296,28 @@ class SearchSchedule:
     evidence_simplex, evidence_tolerance, evidence_max_evaluations :
         The first simplex's steps (m in x, y, z), the size (m) at which the
         simplex stops and the cap on evaluations (about 70 are used).
+    evidence_grid_follows, evidence_refine_follows : bool
+        Evaluate the evidence of the first pass (of the refinement) at each
+        point on the scene grid carried along with the occluder
+        (:func:`follow_occluder`) instead of the setup's fixed grid. Off by
+        default. On the fixed grid −2 log p ripples along x by thousands
+        with a period of one patch's shadow (5.1 mm for ``nature2019``),
+        by how well the scene's edges line up with the patches; on the
+        moving grid it is a smooth bowl, but the field's edges move with it
+        and the shadows' x no longer pins anything but the radiometry: in
+        the benchmark the moving grid lost blobs 1e6 (6.8 mm off, −6.8 dB)
+        and coffee 1e6 (−1.4 dB) (see README, Accuracy).
+    evidence_refine_misfit, evidence_refine_columns :
+        Where the fit at the end of the first pass leaves χ²/ν (the misfit
+        of :meth:`~periscope.engine.evidence.SceneEvidence.misfit`) above
+        ``evidence_refine_misfit`` in some channel, the scene has detail its
+        patches cannot hold and the evidence is biased by it; stage 4 then
+        runs again on a scene grid with ``evidence_refine_columns`` times
+        the columns (x, the weak axis), from the first pass's end and from
+        stage 3's estimate, keeping the more likely end. 1 turns it
+        off. At the truth on 16 full-size captures χ²/ν was 1.03–1.3 except
+        on the rocket photograph (3.1 at 1e6 photons), letters at 1e6 (3.4,
+        red) and bars at 1e6 (2.0, blue).
     difference : bool
         Apply the vertical difference (background cancellation).
     """
@@ -353,6 +380,10 @@ class SearchSchedule:
     evidence_mesh_subsamples: int | None = 8
     evidence_smoothness: float = 0.1
     evidence_simplex: tuple[float, float, float] = (0.001, 0.0015, 0.001)
+    evidence_grid_follows: bool = False
+    evidence_refine_follows: bool = False
+    evidence_refine_misfit: float = 1.5
+    evidence_refine_columns: int = 2
     evidence_tolerance: float = 2e-5
     evidence_max_evaluations: int = 150
     difference: bool = True
@@ -1217,7 +1248,9 @@ def polish_by_evidence(
     Σ_c(p) = σ_c² I + s_c² B(p) Q⁻¹ B(p)ᵀ under a Gaussian smoothness prior
     on the scene (:class:`periscope.engine.evidence.SceneEvidence`, its
     α_c = σ_c²/s_c² calibrated at ``start``), on the setup's grids (here
-    the full-width wall, ``evidence_wall_shape``). Nelder–Mead from
+    the full-width wall, ``evidence_wall_shape``), the scene grid carried
+    along with the occluder from ``start`` (:func:`follow_occluder`, unless
+    ``evidence_grid_follows`` is off). Nelder–Mead from
     ``start`` with a first simplex of ``evidence_simplex`` (m per axis),
     until the simplex is within ``evidence_tolerance`` (m) or after
     ``evidence_max_evaluations``; the start is one of its vertices, so the
@@ -1230,48 +1263,159 @@ def polish_by_evidence(
     """
     schedule = schedule or SearchSchedule()
     report = progress or (lambda stage_name, fraction: None)
-    model = TransportModel(setup)
     y = block_resize(np.asarray(measurement, dtype=np.float64), setup.wall.shape)
-    evidence = SceneEvidence(y, setup.scene.shape, smoothness=schedule.evidence_smoothness)
     origin = np.asarray(start, dtype=np.float64)
+    # Nelder-Mead ends after about 70 evaluations on full-size captures
+    best, trace = _evidence_simplex(
+        setup,
+        y,
+        origin,
+        schedule,
+        lambda n: report("evidence", 0.6 * min(n / 80.0, 1.0)),
+        follows=schedule.evidence_grid_follows,
+    )
+    trace["refined"] = None
+    rows, cols = setup.scene.shape
+    factor = schedule.evidence_refine_columns
+    if factor > 1 and max(trace["misfit"]) > schedule.evidence_refine_misfit:
+        finer = setup.with_scene_shape((rows, cols * factor))
+        # from the first pass's end and from stage 3's estimate, the more likely
+        # end kept: on the finer grid's own lattice ripple (one period 2.6 mm
+        # for nature2019) the first pass's end can lie one period off
+        best, trace["refined"] = _evidence_simplex(
+            finer,
+            y,
+            [best, origin],
+            schedule,
+            lambda n: report("evidence", 0.6 + 0.39 * min(n / 80.0, 1.0)),
+            follows=schedule.evidence_refine_follows,
+        )
+    report("evidence", 1.0)
+    evaluations = len(trace["path"]) + (len(trace["refined"]["path"]) if trace["refined"] else 0)
+    return best, trace, evaluations
+
+
+def _evidence_simplex(
+    setup: Setup,
+    y: NDArray,
+    starts: NDArray | Sequence[NDArray],
+    schedule: SearchSchedule,
+    on_evaluation: Callable[[int], None],
+    *,
+    follows: bool,
+) -> tuple[NDArray, dict]:
+    """Nelder–Mead runs of :func:`polish_by_evidence` on ``setup``'s grids.
+
+    One run from each of ``starts`` (one point (3,) or several), all under
+    the α calibrated at the first, and the most likely end is kept. The
+    scene grid is the setup's or, with ``follows``, carried along with the
+    occluder from the first start (:func:`follow_occluder`). Returns that
+    end and the trace: the winning run's start and end, −2 log p at both,
+    α, every evaluation's point and value (``path``, all runs), the scene
+    grid, whether it followed and the misfit (χ²/ν per channel,
+    :meth:`SceneEvidence.misfit`) at the end.
+    """
+    evidence = SceneEvidence(y, setup.scene.shape, smoothness=schedule.evidence_smoothness)
     scale = np.asarray(schedule.evidence_simplex, dtype=np.float64)
     path: list[tuple[list[float], float]] = []
+    pinned = TransportModel(setup)
+    points = np.atleast_2d(np.asarray(starts, dtype=np.float64))
+    candidates = [
+        q for k, q in enumerate(points) if not any(np.array_equal(q, r) for r in points[:k])
+    ]
+    reference = candidates[0]
 
-    def value(u: NDArray) -> float:
-        p = origin + u * scale
-        v = evidence.value(model.matrix(_tuple3(p))) if _valid(setup, p) else float("inf")
-        path.append((p.tolist(), v if np.isfinite(v) else float("nan")))
-        # Nelder-Mead ends after about 70 evaluations on full-size captures
-        report("evidence", min(len(path) / 80.0, 0.99))
-        return v
+    def transport(p: NDArray) -> NDArray:
+        if not follows:
+            return pinned.matrix(_tuple3(p))
+        return TransportModel(follow_occluder(setup, p, reference)).matrix(_tuple3(p))
 
-    evidence.calibrate(model.matrix(_tuple3(origin)))
-    result = scipy.optimize.minimize(
-        value,
-        np.zeros(3),
-        method="Nelder-Mead",
-        options={
-            "initial_simplex": np.vstack([np.zeros(3), np.eye(3)]),
-            "xatol": schedule.evidence_tolerance / float(scale.min()),
-            "fatol": 0.5,
-            "maxfev": schedule.evidence_max_evaluations,
-        },
-    )
-    best = origin + np.asarray(result.x) * scale
-    first, last = path[0][1], float(result.fun)  # the simplex's first vertex is the start
-    if not np.isfinite(last) or last > first:
-        best, last = origin, first
-    report("evidence", 1.0)
+    evidence.calibrate(pinned.matrix(_tuple3(reference)))
+    runs = []
+    for origin in candidates:
+        first_index = len(path)
+
+        def value(u: NDArray, origin: NDArray = origin) -> float:
+            p = origin + u * scale
+            v = evidence.value(transport(p)) if _valid(setup, p) else float("inf")
+            path.append((p.tolist(), v if np.isfinite(v) else float("nan")))
+            on_evaluation(len(path))
+            return v
+
+        result = scipy.optimize.minimize(
+            value,
+            np.zeros(3),
+            method="Nelder-Mead",
+            options={
+                "initial_simplex": np.vstack([np.zeros(3), np.eye(3)]),
+                "xatol": schedule.evidence_tolerance / float(scale.min()),
+                "fatol": 0.5,
+                "maxfev": schedule.evidence_max_evaluations,
+            },
+        )
+        end = origin + np.asarray(result.x) * scale
+        first, last = path[first_index][1], float(result.fun)  # the first vertex: the start
+        if not np.isfinite(last) or last > first:
+            end, last = origin, first
+        runs.append((last if np.isfinite(last) else np.inf, origin, end, first))
+    last, origin, best, first = min(runs, key=lambda run: run[0])
     assert evidence.alpha is not None
     trace = {
         "start": origin.tolist(),
         "end": best.tolist(),
         "start_value": first,
         "end_value": last,
+        "starts": [q.tolist() for q in candidates],
         "alpha": evidence.alpha.tolist(),
         "path": path,
+        "scene_shape": list(setup.scene.shape),
+        "follows": follows,
+        "misfit": evidence.misfit(transport(best)).tolist(),
     }
-    return best, trace, len(path)
+    return best, trace
+
+
+def follow_occluder(
+    setup: Setup, position: NDArray | Sequence[float], reference: NDArray | Sequence[float]
+) -> Setup:
+    """The setup with its scene grid carried along with the occluder.
+
+    A ray from the wall point w through the occluder point o meets the
+    scene plane at s = w(1 − κ) + κ o, κ = D/(D − y) (D the wall's distance,
+    y the occluder's depth; the plate lies in one plane y). The grid line at
+    g for the occluder at the reference o_r, y_r therefore casts the same
+    shadow on the wall as the line at
+
+    .. math::
+
+        g' = (g - \\kappa_r o_r) \\frac{1 - \\kappa}{1 - \\kappa_r} + \\kappa o
+
+    for the occluder at o, y (per axis, x and z; metres). For a move in x
+    and z the plate then hides the same part of every (wall pixel, patch)
+    pair as at the reference (a plate parallel to the wall; to first order
+    for a mesh, κ taken at its anchor); a move in depth keeps the grid
+    lines' shadows through the anchor and changes the shadow's size, which
+    is what depth is measured by. A criterion evaluated on the moved grid
+    no longer ripples with the lattice of the fixed one
+    (:func:`lattice_step`: one period per patch the shadows cross), that
+    is with how well the scene's own edges happen to line up with the
+    patches, which says nothing about where the occluder is.
+    """
+    d = setup.wall.distance
+    p, r = np.asarray(position, dtype=np.float64), np.asarray(reference, dtype=np.float64)
+    k, k_ref = d / (d - p[1]), d / (d - r[1])
+    stretch = (1.0 - k) / (1.0 - k_ref)
+
+    def moved(edges: tuple[float, float], o: float, o_ref: float) -> tuple[float, float]:
+        lo, hi = ((g - k_ref * o_ref) * stretch + k * o for g in edges)
+        return (float(lo), float(hi))
+
+    scene = dataclasses.replace(
+        setup.scene,
+        x_range=moved(setup.scene.x_range, p[0], r[0]),
+        z_range=moved(setup.scene.z_range, p[2], r[2]),
+    )
+    return dataclasses.replace(setup, scene=scene)
 
 
 def lattice_step(setup: Setup, position: NDArray | Sequence[float]) -> NDArray[np.float64]:

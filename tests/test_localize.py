@@ -49,9 +49,11 @@ from periscope.engine.localize import (
     _TVFitCriterion,
     channel_weights,
     depth_trend,
+    follow_occluder,
     hop_patch_lattice,
     lattice_step,
     localize_occluder,
+    polish_by_evidence,
     polish_position,
     scene_centre,
     top_eigenpairs,
@@ -343,6 +345,44 @@ def test_estimate_structure_progress_and_search_box() -> None:
     assert ev["path"][0][0] == pytest.approx(ev["start"])
     assert ev["start_value"] == values[0] and ev["end_value"] == pytest.approx(np.nanmin(values))
     assert len(ev["alpha"]) == 3 and min(ev["alpha"]) > 0
+
+
+def test_stage_4_runs_again_on_a_finer_moving_grid_only_where_the_fit_is_poor() -> None:
+    """With the misfit threshold at 0 stage 4 always runs a second simplex on twice
+    the scene columns, from the first one's end or its start; with it at infinity
+    never. Each pass ends at the most likely point of its path,
+    the progress rises to 1 and the evaluations of both passes are counted."""
+    setup = base_setup()
+    y = capture(setup, "letters", TRUE_POSITION, seed=3)
+    start = np.add(TRUE_POSITION, [0.002, -0.003, 0.001])
+    base = SearchSchedule(evidence_simplex=(0.002, 0.003, 0.002), evidence_max_evaluations=40)
+    rows, cols = setup.scene.shape
+
+    calls: list[float] = []
+    always = dataclasses.replace(base, evidence_refine_misfit=0.0)
+    best, trace, n = polish_by_evidence(
+        setup, y, start, schedule=always, progress=lambda s, f: calls.append(f)
+    )
+    refined = trace["refined"]
+    assert trace["scene_shape"] == [rows, cols] and not trace["follows"]
+    assert refined["scene_shape"] == [rows, 2 * cols] and not refined["follows"]
+    # it starts from the first pass's end or from stage 3's estimate
+    assert (
+        min(np.abs(np.subtract(refined["start"], q)).max() for q in (trace["end"], start)) < 1e-12
+    )
+    np.testing.assert_allclose(refined["end"], best)
+    for t in (trace, refined):
+        values = [v for _, v in t["path"]]
+        assert t["end_value"] == pytest.approx(np.nanmin(values))
+        assert t["end_value"] <= t["start_value"] == values[0]
+        assert len(t["misfit"]) == 3 and min(t["misfit"]) > 0.5
+    assert n == len(trace["path"]) + len(refined["path"])
+    assert calls == sorted(calls) and calls[-1] == pytest.approx(1.0)
+
+    never = dataclasses.replace(base, evidence_refine_misfit=np.inf)
+    best_once, once, n_once = polish_by_evidence(setup, y, start, schedule=never)
+    assert once["refined"] is None and n_once == len(once["path"])
+    np.testing.assert_allclose(best_once, trace["end"])
 
 
 def test_search_box_without_a_valid_position_is_an_input_error() -> None:
@@ -637,6 +677,61 @@ def test_lattice_step_moves_every_ray_by_one_scene_patch() -> None:
         np.testing.assert_allclose(
             shift, [setup.scene.patch_width, 0.0, setup.scene.patch_height], atol=1e-12
         )
+
+
+def test_followed_grid_keeps_the_anchor_shadow_of_every_grid_point() -> None:
+    """On the grid of :func:`follow_occluder`, the ray from any wall point through the
+    moved anchor meets the scene plane at the same fraction of the grid as the ray
+    through the reference anchor on the setup's grid (independent ray formula)."""
+    setup = base_setup()
+    rng = np.random.default_rng(11)
+    d = setup.wall.distance
+    for _ in range(5):
+        ref = np.add(TRUE_POSITION, rng.uniform(-0.02, 0.02, 3))
+        moved = ref + rng.uniform(-0.01, 0.01, 3)
+        grid = follow_occluder(setup, moved, ref).scene
+        wall_point = np.array(
+            [rng.uniform(*setup.wall.x_range), d, rng.uniform(*setup.wall.z_range)]
+        )
+        fractions = []
+        for o, scene in ((ref, setup.scene), (moved, grid)):
+            end = wall_point + d / (d - o[1]) * (o - wall_point)
+            fractions.append(
+                [
+                    (end[0] - scene.x_range[0]) / (scene.x_range[1] - scene.x_range[0]),
+                    (end[2] - scene.z_range[0]) / (scene.z_range[1] - scene.z_range[0]),
+                ]
+            )
+        np.testing.assert_allclose(fractions[1], fractions[0], atol=1e-12)
+    same = follow_occluder(setup, ref, ref).scene
+    np.testing.assert_allclose(
+        [same.x_range, same.z_range], [setup.scene.x_range, setup.scene.z_range]
+    )
+
+
+def test_followed_grid_sees_the_same_shadows_for_moves_in_x_and_z() -> None:
+    """Moved in x and z, the plate on the followed grid hides the same fraction of every
+    (wall pixel, scene patch) pair as at the reference: the visible fraction
+    A / A_unoccluded (unoccluded: the plate far below every ray) agrees, up to the
+    change of the radiometric weights across a patch's cells (≤ 0.15 % measured)."""
+    setup = base_setup()
+    ref = np.asarray(TRUE_POSITION, dtype=np.float64)
+    rng = np.random.default_rng(5)
+
+    def visible_fraction(s: Setup, p: np.ndarray) -> np.ndarray:
+        model = TransportModel(s)
+        a = model.matrix(p).astype(np.float64)
+        free = model.matrix((p[0], p[1], -10.0)).astype(np.float64)
+        return a / free
+
+    base = visible_fraction(setup, ref)
+    assert 0.05 < np.mean(base < 0.5) < 0.95  # the plate shadows part of the pairs
+    for _ in range(3):
+        moved = ref + np.array([rng.uniform(-0.01, 0.01), 0.0, rng.uniform(-0.01, 0.01)])
+        followed = visible_fraction(follow_occluder(setup, moved, ref), moved)
+        np.testing.assert_allclose(followed, base, atol=3e-3)
+        pinned = visible_fraction(setup, moved)
+        assert np.abs(pinned - base).max() > 0.1  # without following, the shadows move
 
 
 def test_lattice_hop_returns_from_one_patch_row_off() -> None:
