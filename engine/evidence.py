@@ -123,9 +123,9 @@ class SceneEvidence:
         rows, cols = self.wall_shape
         # in place: for A (6,552 × 2,088 in float64, 109 MB) each fresh array
         # costs a pass of page faults
-        b = np.array(a, dtype=np.float64, order="C").reshape(rows, cols, -1)
-        b -= b.mean(axis=0, keepdims=True)
-        b = b.reshape(rows * cols, -1)
+        cube = np.array(a, dtype=np.float64, order="C").reshape(rows, cols, -1)
+        cube -= cube.mean(axis=0, keepdims=True)
+        b = cube.reshape(rows * cols, -1)
         coefficients = self._planes.T @ b
         # bᵀ (Fortran-ordered: updated in place) −= coefficientsᵀ planesᵀ
         updated = scipy.linalg.blas.dgemm(

@@ -318,6 +318,11 @@ class SearchSchedule:
         off. At the truth on 16 full-size captures χ²/ν was 1.03–1.3 except
         on the rocket photograph (3.1 at 1e6 photons), letters at 1e6 (3.4,
         red) and bars at 1e6 (2.0, blue).
+    evidence_refine_blas_threads : int
+        BLAS threads of that second pass (the rest of the search runs on
+        one): its BᵀB and Cholesky factors of 2,088 × 2,088 take 0.89 s per
+        evaluation on two threads against 1.44 s on one (quiet 2-core
+        machine); the transport kernel never runs beside them.
     difference : bool
         Apply the vertical difference (background cancellation).
     """
@@ -384,6 +389,7 @@ class SearchSchedule:
     evidence_refine_follows: bool = False
     evidence_refine_misfit: float = 1.5
     evidence_refine_columns: int = 2
+    evidence_refine_blas_threads: int = 2
     evidence_tolerance: float = 2e-5
     evidence_max_evaluations: int = 150
     difference: bool = True
@@ -1289,6 +1295,7 @@ def polish_by_evidence(
             schedule,
             lambda n: report("evidence", 0.6 + 0.39 * min(n / 80.0, 1.0)),
             follows=schedule.evidence_refine_follows,
+            blas_threads=schedule.evidence_refine_blas_threads,
         )
     report("evidence", 1.0)
     evaluations = len(trace["path"]) + (len(trace["refined"]["path"]) if trace["refined"] else 0)
@@ -1303,6 +1310,7 @@ def _evidence_simplex(
     on_evaluation: Callable[[int], None],
     *,
     follows: bool,
+    blas_threads: int = 1,
 ) -> tuple[NDArray, dict]:
     """Nelder–Mead runs of :func:`polish_by_evidence` on ``setup``'s grids.
 
@@ -1316,7 +1324,6 @@ def _evidence_simplex(
     :meth:`SceneEvidence.misfit`) at the end.
     """
     evidence = SceneEvidence(y, setup.scene.shape, smoothness=schedule.evidence_smoothness)
-    scale = np.asarray(schedule.evidence_simplex, dtype=np.float64)
     path: list[tuple[list[float], float]] = []
     pinned = TransportModel(setup)
     points = np.atleast_2d(np.asarray(starts, dtype=np.float64))
@@ -1330,35 +1337,14 @@ def _evidence_simplex(
             return pinned.matrix(_tuple3(p))
         return TransportModel(follow_occluder(setup, p, reference)).matrix(_tuple3(p))
 
-    evidence.calibrate(pinned.matrix(_tuple3(reference)))
-    runs = []
-    for origin in candidates:
-        first_index = len(path)
-
-        def value(u: NDArray, origin: NDArray = origin) -> float:
-            p = origin + u * scale
-            v = evidence.value(transport(p)) if _valid(setup, p) else float("inf")
-            path.append((p.tolist(), v if np.isfinite(v) else float("nan")))
-            on_evaluation(len(path))
-            return v
-
-        result = scipy.optimize.minimize(
-            value,
-            np.zeros(3),
-            method="Nelder-Mead",
-            options={
-                "initial_simplex": np.vstack([np.zeros(3), np.eye(3)]),
-                "xatol": schedule.evidence_tolerance / float(scale.min()),
-                "fatol": 0.5,
-                "maxfev": schedule.evidence_max_evaluations,
-            },
-        )
-        end = origin + np.asarray(result.x) * scale
-        first, last = path[first_index][1], float(result.fun)  # the first vertex: the start
-        if not np.isfinite(last) or last > first:
-            end, last = origin, first
-        runs.append((last if np.isfinite(last) else np.inf, origin, end, first))
-    last, origin, best, first = min(runs, key=lambda run: run[0])
+    with threadpool_limits(limits=blas_threads, user_api="blas"):
+        evidence.calibrate(pinned.matrix(_tuple3(reference)))
+        runs = [
+            _simplex_run(evidence, transport, setup, origin, schedule, path, on_evaluation)
+            for origin in candidates
+        ]
+        last, origin, best, first = min(runs, key=lambda run: run[0])
+        misfit = evidence.misfit(transport(best)).tolist()
     assert evidence.alpha is not None
     trace = {
         "start": origin.tolist(),
@@ -1370,9 +1356,52 @@ def _evidence_simplex(
         "path": path,
         "scene_shape": list(setup.scene.shape),
         "follows": follows,
-        "misfit": evidence.misfit(transport(best)).tolist(),
+        "misfit": misfit,
     }
     return best, trace
+
+
+def _simplex_run(
+    evidence: SceneEvidence,
+    transport: Callable[[NDArray], NDArray],
+    setup: Setup,
+    origin: NDArray,
+    schedule: SearchSchedule,
+    path: list[tuple[list[float], float]],
+    on_evaluation: Callable[[int], None],
+) -> tuple[float, NDArray, NDArray, float]:
+    """One Nelder–Mead run of :func:`_evidence_simplex` from ``origin``.
+
+    Appends each evaluation to ``path``; returns (−2 log p at the end, the
+    start, the end, −2 log p at the start). The start is the first vertex,
+    so the end is never less likely than it.
+    """
+    scale = np.asarray(schedule.evidence_simplex, dtype=np.float64)
+    first_index = len(path)
+
+    def value(u: NDArray) -> float:
+        p = origin + u * scale
+        v = evidence.value(transport(p)) if _valid(setup, p) else float("inf")
+        path.append((p.tolist(), v if np.isfinite(v) else float("nan")))
+        on_evaluation(len(path))
+        return v
+
+    result = scipy.optimize.minimize(
+        value,
+        np.zeros(3),
+        method="Nelder-Mead",
+        options={
+            "initial_simplex": np.vstack([np.zeros(3), np.eye(3)]),
+            "xatol": schedule.evidence_tolerance / float(scale.min()),
+            "fatol": 0.5,
+            "maxfev": schedule.evidence_max_evaluations,
+        },
+    )
+    end = origin + np.asarray(result.x) * scale
+    first, last = path[first_index][1], float(result.fun)
+    if not np.isfinite(last) or last > first:
+        end, last = origin, first
+    return (last if np.isfinite(last) else np.inf, origin, end, first)
 
 
 def follow_occluder(
