@@ -317,7 +317,11 @@ class SearchSchedule:
         stage 3's estimate, keeping the more likely end. 1 turns it
         off. At the truth on 16 full-size captures χ²/ν was 1.03–1.3 except
         on the rocket photograph (3.1 at 1e6 photons), letters at 1e6 (3.4,
-        red) and bars at 1e6 (2.0, blue).
+        red) and bars at 1e6 (2.0, blue). For the flat plate only: with
+        the ray-cast transport of a mesh (8 × 8 point samples per patch) the
+        visibility's own error shows in the misfit (the chair with the
+        mushroom, 2.02, 2.03, 1.63 at the truth, against 1.14, 1.03, 1.07
+        with the plate), and more scene columns do not reduce it.
     evidence_refine_blas_threads : int
         BLAS threads of that second pass (the rest of the search runs on
         one): its BᵀB and Cholesky factors of 2,088 × 2,088 take 0.89 s per
@@ -1283,7 +1287,9 @@ def polish_by_evidence(
     trace["refined"] = None
     rows, cols = setup.scene.shape
     factor = schedule.evidence_refine_columns
-    if factor > 1 and max(trace["misfit"]) > schedule.evidence_refine_misfit:
+    # ray-cast meshes: their point-sampled visibility leaves a misfit of its own
+    plate = setup.occluder.is_flat_plate
+    if plate and factor > 1 and max(trace["misfit"]) > schedule.evidence_refine_misfit:
         finer = setup.with_scene_shape((rows, cols * factor))
         # from the first pass's end and from stage 3's estimate, the more likely
         # end kept: on the finer grid's own lattice ripple (one period 2.6 mm
