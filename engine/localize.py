@@ -62,13 +62,16 @@ where x — which a 52 × 52 grid barely determines — is pinned.
 Stage 4 — :func:`polish_by_evidence`: Nelder–Mead from stage 3's estimate
 on the evidence −2 log p(y | p), the scene integrated out under a Gaussian
 smoothness prior (:mod:`periscope.engine.evidence`), on stage 3's
-full-width wall, its scene grid moved with the occluder
-(:func:`follow_occluder`) so that the patches' edges cast the same shadows
-at every point tried. F's plug-in image and Monte-Carlo Stein term are
-biased by as much as the differences between its basins a millimetre apart;
-the evidence's complexity term is exact. On the fixed grid the evidence
-ripples along x with the patch lattice (by thousands in −2 log p on a
-detailed photograph), on the moving grid it is a smooth bowl.
+full-width wall and the setup's scene grid. F's plug-in image and
+Monte-Carlo Stein term are biased by as much as the differences between
+its basins a millimetre apart; the evidence's complexity term is exact.
+Where the fit at its end leaves a misfit χ²/ν above 1.5 (the patches cannot
+hold the scene, and the evidence ripples along x with their lattice, by
+thousands in −2 log p on a detailed photograph), a second pass runs on
+twice the scene columns from that end and from stage 3's estimate and
+keeps the more likely end. :func:`follow_occluder` (the grid carried along
+with the occluder, which smooths the ripple but moves the field's edges)
+is an option, off.
 """
 
 from __future__ import annotations
@@ -1258,18 +1261,23 @@ def polish_by_evidence(
     Σ_c(p) = σ_c² I + s_c² B(p) Q⁻¹ B(p)ᵀ under a Gaussian smoothness prior
     on the scene (:class:`periscope.engine.evidence.SceneEvidence`, its
     α_c = σ_c²/s_c² calibrated at ``start``), on the setup's grids (here
-    the full-width wall, ``evidence_wall_shape``), the scene grid carried
-    along with the occluder from ``start`` (:func:`follow_occluder`, unless
-    ``evidence_grid_follows`` is off). Nelder–Mead from
+    the full-width wall, ``evidence_wall_shape``; the scene grid fixed, or
+    carried along with the occluder from ``start`` with
+    ``evidence_grid_follows``, :func:`follow_occluder`). Nelder–Mead from
     ``start`` with a first simplex of ``evidence_simplex`` (m per axis),
     until the simplex is within ``evidence_tolerance`` (m) or after
     ``evidence_max_evaluations``; the start is one of its vertices, so the
     result is never less likely than the start. The evidence is smooth in p
     for the flat plate (exact-area visibility) and needs no warm start, so
-    a simplex fits it better than coordinate rounds. Returns the position,
-    the trace (``start`` and ``end`` positions, −2 log p at both, the
-    calibrated α per channel and the simplex's path) and the number of
-    evaluations.
+    a simplex fits it better than coordinate rounds. For the flat plate,
+    where the fit at the end leaves χ²/ν above ``evidence_refine_misfit``
+    in some channel (:meth:`SceneEvidence.misfit`), a second pass runs on
+    ``evidence_refine_columns`` times the scene columns, from the first
+    pass's end and from ``start``, and keeps the more likely end. Returns
+    the position, the trace (``start`` and ``end`` positions, −2 log p at
+    both, the calibrated α per channel, the simplex's path, the scene grid,
+    the misfit at the end and ``refined``, the second pass's own trace or
+    None) and the number of evaluations of both passes.
     """
     schedule = schedule or SearchSchedule()
     report = progress or (lambda stage_name, fraction: None)
