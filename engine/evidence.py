@@ -219,6 +219,7 @@ class SceneEvidence:
         channels = self.data.shape[1]
         chi2 = np.full(channels, np.inf)
         dof = self.data.shape[0] - self.wall_shape[1] - self._planes.shape[1]
+        b1 = b.sum(axis=1) if misfit else None
         for c in range(channels):
             alpha = float(self.alpha[c])
             try:
@@ -235,7 +236,7 @@ class SceneEvidence:
             logdet = 2.0 * np.log(np.diag(factor[0])).sum() - n * np.log(alpha) - self._logdet_q
             s2 = float(self.noise[c]) ** 2
             total += quad / s2 + logdet
-            if misfit:
-                residual = d - m * b.sum(axis=1) - b @ (u - m * v)
+            if b1 is not None:
+                residual = d - m * b1 - b @ (u - m * v)
                 chi2[c] = float(residual @ residual) / s2 / dof
         return float(total), chi2 if misfit else None
