@@ -325,6 +325,20 @@ class SearchSchedule:
         visibility's own error shows in the misfit (the chair with the
         mushroom, 2.02, 2.03, 1.63 at the truth, against 1.14, 1.03, 1.07
         with the plate), and more scene columns do not reduce it.
+    evidence_refine_move : float
+        The second pass also runs (flat plate only) where the first pass
+        moved the estimate along x by more than this many periods of its
+        ripple, one patch's shadow (:func:`lattice_step`; 5.1 mm for
+        ``nature2019``). Past half a period it has crossed a crest of the
+        ripple: stage 3 and the 29 × 36 evidence then favour different
+        basins, which the coarse grid cannot settle. On the rocket
+        photograph at 1e5 (seeds 0 and 1) the first pass moved 1.04 and
+        0.92 periods, to 4.0 and 3.8 mm off in x (−2.1 and −1.5 dB), where
+        the fit's misfit (1.14) gave no sign; the second pass ends 0.1 and
+        0.2 mm off. Of the benchmark's 32 captures, 25 moved 0.37 periods
+        or less; on the others (coffee 1e5 0.73 and 0.51, bars 1e5 0.54,
+        rocket 1e6 0.60 and 0.59) the second pass kept or bettered the
+        first's image. ∞ turns it off.
     evidence_refine_blas_threads : int
         BLAS threads of that second pass (the rest of the search runs on
         one): its BᵀB and Cholesky factors of 2,088 × 2,088 take 0.89 s per
@@ -395,6 +409,7 @@ class SearchSchedule:
     evidence_grid_follows: bool = False
     evidence_refine_follows: bool = False
     evidence_refine_misfit: float = 1.5
+    evidence_refine_move: float = 0.5
     evidence_refine_columns: int = 2
     evidence_refine_blas_threads: int = 2
     evidence_tolerance: float = 2e-5
@@ -1271,12 +1286,15 @@ def polish_by_evidence(
     for the flat plate (exact-area visibility) and needs no warm start, so
     a simplex fits it better than coordinate rounds. For the flat plate,
     where the fit at the end leaves χ²/ν above ``evidence_refine_misfit``
-    in some channel (:meth:`SceneEvidence.misfit`), a second pass runs on
+    in some channel (:meth:`SceneEvidence.misfit`), or where it moved
+    along x by more than ``evidence_refine_move`` periods of the patch
+    lattice (:func:`lattice_step`), a second pass runs on
     ``evidence_refine_columns`` times the scene columns, from the first
     pass's end and from ``start``, and keeps the more likely end. Returns
     the position, the trace (``start`` and ``end`` positions, −2 log p at
     both, the calibrated α per channel, the simplex's path, the scene grid,
-    the misfit at the end and ``refined``, the second pass's own trace or
+    the misfit at the end, ``moved_periods`` (the first pass's move along
+    x in lattice periods) and ``refined``, the second pass's own trace or
     None) and the number of evaluations of both passes.
     """
     schedule = schedule or SearchSchedule()
@@ -1293,11 +1311,15 @@ def polish_by_evidence(
         follows=schedule.evidence_grid_follows,
     )
     trace["refined"] = None
+    # the first pass's move along x in periods of its ripple (one patch's shadow)
+    trace["moved_periods"] = abs(best[0] - origin[0]) / float(lattice_step(setup, origin)[0])
     rows, cols = setup.scene.shape
     factor = schedule.evidence_refine_columns
+    poor_fit = max(trace["misfit"]) > schedule.evidence_refine_misfit
+    far_move = trace["moved_periods"] > schedule.evidence_refine_move
     # ray-cast meshes: their point-sampled visibility leaves a misfit of its own
     plate = setup.occluder.is_flat_plate
-    if plate and factor > 1 and max(trace["misfit"]) > schedule.evidence_refine_misfit:
+    if plate and factor > 1 and (poor_fit or far_move):
         finer = setup.with_scene_shape((rows, cols * factor))
         # from the first pass's end and from stage 3's estimate, the more likely
         # end kept: on the finer grid's own lattice ripple (one period 2.6 mm

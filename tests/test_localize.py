@@ -347,11 +347,13 @@ def test_estimate_structure_progress_and_search_box() -> None:
     assert len(ev["alpha"]) == 3 and min(ev["alpha"]) > 0
 
 
-def test_stage_4_runs_again_on_a_finer_moving_grid_only_where_the_fit_is_poor() -> None:
+def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_far() -> None:
     """With the misfit threshold at 0 stage 4 always runs a second simplex on twice
-    the scene columns, from the first one's end or its start; with it at infinity
-    never. Each pass ends at the most likely point of its path,
-    the progress rises to 1 and the evaluations of both passes are counted."""
+    the scene columns, from the first one's end or its start; with both thresholds
+    at infinity never; with the move's threshold just under the first pass's move
+    along x (in patch shadows) it runs again. Each pass ends at the most likely
+    point of its path, the progress rises to 1 and the evaluations of both passes
+    are counted."""
     setup = base_setup()
     y = capture(setup, "letters", TRUE_POSITION, seed=3)
     start = np.add(TRUE_POSITION, [0.002, -0.003, 0.001])
@@ -379,10 +381,16 @@ def test_stage_4_runs_again_on_a_finer_moving_grid_only_where_the_fit_is_poor() 
     assert n == len(trace["path"]) + len(refined["path"])
     assert calls == sorted(calls) and calls[-1] == pytest.approx(1.0)
 
-    never = dataclasses.replace(base, evidence_refine_misfit=np.inf)
+    never = dataclasses.replace(base, evidence_refine_misfit=np.inf, evidence_refine_move=np.inf)
     best_once, once, n_once = polish_by_evidence(setup, y, start, schedule=never)
     assert once["refined"] is None and n_once == len(once["path"])
     np.testing.assert_allclose(best_once, trace["end"])
+    moved = once["moved_periods"]
+    assert moved == pytest.approx(abs(best_once[0] - start[0]) / lattice_step(setup, start)[0])
+    assert moved > 0.0
+    by_move = dataclasses.replace(never, evidence_refine_move=0.98 * moved)
+    _, again, _ = polish_by_evidence(setup, y, start, schedule=by_move)
+    assert again["refined"] is not None and again["refined"]["scene_shape"] == [rows, 2 * cols]
 
 
 def test_search_box_without_a_valid_position_is_an_input_error() -> None:
