@@ -335,10 +335,11 @@ class SearchSchedule:
         photograph at 1e5 (seeds 0 and 1) the first pass moved 1.04 and
         0.92 periods, to 4.0 and 3.8 mm off in x (−2.1 and −1.5 dB), where
         the fit's misfit (1.14) gave no sign; the second pass ends 0.1 and
-        0.2 mm off. Of the benchmark's 32 captures, 25 moved 0.37 periods
-        or less; on the others (coffee 1e5 0.73 and 0.51, bars 1e5 0.54,
-        rocket 1e6 0.60 and 0.59) the second pass kept or bettered the
-        first's image. ∞ turns it off.
+        0.2 mm off in x (0.04 and 0.03 cm in all, −0.34 and +0.05 dB). Of
+        the benchmark's 32 captures, 25 moved 0.37 periods or less; on the
+        others (coffee 1e5 0.73 and 0.51, bars 1e5 0.54, rocket 1e6 0.60
+        and 0.59) the second pass kept or bettered the first's image. ∞
+        turns it off; 0 runs it wherever the first pass moved.
     evidence_refine_blas_threads : int
         BLAS threads of that second pass (the rest of the search runs on
         one): its BᵀB and Cholesky factors of 2,088 × 2,088 take 0.89 s per
