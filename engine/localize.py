@@ -340,6 +340,16 @@ class SearchSchedule:
         others (coffee 1e5 0.73 and 0.51, bars 1e5 0.54, rocket 1e6 0.60
         and 0.59) the second pass kept or bettered the first's image. ∞
         turns it off; 0 runs it wherever the first pass moved.
+    evidence_max_move : float
+        Stage 4 is a local refinement of stage 3's estimate: where its end
+        lies farther from that estimate than this many periods of the patch
+        lattice along x (:func:`lattice_step`; 2 × 5.1 mm for
+        ``nature2019``), the evidence's model does not hold there and stage
+        3's estimate is kept. On the benchmark's 32 captures stage 4 moved
+        at most 0.76 cm (1.5 periods, the rocket at 1e5); under unmodelled
+        detail it ran away: a wall albedo varying by ± 10 % took it from
+        1.37 to 22.6 cm off, a 12-mm stand instead of 7 mm from 0.08 to
+        1.29 cm (``periscope bench mismatch``, mushroom 1e6).
     evidence_refine_blas_threads : int
         BLAS threads of that second pass (the rest of the search runs on
         one): its BᵀB and Cholesky factors of 2,088 × 2,088 take 0.89 s per
@@ -411,6 +421,7 @@ class SearchSchedule:
     evidence_refine_follows: bool = False
     evidence_refine_misfit: float = 1.5
     evidence_refine_move: float = 0.5
+    evidence_max_move: float = 2.0
     evidence_refine_columns: int = 2
     evidence_refine_blas_threads: int = 2
     evidence_tolerance: float = 2e-5
@@ -1291,7 +1302,9 @@ def polish_by_evidence(
     along x by more than ``evidence_refine_move`` periods of the patch
     lattice (:func:`lattice_step`), a second pass runs on
     ``evidence_refine_columns`` times the scene columns, from the first
-    pass's end and from ``start``, and keeps the more likely end. Returns
+    pass's end and from ``start``, and keeps the more likely end. An end
+    more than ``evidence_max_move`` lattice periods from ``start`` is
+    rejected and ``start`` returned (``kept_start`` in the trace). Returns
     the position, the trace (``start`` and ``end`` positions, −2 log p at
     both, the calibrated α per channel, the simplex's path, the scene grid,
     the misfit at the end, ``moved_periods`` (the first pass's move along
@@ -1312,15 +1325,20 @@ def polish_by_evidence(
         follows=schedule.evidence_grid_follows,
     )
     trace["refined"] = None
+    period = float(lattice_step(setup, origin)[0])
     # the first pass's move along x in periods of its ripple (one patch's shadow)
-    trace["moved_periods"] = abs(best[0] - origin[0]) / float(lattice_step(setup, origin)[0])
+    trace["moved_periods"] = abs(best[0] - origin[0]) / period
+
+    def too_far(p: NDArray) -> bool:
+        return float(np.linalg.norm(p - origin)) > schedule.evidence_max_move * period
+
     rows, cols = setup.scene.shape
     factor = schedule.evidence_refine_columns
     poor_fit = max(trace["misfit"]) > schedule.evidence_refine_misfit
     far_move = trace["moved_periods"] > schedule.evidence_refine_move
     # ray-cast meshes: their point-sampled visibility leaves a misfit of its own
     plate = setup.occluder.is_flat_plate
-    if plate and factor > 1 and (poor_fit or far_move):
+    if plate and factor > 1 and (poor_fit or far_move) and not too_far(best):
         finer = setup.with_scene_shape((rows, cols * factor))
         # from the first pass's end and from stage 3's estimate, the more likely
         # end kept: on the finer grid's own lattice ripple (one period 2.6 mm
@@ -1334,6 +1352,10 @@ def polish_by_evidence(
             follows=schedule.evidence_refine_follows,
             blas_threads=schedule.evidence_refine_blas_threads,
         )
+    # a run-away end (unmodelled detail): stage 3's estimate stands
+    trace["kept_start"] = too_far(best)
+    if trace["kept_start"]:
+        best = origin.copy()
     report("evidence", 1.0)
     evaluations = len(trace["path"]) + (len(trace["refined"]["path"]) if trace["refined"] else 0)
     return best, trace, evaluations

@@ -351,9 +351,10 @@ def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_fa
     """With the misfit threshold at 0 stage 4 always runs a second simplex on twice
     the scene columns, from the first one's end or its start; with both thresholds
     at infinity never; with the move's threshold just under the first pass's move
-    along x (in patch shadows) it runs again. Each pass ends at the most likely
-    point of its path, the progress rises to 1 and the evaluations of both passes
-    are counted."""
+    along x (in patch shadows) it runs again; with the leash shorter than that
+    move stage 3's estimate is kept. Each pass ends at the most likely point of
+    its path, the progress rises to 1 and the evaluations of both passes are
+    counted."""
     setup = base_setup()
     y = capture(setup, "letters", TRUE_POSITION, seed=3)
     start = np.add(TRUE_POSITION, [0.002, -0.003, 0.001])
@@ -391,6 +392,14 @@ def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_fa
     by_move = dataclasses.replace(never, evidence_refine_move=0.98 * moved)
     _, again, _ = polish_by_evidence(setup, y, start, schedule=by_move)
     assert again["refined"] is not None and again["refined"]["scene_shape"] == [rows, 2 * cols]
+    # an end farther from the start than evidence_max_move periods is a run-away:
+    # the start stands (the Euclidean move is at least the move along x)
+    assert not once["kept_start"] and not again["kept_start"]
+    leash = dataclasses.replace(by_move, evidence_max_move=0.5 * moved)
+    kept, held, _ = polish_by_evidence(setup, y, start, schedule=leash)
+    assert held["kept_start"] and held["refined"] is None
+    np.testing.assert_array_equal(kept, start)
+    np.testing.assert_allclose(held["end"], best_once)
 
 
 def test_search_box_without_a_valid_position_is_an_input_error() -> None:
