@@ -69,9 +69,12 @@ Where the fit at its end leaves a misfit χ²/ν above 1.5 (the patches cannot
 hold the scene, and the evidence ripples along x with their lattice, by
 thousands in −2 log p on a detailed photograph), a second pass runs on
 twice the scene columns from that end and from stage 3's estimate and
-keeps the more likely end. :func:`follow_occluder` (the grid carried along
-with the occluder, which smooths the ripple but moves the field's edges)
-is an option, off.
+keeps the more likely end; so it does where the first pass moved more than
+half a lattice period along x (past a crest of that ripple). An end more
+than two periods from stage 3's estimate (unmodelled detail, such as a
+wall albedo) is rejected and stage 3's estimate kept.
+:func:`follow_occluder` (the grid carried along with the occluder, which
+smooths the ripple but moves the field's edges) is an option, off.
 """
 
 from __future__ import annotations
@@ -348,7 +351,7 @@ class SearchSchedule:
         3's estimate is kept. On the benchmark's 32 captures stage 4 moved
         at most 0.76 cm (1.5 periods, the rocket at 1e5); under unmodelled
         detail it ran away: a wall albedo varying by ± 10 % took it from
-        1.37 to 22.6 cm off, a 12-mm stand instead of 7 mm from 0.08 to
+        1.44 to 22.6 cm off, a 12-mm stand instead of 7 mm from 0.08 to
         1.29 cm (``periscope bench mismatch``, mushroom 1e6).
     evidence_refine_blas_threads : int
         BLAS threads of that second pass (the rest of the search runs on
