@@ -20,6 +20,7 @@ $(VENV)/.deps: pyproject.toml | $(PY)
 # The package itself, installed as a wheel (not editable) so that tests and
 # mypy see exactly what users get, kernels included.
 install: $(VENV)/.deps
+	rm -rf build
 	$(PIP) install --no-deps --force-reinstall .
 
 # Debian's chromium for the web page's browser test (tests/test_service_page.py),

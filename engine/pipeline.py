@@ -2,7 +2,7 @@
 
 :func:`run_job` is the single way a job runs; the command line, the
 service's workers and any batch backend call it. It does no file I/O: the
-caller ingests the capture (:mod:`periscope.engine.ingest`) and writes the
+caller ingests the capture (:mod:`periscope.engine.capture.ingest`) and writes the
 result (:mod:`periscope.engine.report`).
 """
 
@@ -14,13 +14,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from periscope.engine.ensemble import reconstruct_ensemble
+from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError
+from periscope.engine.inverse.ensemble import reconstruct_ensemble
+from periscope.engine.inverse.normal import NormalSystem
+from periscope.engine.inverse.reconstruct import Reconstruction, reconstruct_scene
 from periscope.engine.localize import OccluderEstimate, SearchSchedule, localize_occluder
-from periscope.engine.measurement import Measurement
-from periscope.engine.reconstruct import NormalSystem, Reconstruction, reconstruct_scene
-from periscope.engine.setup import Setup, check_occluder_position
-from periscope.engine.transport import TransportModel
+from periscope.engine.model.setup import Setup, check_occluder_position
+from periscope.engine.model.transport import TransportModel
 
 ProgressFn = Callable[[str, float], None]
 

@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from periscope.engine.measurement import Measurement
+from periscope.engine.capture.measurement import Measurement
+from periscope.engine.inverse.reconstruct import to_display
 from periscope.engine.pipeline import JobResult
-from periscope.engine.reconstruct import to_display
 
 from periscope import __version__
 

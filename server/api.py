@@ -2,7 +2,7 @@
 
 A submission is validated completely before it is accepted: the form's
 fields, the limits, the setup (parsed, meshes resolved) and every capture
-file (read by :func:`~periscope.engine.ingest.load_capture`, exactly as the
+file (read by :func:`~periscope.engine.capture.ingest.load_capture`, exactly as the
 worker will read it: camera raw, TIFF, PNG and MAT files in ingestion's
 isolated, resource-limited decoder process, with the service's pixel cap).
 Only then is the job recorded and ``202`` answered; from that moment it
@@ -20,7 +20,7 @@ from typing import Any
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import FileResponse, JSONResponse, Response
 from periscope.engine.errors import InputError, LimitError, SetupError
-from periscope.engine.setup import check_occluder_position, list_presets, load_setup
+from periscope.engine.model.setup import check_occluder_position, list_presets, load_setup
 from periscope.server.auth import require_key
 from periscope.server.config import ServiceConfig
 from periscope.server.errors import ApiError

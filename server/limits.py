@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from periscope.engine.isolate import DecodeLimits
+from periscope.engine.capture.isolate import DecodeLimits
 from periscope.server.errors import ApiError, error_response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 

@@ -26,10 +26,10 @@ import tomllib
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError, SetupError
-from periscope.engine.measurement import Measurement
+from periscope.engine.model.setup import Setup, list_presets, load_setup, parse_setup
 from periscope.engine.pipeline import JobOptions
-from periscope.engine.setup import Setup, list_presets, load_setup, parse_setup
 
 _SUFFIX = re.compile(r"\.[A-Za-z0-9]{1,5}")
 _TRUE = {"1", "true", "yes", "on"}
@@ -188,7 +188,7 @@ def load_job_measurement(
     spec: dict[str, Any], inputs: Path, setup: Setup, *, limits: Any = None
 ) -> Measurement:
     """The job's capture, divided by its flat field when it has one; InputError on bad files."""
-    from periscope.engine.flatfield import load_flat_corrected
+    from periscope.engine.capture.flatfield import load_flat_corrected
 
     return load_flat_corrected(
         capture_paths(spec, inputs), flat_field_paths(spec, inputs), setup, limits=limits

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 
-from periscope.engine.stages import job_fraction
+from periscope.engine.progress import job_fraction
 from periscope.server.jobs_store import JobRecord
 from periscope.server.models import Job, JobError, Progress, Timings
 
 #: Percent of a job's progress taken by ingesting its capture; the job's own
 #: stages share the rest as the command line's progress bar does
-#: (:func:`periscope.engine.stages.job_fraction`).
+#: (:func:`periscope.engine.progress.job_fraction`).
 INGEST_PERCENT = 1.0
 
 #: The files of a succeeded job: link name → file in its ``out`` folder.

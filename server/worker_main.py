@@ -2,7 +2,7 @@
 
 A worker builds its own OpenCL context, says ``ready``, then runs the jobs
 it is handed over its pipe, one at a time, through the same calls as
-``periscope run``: :func:`~periscope.engine.ingest.load_capture`,
+``periscope run``: :func:`~periscope.engine.capture.ingest.load_capture`,
 :func:`~periscope.engine.pipeline.run_job`,
 :func:`~periscope.engine.report.write_result`. It writes only into the
 job's ``attempt-<n>`` folder and never touches the job table: the server
@@ -63,7 +63,7 @@ def _warm_up() -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot
-    import periscope.engine.ingest
+    import periscope.engine.capture.ingest
     import periscope.engine.pipeline
     import periscope.engine.report
     import periscope.server.limits
@@ -75,7 +75,7 @@ def main(conn: Connection, parent_pid: int, device: str | None) -> None:
     _die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server stops workers itself
     try:
-        from periscope.engine.opencl import get_state, select_device
+        from periscope.engine.model.opencl import get_state, select_device
 
         if device:
             select_device(device)

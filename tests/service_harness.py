@@ -178,9 +178,9 @@ class JobFiles:
 @pytest.fixture(scope="session")
 def job_files(tmp_path_factory) -> JobFiles:
     """Made once per test session (``periscope run`` costs a few seconds)."""
-    from periscope.engine.scenes import builtin_scene
-    from periscope.engine.setup import load_setup
-    from periscope.engine.simulate import CaptureModel, simulate_capture
+    from periscope.engine.model.setup import load_setup
+    from periscope.engine.sim.scenes import builtin_scene
+    from periscope.engine.sim.simulate import CaptureModel, simulate_capture
 
     folder = tmp_path_factory.mktemp("service-files")
     setup = folder / "small.toml"
@@ -231,7 +231,7 @@ def raw_setup_text() -> tuple[str, tuple[int, int, int, int]]:
     has :data:`RAW_MARGIN` colour pixels of margin around the wall, which
     the crop ``(u0, v0, u1, v1)`` cuts off.
     """
-    from periscope.engine.setup import load_setup_text
+    from periscope.engine.model.setup import load_setup_text
 
     text = (
         SMALL_TOML.replace("x = [0.1, 0.6]", "x = [0.43, 0.51]")
@@ -248,9 +248,9 @@ def write_raw_burst(
     folder: Path, text: str, *, exposures=(0.1, 0.2, 0.3), seed: int = 1, **dng
 ) -> list[Path]:
     """DNGs of the simulated small setup: black level 512, Poisson and read noise."""
-    from periscope.engine.scenes import builtin_scene
-    from periscope.engine.setup import load_setup_text
-    from periscope.engine.simulate import CaptureModel, simulate_capture
+    from periscope.engine.model.setup import load_setup_text
+    from periscope.engine.sim.scenes import builtin_scene
+    from periscope.engine.sim.simulate import CaptureModel, simulate_capture
     from rawfiles import mosaic_from_planes, write_dng
 
     s = load_setup_text(text)

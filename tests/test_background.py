@@ -1,8 +1,8 @@
 """The background projector P that follows the vertical difference."""
 
 import numpy as np
-from periscope.engine.operators import BackgroundProjector, VerticalDifference, dottest
-from periscope.engine.reconstruct import background_model
+from periscope.engine.inverse.normal import background_model
+from periscope.engine.inverse.operators import BackgroundProjector, VerticalDifference, dottest
 
 
 def test_projector_passes_dot_test_and_is_idempotent():

@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 import pytest
-from periscope.engine.bench import TransportBench, bench_transport, compare
-from periscope.engine.oracle import oracle_transport
-from periscope.engine.setup import load_setup
+from periscope.engine.bench.transport import TransportBench, bench_transport, compare
+from periscope.engine.model.oracle import oracle_transport
+from periscope.engine.model.setup import load_setup
 
 from periscope.cli import main
 
@@ -68,7 +68,7 @@ def test_bench_transport_structure_and_agreement(tiny_setup, visibility):
 
 
 def test_bench_scaling_varies_one_factor_at_a_time(tiny_setup):
-    from periscope.engine.bench import bench_scaling
+    from periscope.engine.bench.transport import bench_scaling
 
     r = bench_scaling(
         tiny_setup, walls=[(6, 6), WALL], scenes=[(2, 3)], subsamples=[2, SUBSAMPLES], repeats=1

@@ -14,18 +14,18 @@ from conftest import (
     run_cli,
     small_setup,
 )
+from periscope.engine.arrays import resize_area
 from periscope.engine.errors import InputError
-from periscope.engine.oracle import oracle_area_transport
-from periscope.engine.scene_io import resize_area
-from periscope.engine.scenes import BUILTIN_SCENES, PHOTOGRAPHS, SYNTHETIC_SCENES, builtin_scene
-from periscope.engine.setup import load_setup
-from periscope.engine.simulate import (
+from periscope.engine.model.oracle import oracle_area_transport
+from periscope.engine.model.setup import load_setup
+from periscope.engine.model.transport import TransportModel
+from periscope.engine.sim.scenes import BUILTIN_SCENES, PHOTOGRAPHS, SYNTHETIC_SCENES, builtin_scene
+from periscope.engine.sim.simulate import (
     CaptureModel,
     oversampled_shape,
     reference_scene,
     simulate_capture,
 )
-from periscope.engine.transport import TransportModel
 
 from periscope.cli import build_parser, main
 

@@ -161,8 +161,8 @@ def test_flat_field_upload_gives_the_command_lines_result(
 ) -> None:
     """A job with ``flat_field`` = ``periscope reconstruct --flat-field``; a bad flat is a 422."""
     from conftest import run_cli
-    from periscope.engine.mismatch import simulate_flat_field
-    from periscope.engine.setup import load_setup
+    from periscope.engine.model.setup import load_setup
+    from periscope.engine.sim.mismatch import simulate_flat_field
 
     flat = tmp_path / "bare-wall.npy"
     np.save(flat, simulate_flat_field(load_setup(job_files.setup), "albedo", photons=1e7, seed=3))

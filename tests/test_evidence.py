@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from periscope.engine.evidence import SceneEvidence, room_light_basis, smoothness_precision
+from periscope.engine.inverse.evidence import SceneEvidence, room_light_basis, smoothness_precision
 
 WALL = (9, 7)
 SCENE = (3, 4)

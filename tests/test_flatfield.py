@@ -5,17 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import SMALL_TOML, TRUE_POSITION, small_setup
+from periscope.engine.capture.flatfield import apply_flat_field, flat_field_gain
+from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError
-from periscope.engine.flatfield import apply_flat_field, flat_field_gain
-from periscope.engine.measurement import Measurement
-from periscope.engine.mismatch import (
+from periscope.engine.sim.mismatch import (
     FLAT_FIELD_KINDS,
     photometric_hooks,
     simulate_flat_field,
     simulate_mismatched,
 )
-from periscope.engine.scenes import builtin_scene
-from periscope.engine.simulate import CaptureModel
+from periscope.engine.sim.scenes import builtin_scene
+from periscope.engine.sim.simulate import CaptureModel
 
 from periscope.cli import main
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import TRUE_POSITION, small_setup
 from periscope.engine.errors import InputError
-from periscope.engine.information import estimate_position_information
+from periscope.engine.inverse.information import estimate_position_information
 
 
 def _scene(shape: tuple[int, int], seed: int = 3) -> np.ndarray:

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 import tifffile
 from conftest import SMALL_TOML, assert_one_line_error, run_cli
+from periscope.engine.capture.isolate import DecodeLimits, run_isolated
 from periscope.engine.errors import InputError
-from periscope.engine.isolate import DecodeLimits, run_isolated
 from pngfiles import write_png, write_png_bomb
 from rawfiles import write_dng
 
@@ -203,7 +203,7 @@ def test_the_memory_limit_stops_a_runaway_allocation() -> None:
 
 def test_the_megapixel_cap_is_checked_before_unpacking(tmp_path: Path) -> None:
     from conftest import small_setup
-    from periscope.engine.ingest import load_capture
+    from periscope.engine.capture.ingest import load_capture
 
     path = good_dng(tmp_path / "cap.dng")
     with pytest.raises(InputError, match=r"cap.dng: the header claims 80x64 pixels"):

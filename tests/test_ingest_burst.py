@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import small_setup
-from periscope.engine.burst import combine_frames
-from periscope.engine.decoders import Frame
+from periscope.engine.capture.burst import combine_frames
+from periscope.engine.capture.decoders import Frame
+from periscope.engine.capture.ingest import load_capture
 from periscope.engine.errors import InputError
-from periscope.engine.ingest import load_capture
 from rawfiles import mosaic_from_planes, write_dng
 
 WALL = (16, 20)

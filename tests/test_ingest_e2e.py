@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SMALL_TOML, TRUE_POSITION
-from periscope.engine.rectify import homography
-from periscope.engine.scenes import builtin_scene
-from periscope.engine.setup import load_setup_text
-from periscope.engine.simulate import CaptureModel, simulate_capture
+from periscope.engine.capture.rectify import homography
+from periscope.engine.model.setup import load_setup_text
+from periscope.engine.sim.scenes import builtin_scene
+from periscope.engine.sim.simulate import CaptureModel, simulate_capture
 from rawfiles import mosaic_from_planes, write_dng
 
 from periscope.cli import main
@@ -119,8 +119,8 @@ def test_dng_burst_gives_the_ideal_arrays_occluder(capture: Path, capsys) -> Non
 
 
 def test_rectified_burst_matches_the_ideal_array(capture: Path) -> None:
-    from periscope.engine.ingest import load_capture
-    from periscope.engine.setup import load_setup
+    from periscope.engine.capture.ingest import load_capture
+    from periscope.engine.model.setup import load_setup
 
     ideal = np.load(capture / "ideal.npy")
     m = load_capture(sorted(capture.glob("frame*.dng")), load_setup(capture / "oblique.toml"))

@@ -11,11 +11,11 @@ import pytest
 import scipy.io
 import tifffile
 from conftest import SMALL_TOML, TRUE_POSITION, small_setup
+from periscope.engine.capture.ingest import load_capture
 from periscope.engine.errors import InputError
-from periscope.engine.ingest import load_capture
-from periscope.engine.scenes import builtin_scene
-from periscope.engine.setup import Camera, load_setup_text
-from periscope.engine.simulate import CaptureModel, simulate_capture
+from periscope.engine.model.setup import Camera, load_setup_text
+from periscope.engine.sim.scenes import builtin_scene
+from periscope.engine.sim.simulate import CaptureModel, simulate_capture
 from PIL import Image
 from pngfiles import write_png
 from rawfiles import mosaic_from_planes

@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SMALL_TOML, assert_one_line_error, run_cli, small_setup
+from periscope.engine.capture.rectify import Region, homography, resample
 from periscope.engine.errors import SetupError
-from periscope.engine.rectify import Region, homography, quadrilateral_problem, resample
-from periscope.engine.setup import Camera, load_setup_text
+from periscope.engine.model.quadrilateral import quadrilateral_problem
+from periscope.engine.model.setup import Camera, load_setup_text
 
 GRID = (16, 20)
 OBLIQUE = ((41.3, 30.2), (236.0, 52.5), (225.4, 186.1), (50.7, 171.6))
@@ -137,8 +138,8 @@ def test_non_convex_corners_exit_2_on_the_command_line(tmp_path: Path) -> None:
 
 
 def test_corners_outside_the_image_name_the_file(tmp_path: Path) -> None:
+    from periscope.engine.capture.ingest import load_capture
     from periscope.engine.errors import InputError
-    from periscope.engine.ingest import load_capture
 
     np.save(tmp_path / "cap.npy", np.ones((40, 50, 3)))
     setup = dataclasses.replace(

@@ -41,36 +41,37 @@ import numpy as np
 import pytest
 import scipy.linalg  # (also loads scipy's OpenBLAS before the fixture below)
 from conftest import TRUE_POSITION, small_setup
+from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError
-from periscope.engine.geometry import OccluderPart, load_obj
+from periscope.engine.inverse.normal import NormalSystem, background_model
+from periscope.engine.inverse.reconstruct import discrepancy_lambda, reconstruct_scene
 from periscope.engine.localize import (
+    EvidenceConfig,
     SearchSchedule,
-    _axis_candidates,
-    _TVFitCriterion,
-    channel_weights,
-    depth_trend,
-    follow_occluder,
-    hop_patch_lattice,
+    SubspaceConfig,
+    TVFitConfig,
+    ValleyConfig,
     lattice_step,
     localize_occluder,
     polish_by_evidence,
     polish_position,
-    scene_centre,
-    top_eigenpairs,
 )
-from periscope.engine.measurement import Measurement
-from periscope.engine.mismatch import simulate_mismatched
+from periscope.engine.localize.search import axis_candidates, scene_centre
+from periscope.engine.localize.subspace import top_eigenpairs
+from periscope.engine.localize.tv_fit import (
+    TVFitCriterion,
+    channel_weights,
+    depth_trend,
+    hop_patch_lattice,
+)
+from periscope.engine.model.geometry import OccluderPart, load_obj
+from periscope.engine.model.setup import SearchBox, Setup, load_setup
+from periscope.engine.model.transport import TransportModel
 from periscope.engine.pipeline import JobOptions, run_job
-from periscope.engine.reconstruct import (
-    NormalSystem,
-    background_model,
-    discrepancy_lambda,
-    reconstruct_scene,
-)
 from periscope.engine.report import psnr
-from periscope.engine.scenes import builtin_scene
-from periscope.engine.setup import SearchBox, Setup, load_setup
-from periscope.engine.simulate import (
+from periscope.engine.sim.mismatch import simulate_mismatched
+from periscope.engine.sim.scenes import builtin_scene
+from periscope.engine.sim.simulate import (
     CaptureModel,
     draw_builtin_scene,
     fine_transport,
@@ -78,28 +79,34 @@ from periscope.engine.simulate import (
     reference_scene,
     simulate_capture,
 )
-from periscope.engine.transport import TransportModel
 
 SCHEDULE = SearchSchedule(
-    coarse_points=(5, 5, 5),
-    coarse_kappa=0.75,
-    refine_spans=(0.1, 0.05, 0.025),
-    refine_kappas=(0.5, 0.2, 0.05),
-    refine_points=12,
-    axis_order="xzy",
-    wall_shape=(24, 24),
-    scene_shape=(8, 10),
-    subsamples=3,
-    polish=True,
-    valley=True,
-    valley_step=0.03,
-    valley_rounds=((0.015, 7), (0.005, 5), (0.0015, 5)),
-    valley_wall_shape=None,
-    valley_scene_shape=(6, 7),  # a reduced scene grid, as 15 x 18 of 29 x 36 by default
-    valley_subsamples=2,
-    polish_wall_shape=None,
-    polish_subsamples=None,
+    subspace=SubspaceConfig(
+        coarse_points=(5, 5, 5),
+        coarse_kappa=0.75,
+        refine_spans=(0.1, 0.05, 0.025),
+        refine_kappas=(0.5, 0.2, 0.05),
+        refine_points=12,
+        axis_order="xzy",
+        wall_shape=(24, 24),
+        scene_shape=(8, 10),
+        subsamples=3,
+    ),
+    valley=ValleyConfig(
+        step=0.03,
+        rounds=((0.015, 7), (0.005, 5), (0.0015, 5)),
+        wall_shape=None,
+        scene_shape=(6, 7),  # a reduced scene grid, as 15 x 18 of 29 x 36 by default
+        subsamples=2,
+        polish_wall_shape=None,
+        polish_subsamples=None,
+    ),
 )
+
+
+def with_subspace(schedule: SearchSchedule, **changes) -> SearchSchedule:
+    """``schedule`` with stage 1's configuration changed."""
+    return dataclasses.replace(schedule, subspace=dataclasses.replace(schedule.subspace, **changes))
 
 
 # --------------------------------------------------------- BLAS threads
@@ -239,7 +246,7 @@ def test_inverse_crime_without_noise_finds_the_truth() -> None:
     depth; the valley scan and the polish recover from that.
     """
     setup = base_setup()
-    schedule = dataclasses.replace(SCHEDULE, wall_shape=None, subsamples=None)
+    schedule = with_subspace(SCHEDULE, wall_shape=None, subsamples=None)
     y = capture(setup, "mushroom", TRUE_POSITION, photons=np.inf, ambient=0.0, fine=1)
     est = localize_occluder(setup, y, schedule=schedule)
     print(
@@ -261,8 +268,9 @@ def test_polish_criterion_is_minimal_at_the_truth_in_the_inverse_crime() -> None
     y = capture(setup, "letters", TRUE_POSITION, photons=np.inf, ambient=0.0, fine=1)
     start = np.add(TRUE_POSITION, (0.01, -0.008, 0.008))
     rounds = (((0.02, 0.02, 0.02), 9, "xzy"), ((0.005, 0.005, 0.005), 5, "xzy"))
-    schedule = dataclasses.replace(SCHEDULE, polish_rounds=rounds)
-    pos, trace, evaluations = polish_position(setup, y, start, schedule=schedule)
+    assert SCHEDULE.valley is not None
+    config = dataclasses.replace(SCHEDULE.valley, polish_rounds=rounds)
+    pos, trace, evaluations = polish_position(setup, y, start, config=config)
     print(f"polish from 1.5 cm off: {error_cm(pos, TRUE_POSITION):.2f} cm")
     assert evaluations > 0 and len(trace) == 6
     assert error_cm(pos, TRUE_POSITION) <= 0.3
@@ -274,7 +282,7 @@ def test_estimate_does_not_depend_on_smooth_room_light() -> None:
     # stage 1 on the setup's wall grid: area-resampling 32 → 24 pixels turns a plane
     # into a plane plus a small ripple (0.5 % of the differenced signal here), which the
     # background model cannot remove; an integer factor (126 → 63 in the preset) can
-    schedule = dataclasses.replace(SCHEDULE, polish=False, wall_shape=None)
+    schedule = with_subspace(SCHEDULE, wall_shape=None).subspace_only()
     dark = capture(setup, "letters", TRUE_POSITION, photons=np.inf, ambient=0.0)
     lit = capture(setup, "letters", TRUE_POSITION, photons=np.inf, ambient=0.5, tilt=(0.6, -0.5))
     assert np.abs(lit - dark).max() > 0.2 * np.abs(dark).max()
@@ -288,16 +296,22 @@ def test_estimate_structure_progress_and_search_box() -> None:
     setup = base_setup()
     y = capture(setup, "blobs", TRUE_POSITION)
     calls: list[tuple[str, float]] = []
+    assert SCHEDULE.valley is not None
     tiny = dataclasses.replace(
-        SCHEDULE,
-        coarse_points=(3, 3, 3),
-        refine_points=5,
-        refine_spans=(0.05,),
-        refine_kappas=(0.5,),
-        valley_step=0.1,
-        valley_rounds=((0.01, 3),),
-        polish_rounds=(((0.01, 0.01, 0.01), 3, "xzy"),),
-        tv_rounds=(((0.01, 0.0, 0.0), 5, "x"), ((0.002, 0.002, 0.002), 3, "xzy")),
+        with_subspace(
+            SCHEDULE,
+            coarse_points=(3, 3, 3),
+            refine_points=5,
+            refine_spans=(0.05,),
+            refine_kappas=(0.5,),
+        ),
+        valley=dataclasses.replace(
+            SCHEDULE.valley,
+            step=0.1,
+            rounds=((0.01, 3),),
+            polish_rounds=(((0.01, 0.01, 0.01), 3, "xzy"),),
+        ),
+        tv_fit=TVFitConfig(rounds=(((0.01, 0.0, 0.0), 5, "x"), ((0.002, 0.002, 0.002), 3, "xzy"))),
     )
     est = localize_occluder(setup, y, schedule=tiny, progress=lambda s, f: calls.append((s, f)))
     assert len(est.per_channel) == 3
@@ -358,17 +372,17 @@ def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_fa
     setup = base_setup()
     y = capture(setup, "letters", TRUE_POSITION, seed=3)
     start = np.add(TRUE_POSITION, [0.002, -0.003, 0.001])
-    base = SearchSchedule(evidence_simplex=(0.002, 0.003, 0.002), evidence_max_evaluations=40)
+    base = EvidenceConfig(simplex=(0.002, 0.003, 0.002), max_evaluations=40)
     rows, cols = setup.scene.shape
 
     calls: list[float] = []
-    always = dataclasses.replace(base, evidence_refine_misfit=0.0)
+    always = dataclasses.replace(base, refine_misfit=0.0)
     best, trace, n = polish_by_evidence(
-        setup, y, start, schedule=always, progress=lambda s, f: calls.append(f)
+        setup, y, start, config=always, progress=lambda s, f: calls.append(f)
     )
     refined = trace["refined"]
-    assert trace["scene_shape"] == [rows, cols] and not trace["follows"]
-    assert refined["scene_shape"] == [rows, 2 * cols] and not refined["follows"]
+    assert trace["scene_shape"] == [rows, cols]
+    assert refined["scene_shape"] == [rows, 2 * cols]
     # it starts from the first pass's end or from stage 3's estimate
     assert (
         min(np.abs(np.subtract(refined["start"], q)).max() for q in (trace["end"], start)) < 1e-12
@@ -382,21 +396,21 @@ def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_fa
     assert n == len(trace["path"]) + len(refined["path"])
     assert calls == sorted(calls) and calls[-1] == pytest.approx(1.0)
 
-    never = dataclasses.replace(base, evidence_refine_misfit=np.inf, evidence_refine_move=np.inf)
-    best_once, once, n_once = polish_by_evidence(setup, y, start, schedule=never)
+    never = dataclasses.replace(base, refine_misfit=np.inf, refine_move=np.inf)
+    best_once, once, n_once = polish_by_evidence(setup, y, start, config=never)
     assert once["refined"] is None and n_once == len(once["path"])
     np.testing.assert_allclose(best_once, trace["end"])
     moved = once["moved_periods"]
     assert moved == pytest.approx(abs(best_once[0] - start[0]) / lattice_step(setup, start)[0])
     assert moved > 0.0
-    by_move = dataclasses.replace(never, evidence_refine_move=0.98 * moved)
-    _, again, _ = polish_by_evidence(setup, y, start, schedule=by_move)
+    by_move = dataclasses.replace(never, refine_move=0.98 * moved)
+    _, again, _ = polish_by_evidence(setup, y, start, config=by_move)
     assert again["refined"] is not None and again["refined"]["scene_shape"] == [rows, 2 * cols]
-    # an end farther from the start than evidence_max_move periods is a run-away:
+    # an end farther from the start than max_move periods is a run-away:
     # the start stands (the Euclidean move is at least the move along x)
     assert not once["kept_start"] and not again["kept_start"]
-    leash = dataclasses.replace(by_move, evidence_max_move=0.5 * moved)
-    kept, held, _ = polish_by_evidence(setup, y, start, schedule=leash)
+    leash = dataclasses.replace(by_move, max_move=0.5 * moved)
+    kept, held, _ = polish_by_evidence(setup, y, start, config=leash)
     assert held["kept_start"] and held["refined"] is None
     np.testing.assert_array_equal(kept, start)
     np.testing.assert_allclose(held["end"], best_once)
@@ -456,16 +470,16 @@ def test_depth_candidates_along_the_ray_keep_the_shadow_of_the_scene_centre() ->
     box = (setup.search.x, setup.search.y, setup.search.z)
     centre = scene_centre(setup)
     p = np.array(TRUE_POSITION)
-    cands = _axis_candidates(p, 1, 0.004, 5, box, centre)
+    cands = axis_candidates(p, 1, 0.004, 5, box, centre)
     np.testing.assert_allclose(cands[:, 1], p[1] + np.linspace(-0.004, 0.004, 5), atol=1e-12)
     direction = (p - centre) / np.linalg.norm(p - centre)
     for q in cands:
         # q − centre is parallel to p − centre: the scene centre sees p and q in line
         np.testing.assert_allclose(np.cross(q - centre, direction), 0.0, atol=1e-12)
     # other axes, or no ray centre: a line of constant coordinates
-    plain = _axis_candidates(p, 1, 0.004, 5, box)
+    plain = axis_candidates(p, 1, 0.004, 5, box)
     np.testing.assert_allclose(plain[:, [0, 2]], np.tile(p[[0, 2]], (5, 1)))
-    across = _axis_candidates(p, 0, 0.004, 5, box, centre)
+    across = axis_candidates(p, 0, 0.004, 5, box, centre)
     np.testing.assert_allclose(across[:, 1:], np.tile(p[1:], (5, 1)))
 
 
@@ -495,7 +509,7 @@ def test_stein_term_is_reproducible_and_scales_with_the_noise_variance() -> None
         y = capture(setup, "mushroom", TRUE_POSITION, photons=photons)
         runs = []
         for _ in range(2):
-            crit = _TVFitCriterion(
+            crit = TVFitCriterion(
                 setup, y, 1e-3, True, iterations=100, inner_iterations=3, probes=4
             )
             misfit, stein = crit.stein_terms(positions)
@@ -696,61 +710,6 @@ def test_lattice_step_moves_every_ray_by_one_scene_patch() -> None:
         )
 
 
-def test_followed_grid_keeps_the_anchor_shadow_of_every_grid_point() -> None:
-    """On the grid of :func:`follow_occluder`, the ray from any wall point through the
-    moved anchor meets the scene plane at the same fraction of the grid as the ray
-    through the reference anchor on the setup's grid (independent ray formula)."""
-    setup = base_setup()
-    rng = np.random.default_rng(11)
-    d = setup.wall.distance
-    for _ in range(5):
-        ref = np.add(TRUE_POSITION, rng.uniform(-0.02, 0.02, 3))
-        moved = ref + rng.uniform(-0.01, 0.01, 3)
-        grid = follow_occluder(setup, moved, ref).scene
-        wall_point = np.array(
-            [rng.uniform(*setup.wall.x_range), d, rng.uniform(*setup.wall.z_range)]
-        )
-        fractions = []
-        for o, scene in ((ref, setup.scene), (moved, grid)):
-            end = wall_point + d / (d - o[1]) * (o - wall_point)
-            fractions.append(
-                [
-                    (end[0] - scene.x_range[0]) / (scene.x_range[1] - scene.x_range[0]),
-                    (end[2] - scene.z_range[0]) / (scene.z_range[1] - scene.z_range[0]),
-                ]
-            )
-        np.testing.assert_allclose(fractions[1], fractions[0], atol=1e-12)
-    same = follow_occluder(setup, ref, ref).scene
-    np.testing.assert_allclose(
-        [same.x_range, same.z_range], [setup.scene.x_range, setup.scene.z_range]
-    )
-
-
-def test_followed_grid_sees_the_same_shadows_for_moves_in_x_and_z() -> None:
-    """Moved in x and z, the plate on the followed grid hides the same fraction of every
-    (wall pixel, scene patch) pair as at the reference: the visible fraction
-    A / A_unoccluded (unoccluded: the plate far below every ray) agrees, up to the
-    change of the radiometric weights across a patch's cells (≤ 0.15 % measured)."""
-    setup = base_setup()
-    ref = np.asarray(TRUE_POSITION, dtype=np.float64)
-    rng = np.random.default_rng(5)
-
-    def visible_fraction(s: Setup, p: np.ndarray) -> np.ndarray:
-        model = TransportModel(s)
-        a = model.matrix(p).astype(np.float64)
-        free = model.matrix((p[0], p[1], -10.0)).astype(np.float64)
-        return a / free
-
-    base = visible_fraction(setup, ref)
-    assert 0.05 < np.mean(base < 0.5) < 0.95  # the plate shadows part of the pairs
-    for _ in range(3):
-        moved = ref + np.array([rng.uniform(-0.01, 0.01), 0.0, rng.uniform(-0.01, 0.01)])
-        followed = visible_fraction(follow_occluder(setup, moved, ref), moved)
-        np.testing.assert_allclose(followed, base, atol=3e-3)
-        pinned = visible_fraction(setup, moved)
-        assert np.abs(pinned - base).max() > 0.1  # without following, the shadows move
-
-
 def test_lattice_hop_returns_from_one_patch_row_off() -> None:
     """Started one patch row (the lattice step) above or below the truth, the hop of
     stage 3 comes back; started at the truth, it stays."""
@@ -760,8 +719,8 @@ def test_lattice_hop_returns_from_one_patch_row_off() -> None:
     rounds = (((0.004, 0.006, 0.004), 5, "xzy"),)
 
     def hop(start):
-        converged = _TVFitCriterion(setup, y, 1e-3, True, iterations=300, inner_iterations=3)
-        search = _TVFitCriterion(setup, y, 1e-3, True, iterations=50, inner_iterations=3)
+        converged = TVFitCriterion(setup, y, 1e-3, True, iterations=300, inner_iterations=3)
+        search = TVFitCriterion(setup, y, 1e-3, True, iterations=50, inner_iterations=3)
         return hop_patch_lattice(converged, search, setup, np.asarray(start, float), rounds)
 
     for sign in (-1.0, 1.0):

@@ -14,11 +14,11 @@ import json
 import numpy as np
 import pytest
 from conftest import SMALL_TOML, TRUE_POSITION, small_setup
-from periscope.engine import bench_pipeline as bp
+from periscope.engine.bench import pipeline as bp
 from periscope.engine.errors import InputError
-from periscope.engine.geometry import Occluder, OccluderPart
-from periscope.engine.localize import SearchSchedule
-from periscope.engine.mismatch import (
+from periscope.engine.localize import SearchSchedule, SubspaceConfig, ValleyConfig
+from periscope.engine.model.geometry import Occluder, OccluderPart
+from periscope.engine.sim.mismatch import (
     GEOMETRIC,
     MISMATCHES,
     albedo_gain,
@@ -29,8 +29,8 @@ from periscope.engine.mismatch import (
     tilted_plate_triangles,
     vignetting_gain,
 )
-from periscope.engine.scenes import builtin_scene
-from periscope.engine.simulate import CaptureModel, simulate_capture
+from periscope.engine.sim.scenes import builtin_scene
+from periscope.engine.sim.simulate import CaptureModel, simulate_capture
 
 from periscope.cli import main
 
@@ -38,16 +38,20 @@ KINDS = [k for k in MISMATCHES if k != "none"]
 
 #: A search small enough for the tiny grids (seconds, not minutes).
 TINY_SCHEDULE = SearchSchedule(
-    coarse_points=(2, 2, 2),
-    refine_spans=(0.02,),
-    refine_kappas=(0.5,),
-    refine_points=3,
-    wall_shape=None,
-    scene_shape=None,
-    subsamples=None,
-    polish_rounds=(((0.004, 0.004, 0.004), 3, "xz"),),
-    polish_wall_shape=None,
-    polish_subsamples=None,
+    subspace=SubspaceConfig(
+        coarse_points=(2, 2, 2),
+        refine_spans=(0.02,),
+        refine_kappas=(0.5,),
+        refine_points=3,
+        wall_shape=None,
+        scene_shape=None,
+        subsamples=None,
+    ),
+    valley=ValleyConfig(
+        polish_rounds=(((0.004, 0.004, 0.004), 3, "xz"),),
+        polish_wall_shape=None,
+        polish_subsamples=None,
+    ),
 )
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from periscope.engine.noise import estimate_noise_sigma
+from periscope.engine.inverse.noise import estimate_noise_sigma
 
 
 def _smooth_image(shape=(63, 63)) -> np.ndarray:

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import TRUE_POSITION, small_setup
-from periscope.engine import operators
-from periscope.engine.operators import (
+from periscope.engine.inverse import operators
+from periscope.engine.inverse.operators import (
     Gradient2D,
     MatrixOperator,
     VerticalDifference,
@@ -21,7 +21,7 @@ from periscope.engine.operators import (
     gradient,
     total_variation,
 )
-from periscope.engine.transport import TransportModel
+from periscope.engine.model.transport import TransportModel
 from scipy.sparse.linalg import LinearOperator
 
 SHAPES = [(1, 1), (1, 7), (7, 1), (2, 3), (16, 20), (29, 36)]

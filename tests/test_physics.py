@@ -18,11 +18,11 @@ from conftest import (
     small_setup,
     wall_pixel_centres,
 )
-from periscope.engine.geometry import OccluderPart
-from periscope.engine.oracle import oracle_transport
-from periscope.engine.setup import SceneGrid, Setup
-from periscope.engine.simulate import CaptureModel, simulate_capture
-from periscope.engine.transport import TransportModel
+from periscope.engine.model.geometry import OccluderPart
+from periscope.engine.model.oracle import oracle_transport
+from periscope.engine.model.setup import SceneGrid, Setup
+from periscope.engine.model.transport import TransportModel
+from periscope.engine.sim.simulate import CaptureModel, simulate_capture
 
 TINY_FAR_PLATE = OccluderPart.plate(0.01, 0.01)
 

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SMALL_TOML, TRUE_POSITION, assert_one_line_error, run_cli
-from periscope.engine.scenes import builtin_scene
-from periscope.engine.setup import load_setup
-from periscope.engine.simulate import CaptureModel, oversampled_shape, simulate_capture
+from periscope.engine.model.setup import load_setup
+from periscope.engine.sim.scenes import builtin_scene
+from periscope.engine.sim.simulate import CaptureModel, oversampled_shape, simulate_capture
 from PIL import Image
 
 from periscope import __version__

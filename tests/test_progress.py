@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from periscope.engine.stages import STAGE_SHARES, job_fraction
+from periscope.engine.progress import STAGE_SHARES, job_fraction
 from periscope.server.jobs_store import JobRecord
 from periscope.server.views import percent
 

@@ -13,31 +13,30 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import TRUE_POSITION, small_setup
-from periscope.engine.ensemble import (
+from periscope.engine.errors import InputError
+from periscope.engine.inverse.ensemble import (
     image_shift,
     shift_image,
     shifted_position,
     translate_image,
     trimmed_mean,
 )
-from periscope.engine.errors import InputError
-from periscope.engine.operators import total_variation
-from periscope.engine.reconstruct import (
+from periscope.engine.inverse.normal import (
     NormalSystem,
     back_project,
     background_gram,
     background_model,
     gram_matrix,
     largest_eigenvalue,
-    reconstruct_scene,
-    to_display,
 )
+from periscope.engine.inverse.operators import total_variation
+from periscope.engine.inverse.reconstruct import reconstruct_scene, to_display
+from periscope.engine.inverse.tv import prox_tv_nonneg, solve_tv_normal
+from periscope.engine.model.setup import Setup
+from periscope.engine.model.transport import TransportModel
 from periscope.engine.report import psnr
-from periscope.engine.scenes import builtin_scene
-from periscope.engine.setup import Setup
-from periscope.engine.simulate import CaptureModel, fine_transport, simulate_capture
-from periscope.engine.transport import TransportModel
-from periscope.engine.tv import prox_tv_nonneg, solve_tv_normal
+from periscope.engine.sim.scenes import builtin_scene
+from periscope.engine.sim.simulate import CaptureModel, fine_transport, simulate_capture
 from scipy.optimize import nnls
 from skimage.restoration import denoise_tv_chambolle
 
@@ -359,7 +358,7 @@ def _sweep_psnr(bench: Bench, name: str) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("name", ["letters", "blobs"])
 def test_lambda_bisection_picks_what_the_full_sweep_picks(bench: Bench, name: str) -> None:
     """The largest grid λ meeting the target, found by bisection = found by solving all."""
-    from periscope.engine.reconstruct import LAMBDA_GRID, discrepancy_lambda
+    from periscope.engine.inverse.reconstruct import LAMBDA_GRID, discrepancy_lambda
 
     y = bench.capture(name)
     data = [bench.system.channel(y[:, :, c]) for c in range(3)]
@@ -626,7 +625,7 @@ def test_lambda_budget_counts_from_the_non_negative_floor_when_that_misses_the_t
     rule must not fall back to the smallest λ (the noisiest image) but give
     the same budget from the non-negative fit's own floor.
     """
-    from periscope.engine.reconstruct import LAMBDA_GRID, discrepancy_lambda
+    from periscope.engine.inverse.reconstruct import LAMBDA_GRID, discrepancy_lambda
 
     rng = np.random.default_rng(3)
     wall, shape = (8, 10), (3, 4)

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from periscope.engine.reconstruct import NormalSystem
-from periscope.engine.risk import (
+from periscope.engine.inverse.normal import NormalSystem
+from periscope.engine.inverse.risk import (
     channel_picks,
     descend_risk,
     descent_step,
     noise_probes,
     weighted_risk,
 )
-from periscope.engine.tv import solve_tv_normal
+from periscope.engine.inverse.tv import solve_tv_normal
 
 WALL, SHAPE = (12, 14), (4, 5)
 

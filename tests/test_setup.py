@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from conftest import SMALL_TOML, assert_one_line_error, free_transport, relative_error, run_cli
 from periscope.engine.errors import InputError, SetupError
-from periscope.engine.geometry import load_obj
-from periscope.engine.oracle import oracle_transport
-from periscope.engine.setup import list_presets, load_setup, load_setup_text
-from periscope.engine.transport import TransportModel
+from periscope.engine.model.geometry import load_obj
+from periscope.engine.model.oracle import oracle_transport
+from periscope.engine.model.setup import list_presets, load_setup, load_setup_text
+from periscope.engine.model.transport import TransportModel
 
 # ------------------------------------------------------------------ preset
 

@@ -14,9 +14,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import TRUE_POSITION, free_transport, relative_error, small_setup
-from periscope.engine.geometry import OccluderPart
-from periscope.engine.oracle import oracle_area_transport
-from periscope.engine.transport import TransportModel
+from periscope.engine.model.geometry import OccluderPart
+from periscope.engine.model.oracle import oracle_area_transport
+from periscope.engine.model.transport import TransportModel
 
 TOL = 1e-4
 

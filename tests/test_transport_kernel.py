@@ -21,11 +21,11 @@ from conftest import (
     small_setup,
     wall_pixel_centres,
 )
-from periscope.engine import transport as transport_module
-from periscope.engine.geometry import OccluderPart
-from periscope.engine.oracle import oracle_area_transport, oracle_transport
-from periscope.engine.setup import SceneGrid, Setup, WallGrid
-from periscope.engine.transport import TransportModel
+from periscope.engine.model import transport as transport_module
+from periscope.engine.model.geometry import OccluderPart
+from periscope.engine.model.oracle import oracle_area_transport, oracle_transport
+from periscope.engine.model.setup import SceneGrid, Setup, WallGrid
+from periscope.engine.model.transport import TransportModel
 
 TOL = 1e-4
 

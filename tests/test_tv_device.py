@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from periscope.engine import tv_device
-from periscope.engine.operators import total_variation
-from periscope.engine.tv import solve_tv_normal
+from periscope.engine.inverse import tv_device
+from periscope.engine.inverse.operators import total_variation
+from periscope.engine.inverse.tv import solve_tv_normal
 
 
 def _problem(rng: np.random.Generator, shape: tuple[int, int], nb: int, m: int = 0):

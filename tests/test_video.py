@@ -9,15 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SMALL_TOML, TRUE_POSITION, assert_one_line_error, run_cli
-from periscope.engine.bench_video import drifting_scene
+from periscope.engine.bench.video import drifting_scene
 from periscope.engine.errors import InputError
-from periscope.engine.reconstruct import NormalSystem, reconstruct_scene
+from periscope.engine.inverse.normal import NormalSystem
+from periscope.engine.inverse.reconstruct import reconstruct_scene
+from periscope.engine.inverse.video import FrameReconstructor, reconstruct_frames
+from periscope.engine.model.setup import load_setup
+from periscope.engine.model.transport import TransportModel
 from periscope.engine.report import psnr
-from periscope.engine.scenes import builtin_scene
-from periscope.engine.setup import load_setup
-from periscope.engine.simulate import CaptureModel, simulate_capture
-from periscope.engine.transport import TransportModel
-from periscope.engine.video import FrameReconstructor, reconstruct_frames
+from periscope.engine.sim.scenes import builtin_scene
+from periscope.engine.sim.simulate import CaptureModel, simulate_capture
 from PIL import Image
 
 from periscope.cli import main

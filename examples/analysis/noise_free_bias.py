@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 from periscope.engine.localize import localize_occluder
-from periscope.engine.scenes import SYNTHETIC_SCENES
-from periscope.engine.setup import load_setup
-from periscope.engine.simulate import (
+from periscope.engine.model.setup import load_setup
+from periscope.engine.sim.scenes import SYNTHETIC_SCENES
+from periscope.engine.sim.simulate import (
     CaptureModel,
     draw_builtin_scene,
     fine_transport,

@@ -4,7 +4,7 @@ For each of the benchmark's scenes (drawn as ``periscope bench pipeline``
 draws them, 2 × 2 pixels per patch, 20 % ambient light) at 1e6 and 1e5
 photo-electrons, prints the standard deviations of x, y and z that no
 unbiased estimate can beat, with the scene (on its 2 × 2 grid) and a
-background plane unknown (``periscope.engine.information``), and the share
+background plane unknown (``periscope.engine.inverse.information``), and the share
 of each axis's Fisher information that the unknown scene leaves (the flat
 plate's translation symmetry takes most of x's). Compare them
 with the benchmark's errors and with ``noise_free_bias.py``: the README's
@@ -18,10 +18,10 @@ cores.
 from __future__ import annotations
 
 import numpy as np
-from periscope.engine.information import estimate_position_information
-from periscope.engine.scenes import SYNTHETIC_SCENES
-from periscope.engine.setup import load_setup
-from periscope.engine.simulate import draw_builtin_scene
+from periscope.engine.inverse.information import estimate_position_information
+from periscope.engine.model.setup import load_setup
+from periscope.engine.sim.scenes import SYNTHETIC_SCENES
+from periscope.engine.sim.simulate import draw_builtin_scene
 
 
 def main() -> None:

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
+from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError
-from periscope.engine.measurement import Measurement
-from periscope.engine.opencl import select_device
-from periscope.engine.setup import Setup, load_setup
+from periscope.engine.model.opencl import select_device
+from periscope.engine.model.setup import Setup, load_setup
 
 
 def add_setup_argument(parser: argparse.ArgumentParser, *, required: bool = True) -> None:
@@ -59,7 +59,7 @@ def add_capture_argument(parser: argparse.ArgumentParser) -> None:
 
 def load_capture_from_args(args: argparse.Namespace, setup: Setup) -> Measurement:
     """Ingest ``args.capture`` (and ``--flat-field``) and print the ingestion's warnings."""
-    from periscope.engine.flatfield import load_flat_corrected
+    from periscope.engine.capture.flatfield import load_flat_corrected
 
     measurement = load_flat_corrected(args.capture, getattr(args, "flat_field", None) or [], setup)
     for warning in measurement.metadata.get("warnings", []):

@@ -5,8 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from tqdm import tqdm
+
+if TYPE_CHECKING:
+    from periscope.engine.localize import SearchSchedule
 
 
 def add_search_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,6 +28,14 @@ def add_search_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def schedule_from_args(args: argparse.Namespace) -> SearchSchedule:
+    """The search of ``--no-polish`` and ``--combine`` (the defaults where absent)."""
+    from periscope.engine.localize import SearchSchedule, SubspaceConfig
+
+    schedule = SearchSchedule(subspace=SubspaceConfig(combine=getattr(args, "combine", "mean")))
+    return schedule.subspace_only() if getattr(args, "no_polish", False) else schedule
+
+
 def progress_bar(desc: str) -> tuple[Callable[[str, float], None], Callable[[], None]]:
     """A tqdm bar fed by ``progress(stage, fraction)`` callbacks; returns (callback, close)."""
     bar = tqdm(
@@ -34,7 +46,7 @@ def progress_bar(desc: str) -> tuple[Callable[[str, float], None], Callable[[], 
         leave=False,
         bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}",
     )
-    from periscope.engine.stages import job_fraction
+    from periscope.engine.progress import job_fraction
 
     def update(stage: str, fraction: float) -> None:
         value = 100 * job_fraction(stage, fraction)

@@ -4,7 +4,7 @@ Each benchmark is a sub-subcommand registered in :data:`BENCHMARKS`:
 ``bench transport`` (kernel against oracle), ``bench pipeline`` (accuracy,
 time and memory of the whole job) and ``bench mismatch`` (how far simulated
 model mismatch moves the occluder estimate). The measuring lives in
-:mod:`periscope.engine.bench` and :mod:`periscope.engine.bench_pipeline`;
+:mod:`periscope.engine.bench.transport` and :mod:`periscope.engine.bench.pipeline`;
 this module parses options, shows progress and formats the figures.
 """
 
@@ -125,7 +125,7 @@ def _add_common_job_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_pipeline(sub: argparse._SubParsersAction) -> None:
-    from periscope.engine.scenes import BUILTIN_SCENES, PHOTOGRAPHS, SYNTHETIC_SCENES
+    from periscope.engine.sim.scenes import BUILTIN_SCENES, PHOTOGRAPHS, SYNTHETIC_SCENES
 
     p = sub.add_parser(
         "pipeline",
@@ -160,8 +160,8 @@ def _add_pipeline(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_mismatch(sub: argparse._SubParsersAction) -> None:
-    from periscope.engine.mismatch import MISMATCHES
-    from periscope.engine.scenes import BUILTIN_SCENES
+    from periscope.engine.sim.mismatch import MISMATCHES
+    from periscope.engine.sim.scenes import BUILTIN_SCENES
 
     p = sub.add_parser(
         "mismatch",
@@ -204,7 +204,7 @@ def _add_mismatch(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_video(sub: argparse._SubParsersAction) -> None:
-    from periscope.engine.scenes import BUILTIN_SCENES
+    from periscope.engine.sim.scenes import BUILTIN_SCENES
 
     p = sub.add_parser(
         "video",
@@ -306,7 +306,7 @@ def _machine() -> dict[str, Any]:
 
 def run_transport(args: argparse.Namespace) -> int:
 
-    from periscope.engine.bench import bench_transport
+    from periscope.engine.bench.transport import bench_transport
 
     setup = setup_from_args(args)
     if args.wall:
@@ -480,7 +480,7 @@ def _write_partial(path: Path | None, benchmark: str, cases: list[Any]) -> None:
 
 
 def run_pipeline(args: argparse.Namespace) -> int:
-    from periscope.engine.bench_pipeline import QUICK_WALL, PipelineCase, bench_pipeline
+    from periscope.engine.bench.pipeline import QUICK_WALL, PipelineCase, bench_pipeline
 
     setup = _job_setup(args)
     if any(not p > 0 for p in args.photons):
@@ -643,7 +643,7 @@ def run_pipeline(args: argparse.Namespace) -> int:
 
 
 def run_mismatch(args: argparse.Namespace) -> int:
-    from periscope.engine.bench_pipeline import QUICK_WALL, MismatchCase, bench_mismatch
+    from periscope.engine.bench.pipeline import QUICK_WALL, MismatchCase, bench_mismatch
 
     setup = _job_setup(args)
     if not args.photons > 0:
@@ -732,7 +732,7 @@ def run_mismatch(args: argparse.Namespace) -> int:
 def run_video(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from periscope.engine.bench_video import bench_video
+    from periscope.engine.bench.video import bench_video
 
     setup = setup_from_args(args)
     if args.iterations < 1 or args.frames < 2 or args.baseline_frames < 1:
@@ -782,7 +782,7 @@ def run_video(args: argparse.Namespace) -> int:
 
 
 def run_scaling(args: argparse.Namespace) -> int:
-    from periscope.engine.bench import bench_scaling
+    from periscope.engine.bench.transport import bench_scaling
 
     setup = setup_from_args(args)
     if args.visibility == "area" and not setup.occluder.is_flat_plate:

@@ -9,7 +9,7 @@ import numpy as np
 
 from periscope.cli._common import add_device_argument, apply_device
 from periscope.cli._job import progress_bar
-from periscope.engine.scenes import BUILTIN_SCENES
+from periscope.engine.sim.scenes import BUILTIN_SCENES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -44,11 +44,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from periscope.engine.measurement import Measurement
+    from periscope.engine.capture.measurement import Measurement
+    from periscope.engine.model.setup import load_setup
     from periscope.engine.pipeline import JobOptions, run_job
     from periscope.engine.report import write_result
-    from periscope.engine.setup import load_setup
-    from periscope.engine.simulate import CaptureModel, draw_builtin_scene, simulate_capture
+    from periscope.engine.sim.simulate import CaptureModel, draw_builtin_scene, simulate_capture
 
     apply_device(args)
     setup = load_setup("nature2019")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from periscope.engine.opencl import get_state, list_devices
+from periscope.engine.model.opencl import get_state, list_devices
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -15,7 +15,7 @@ from periscope.cli._common import (
     load_capture_from_args,
     setup_from_args,
 )
-from periscope.cli._job import add_search_arguments, progress_bar
+from periscope.cli._job import add_search_arguments, progress_bar, schedule_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,12 +35,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from periscope.engine.localize import SearchSchedule, localize_occluder
+    from periscope.engine.localize import localize_occluder
 
     setup = setup_from_args(args)
     measurement = load_capture_from_args(args, setup)
     apply_device(args)
-    schedule = SearchSchedule(polish=not args.no_polish, combine=args.combine)
+    schedule = schedule_from_args(args)
     update, close = progress_bar("localize")
     try:
         est = localize_occluder(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from periscope.engine.setup import list_presets, load_setup
+from periscope.engine.model.setup import list_presets, load_setup
 
 
 def register(sub: argparse._SubParsersAction) -> None:

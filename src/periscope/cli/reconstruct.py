@@ -14,7 +14,7 @@ from periscope.cli._common import (
     parse_xyz,
     setup_from_args,
 )
-from periscope.cli._job import add_search_arguments, progress_bar
+from periscope.cli._job import add_search_arguments, progress_bar, schedule_from_args
 from periscope.engine.errors import InputError
 
 
@@ -69,7 +69,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _execute(args: argparse.Namespace, *, localize: bool) -> int:
-    from periscope.engine.localize import SearchSchedule
     from periscope.engine.pipeline import JobOptions, run_job
     from periscope.engine.report import write_result
 
@@ -85,9 +84,7 @@ def _execute(args: argparse.Namespace, *, localize: bool) -> int:
             occluder = setup.occluder.position
         else:
             raise InputError("no occluder position: pass --occluder x,y,z or use 'periscope run'")
-    schedule = SearchSchedule(
-        polish=not getattr(args, "no_polish", False), combine=getattr(args, "combine", "mean")
-    )
+    schedule = schedule_from_args(args)
     options = JobOptions(
         localize=localize,
         occluder=occluder,

@@ -15,9 +15,9 @@ from periscope.cli._common import (
     setup_from_args,
 )
 from periscope.engine.errors import InputError
-from periscope.engine.scene_io import load_scene
-from periscope.engine.scenes import BUILTIN_SCENES
-from periscope.engine.simulate import (
+from periscope.engine.sim.scene_io import load_scene
+from periscope.engine.sim.scenes import BUILTIN_SCENES
+from periscope.engine.sim.simulate import (
     SCENE_OVERSAMPLE,
     CaptureModel,
     oversampled_shape,

@@ -14,8 +14,8 @@ from periscope.cli._common import (
     occluder_position,
     setup_from_args,
 )
-from periscope.engine.setup import check_occluder_position
-from periscope.engine.transport import TransportModel
+from periscope.engine.model.setup import check_occluder_position
+from periscope.engine.model.transport import TransportModel
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -53,11 +53,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from periscope import __version__
-    from periscope.engine.ingest import load_capture
-    from periscope.engine.reconstruct import NormalSystem, to_display
+    from periscope.engine.capture.ingest import load_capture
+    from periscope.engine.inverse.normal import NormalSystem
+    from periscope.engine.inverse.reconstruct import to_display
+    from periscope.engine.inverse.video import reconstruct_frames
+    from periscope.engine.model.transport import TransportModel
     from periscope.engine.report import save_png
-    from periscope.engine.transport import TransportModel
-    from periscope.engine.video import reconstruct_frames
 
     setup = setup_from_args(args)
     position = occluder_position(args, setup)

@@ -1,0 +1,165 @@
+"""Occluder localization: the subspace search of equation 2, then three model-fit refinements.
+
+The stages, each a module with its own configuration:
+
+1. :mod:`~periscope.engine.localize.subspace` — the paper's subspace score
+   on a coarse grid and coordinate rounds, per colour channel;
+2. :mod:`~periscope.engine.localize.valley` — the regularized residual R(p)
+   followed along the depth valley (a scan, then a finer re-scan);
+3. :mod:`~periscope.engine.localize.tv_fit` — the data fit of the TV
+   reconstruction F(p), Stein-corrected along depth, by coordinate rounds;
+4. :mod:`~periscope.engine.localize.evidence_fit` — Nelder–Mead on the
+   evidence −2 log p(y | p), the scene integrated out.
+
+:class:`SearchSchedule` composes the stages' configurations; a stage set
+to ``None`` is skipped (stage 1 always runs).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+from periscope.engine.errors import InputError
+from periscope.engine.localize.evidence_fit import EvidenceConfig, refine_by_evidence
+from periscope.engine.localize.search import ProgressFn, as_xyz
+from periscope.engine.localize.subspace import SubspaceConfig, search_subspace
+from periscope.engine.localize.tv_fit import TVFitConfig, refine_by_tv_fit
+from periscope.engine.localize.valley import ValleyConfig, follow_valley
+from periscope.engine.model.setup import Setup
+from threadpoolctl import threadpool_limits
+
+
+@dataclass(frozen=True)
+class SearchSchedule:
+    """The whole search: one configuration per stage.
+
+    Attributes
+    ----------
+    subspace : SubspaceConfig
+        Stage 1 (always run).
+    valley, tv_fit, evidence : config or None
+        Stages 2, 3 and 4; ``None`` skips the stage.
+    difference : bool
+        Apply the vertical difference (background cancellation, equation 7)
+        in stages 1–3 (stage 4's evidence always does).
+    """
+
+    subspace: SubspaceConfig = field(default_factory=SubspaceConfig)
+    valley: ValleyConfig | None = field(default_factory=ValleyConfig)
+    tv_fit: TVFitConfig | None = field(default_factory=TVFitConfig)
+    evidence: EvidenceConfig | None = field(default_factory=EvidenceConfig)
+    difference: bool = True
+
+    def subspace_only(self) -> SearchSchedule:
+        """This schedule with stages 2–4 off (the published method alone)."""
+        return replace(self, valley=None, tv_fit=None, evidence=None)
+
+
+@dataclass(frozen=True)
+class OccluderEstimate:
+    """Where the occluder's anchor is, and how the search got there.
+
+    Attributes
+    ----------
+    position : (x, y, z)
+        The estimate, metres (stage 2 when run, else the combined stage 1).
+    per_channel : list of (x, y, z)
+        Stage-1 estimates of the R, G, B channels.
+    subspace_position : (x, y, z)
+        The combined stage-1 estimate.
+    landscape : dict
+        ``coarse`` (grid axes and scores per channel), ``rounds`` (the score
+        along each refined axis) and ``polish`` (residual along each axis).
+    """
+
+    position: tuple[float, float, float]
+    per_channel: list[tuple[float, float, float]]
+    subspace_position: tuple[float, float, float]
+    landscape: dict = field(default_factory=dict)
+    evaluations: int = 0
+
+
+def localize_occluder(
+    setup: Setup,
+    measurement: NDArray,
+    *,
+    schedule: SearchSchedule | None = None,
+    progress: ProgressFn | None = None,
+) -> OccluderEstimate:
+    """Estimate the occluder's anchor position from a measurement.
+
+    Parameters
+    ----------
+    setup : Setup
+        Geometry; its ``[search]`` box bounds the anchor.
+    measurement : ndarray, (rows, cols, channels)
+        The wall image at the setup's wall grid (or any grid: it is
+        area-resized to each stage's grid).
+    schedule : SearchSchedule, optional
+    progress : callable, optional
+        ``progress(stage, fraction)`` with stage "coarse", "refine", "valley",
+        "polish", "tv".
+
+    Returns
+    -------
+    OccluderEstimate
+
+    Notes
+    -----
+    BLAS runs single-threaded during the search: its matrices are small and
+    alternate with the OpenCL kernel's own threads, and a multi-threaded
+    OpenBLAS spinning beside them was measured up to 45× slower on a loaded
+    2-core machine.
+    """
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _localize(setup, measurement, schedule or SearchSchedule(), progress)
+
+
+def _localize(
+    setup: Setup, measurement: NDArray, schedule: SearchSchedule, progress: ProgressFn | None
+) -> OccluderEstimate:
+    y = np.asarray(measurement, dtype=np.float64)
+    if y.ndim != 3:
+        raise InputError(f"measurement must be (rows, cols, channels), got shape {y.shape}")
+    report = progress or (lambda stage_name, fraction: None)
+    diff = schedule.difference
+    first = search_subspace(setup, y, config=schedule.subspace, difference=diff, progress=report)
+    landscape = first.landscape
+    evaluations = first.evaluations
+    position = first.position
+    if schedule.valley is not None:
+        position, more, n_eval = follow_valley(
+            setup, y, position, config=schedule.valley, difference=diff, progress=report
+        )
+        landscape.update(more)
+        evaluations += n_eval
+    if schedule.tv_fit is not None:
+        alternatives = [
+            np.asarray(t["position"])
+            for t in landscape.get("valley_rescan", [])
+            if np.isfinite(t["residual"])
+        ]
+        position, landscape["tv"], n_eval = refine_by_tv_fit(
+            setup,
+            y,
+            position,
+            config=schedule.tv_fit,
+            difference=diff,
+            progress=report,
+            alternatives=alternatives,
+        )
+        evaluations += n_eval
+    if schedule.evidence is not None:
+        position, landscape["evidence"], n_eval = refine_by_evidence(
+            setup, y, position, config=schedule.evidence, progress=report
+        )
+        evaluations += n_eval
+    return OccluderEstimate(
+        position=as_xyz(position),
+        per_channel=[as_xyz(p) for p in first.per_channel],
+        subspace_position=as_xyz(first.position),
+        landscape=landscape,
+        evaluations=evaluations,
+    )

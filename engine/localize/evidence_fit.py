@@ -1,0 +1,291 @@
+"""Stage 4: maximize the evidence of the occluder's position, the scene integrated out.
+
+Nelder–Mead from stage 3's estimate on −2 log p(y | p), the scene
+integrated out under a Gaussian smoothness prior
+(:mod:`periscope.engine.inverse.evidence`), on stage 3's full-width wall
+and the setup's scene grid. Stage 3's plug-in image and Monte-Carlo Stein
+term are biased by as much as the differences between its basins a
+millimetre apart; the evidence's complexity term is exact. Where the fit at
+its end leaves a misfit χ²/ν above ``refine_misfit`` (the patches cannot
+hold the scene, and the evidence ripples along x with their lattice), or
+where the first pass moved past ``refine_move`` of a lattice period along x
+(past a crest of that ripple), a second pass runs on twice the scene
+columns from that end and from stage 3's estimate and keeps the more likely
+end. An end more than ``max_move`` periods from stage 3's estimate
+(unmodelled detail, such as a wall albedo) is rejected and stage 3's
+estimate kept.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+from numpy.typing import NDArray
+from periscope.engine.inverse.evidence import SceneEvidence
+from periscope.engine.localize.search import (
+    ProgressFn,
+    as_xyz,
+    at_most,
+    block_resize,
+    is_valid,
+    lattice_step,
+    stage_setup,
+)
+from periscope.engine.model.setup import Setup
+from periscope.engine.model.transport import TransportModel
+from threadpoolctl import threadpool_limits
+
+
+@dataclass(frozen=True)
+class EvidenceConfig:
+    """Knobs of stage 4.
+
+    Attributes
+    ----------
+    wall_shape, subsamples, mesh_subsamples :
+        Its grids (the scene grid is the setup's): the full-width wall of
+        stage 3's final rounds (capped at the measurement's), 4 × 4
+        exact-area cells per patch for the plate and 8 × 8 point samples for
+        ray-cast occluders.
+    smoothness : float
+        ε of the prior's precision ∇ᵀ∇ + ε I (correlations over about
+        ε^{-1/2} patches).
+    simplex, tolerance, max_evaluations :
+        The first simplex's steps (m in x, y, z), the size (m) at which the
+        simplex stops and the cap on evaluations (about 70 are used).
+    refine_misfit, refine_move, refine_columns :
+        The second pass (flat plate only) runs on ``refine_columns`` times
+        the scene columns where the first pass's fit leaves χ²/ν above
+        ``refine_misfit`` in some channel
+        (:meth:`~periscope.engine.inverse.evidence.SceneEvidence.misfit`) or
+        where it moved along x by more than ``refine_move`` periods of the
+        patch lattice (:func:`~periscope.engine.localize.search.lattice_step`).
+        ∞ turns either trigger off; ``refine_columns`` 1 turns the pass off.
+    max_move : float
+        Where the end lies farther from stage 3's estimate than this many
+        lattice periods along x, the evidence's model does not hold there
+        and stage 3's estimate is kept.
+    refine_blas_threads : int
+        BLAS threads of the second pass (the rest of the search runs on
+        one): its Gram and Cholesky factors of 2,088 × 2,088 take 0.89 s per
+        evaluation on two threads against 1.44 s on one.
+    """
+
+    wall_shape: tuple[int, int] = (52, 126)
+    subsamples: int | None = 4
+    mesh_subsamples: int | None = 8
+    smoothness: float = 0.1
+    simplex: tuple[float, float, float] = (0.001, 0.0015, 0.001)
+    tolerance: float = 2e-5
+    max_evaluations: int = 150
+    refine_misfit: float = 1.5
+    refine_move: float = 0.5
+    refine_columns: int = 2
+    max_move: float = 2.0
+    refine_blas_threads: int = 2
+
+
+def refine_by_evidence(
+    setup: Setup,
+    y: NDArray,
+    start: NDArray,
+    *,
+    config: EvidenceConfig,
+    progress: ProgressFn | None = None,
+) -> tuple[NDArray, dict, int]:
+    """Stage 4 as a whole: :func:`polish_by_evidence` on the stage's grids.
+
+    ``setup`` is the full setup and ``y`` the measurement (rows, cols, C).
+    """
+    sub = config.subsamples if setup.occluder.is_flat_plate else config.mesh_subsamples
+    wall = at_most(config.wall_shape, y.shape[:2])
+    return polish_by_evidence(
+        stage_setup(setup, wall, None, sub), y, start, config=config, progress=progress
+    )
+
+
+def polish_by_evidence(
+    setup: Setup,
+    measurement: NDArray,
+    start: NDArray | Sequence[float],
+    *,
+    config: EvidenceConfig | None = None,
+    progress: ProgressFn | None = None,
+) -> tuple[NDArray, dict, int]:
+    """Maximize the evidence of the position, the scene integrated out.
+
+    .. math::
+
+        \\hat p = \\arg\\min_p \\; -2 \\log p(y \\mid p) = \\arg\\min_p \\sum_c
+        \\lVert d_c - m_c B 1 \\rVert^2_{\\Sigma_c(p)^{-1}} + \\log\\det \\Sigma_c(p),
+
+    Σ_c(p) = σ_c² I + s_c² B(p) Q⁻¹ B(p)ᵀ under a Gaussian smoothness prior
+    on the scene (:class:`periscope.engine.inverse.evidence.SceneEvidence`, its
+    α_c = σ_c²/s_c² calibrated at ``start``), on the setup's grids (here
+    the full-width wall, ``config.wall_shape``, and the setup's fixed scene
+    grid). Nelder–Mead from ``start`` with a first simplex of
+    ``config.simplex`` (m per axis), until the simplex is within
+    ``config.tolerance`` (m) or after ``config.max_evaluations``; the
+    start is one of its vertices, so the
+    result is never less likely than the start. The evidence is smooth in p
+    for the flat plate (exact-area visibility) and needs no warm start, so
+    a simplex fits it better than coordinate rounds. For the flat plate,
+    where the fit at the end leaves χ²/ν above ``config.refine_misfit``
+    in some channel (:meth:`SceneEvidence.misfit`), or where it moved
+    along x by more than ``config.refine_move`` periods of the patch
+    lattice (:func:`lattice_step`), a second pass runs on
+    ``config.refine_columns`` times the scene columns, from the first
+    pass's end and from ``start``, and keeps the more likely end. An end
+    more than ``config.max_move`` lattice periods from ``start`` is
+    rejected and ``start`` returned (``kept_start`` in the trace). Returns
+    the position, the trace (``start`` and ``end`` positions, −2 log p at
+    both, the calibrated α per channel, the simplex's path, the scene grid,
+    the misfit at the end, ``moved_periods`` (the first pass's move along
+    x in lattice periods) and ``refined``, the second pass's own trace or
+    None) and the number of evaluations of both passes.
+    """
+    config = config or EvidenceConfig()
+    report = progress or (lambda stage_name, fraction: None)
+    y = block_resize(np.asarray(measurement, dtype=np.float64), setup.wall.shape)
+    origin = np.asarray(start, dtype=np.float64)
+    # Nelder-Mead ends after about 70 evaluations on full-size captures
+    best, trace = _evidence_simplex(
+        setup,
+        y,
+        origin,
+        config,
+        lambda n: report("evidence", 0.6 * min(n / 80.0, 1.0)),
+    )
+    trace["refined"] = None
+    period = float(lattice_step(setup, origin)[0])
+    # the first pass's move along x in periods of its ripple (one patch's shadow)
+    trace["moved_periods"] = abs(best[0] - origin[0]) / period
+
+    def too_far(p: NDArray) -> bool:
+        return float(np.linalg.norm(p - origin)) > config.max_move * period
+
+    rows, cols = setup.scene.shape
+    factor = config.refine_columns
+    poor_fit = max(trace["misfit"]) > config.refine_misfit
+    far_move = trace["moved_periods"] > config.refine_move
+    # ray-cast meshes: their point-sampled visibility leaves a misfit of its own
+    plate = setup.occluder.is_flat_plate
+    if plate and factor > 1 and (poor_fit or far_move) and not too_far(best):
+        finer = setup.with_scene_shape((rows, cols * factor))
+        # from the first pass's end and from stage 3's estimate, the more likely
+        # end kept: on the finer grid's own lattice ripple (one period 2.6 mm
+        # for nature2019) the first pass's end can lie one period off
+        best, trace["refined"] = _evidence_simplex(
+            finer,
+            y,
+            [best, origin],
+            config,
+            lambda n: report("evidence", 0.6 + 0.39 * min(n / 80.0, 1.0)),
+            blas_threads=config.refine_blas_threads,
+        )
+    # a run-away end (unmodelled detail): stage 3's estimate stands
+    trace["kept_start"] = too_far(best)
+    if trace["kept_start"]:
+        best = origin.copy()
+    report("evidence", 1.0)
+    evaluations = len(trace["path"]) + (len(trace["refined"]["path"]) if trace["refined"] else 0)
+    return best, trace, evaluations
+
+
+def _evidence_simplex(
+    setup: Setup,
+    y: NDArray,
+    starts: NDArray | Sequence[NDArray],
+    config: EvidenceConfig,
+    on_evaluation: Callable[[int], None],
+    *,
+    blas_threads: int = 1,
+) -> tuple[NDArray, dict]:
+    """Nelder–Mead runs of :func:`polish_by_evidence` on ``setup``'s grids.
+
+    One run from each of ``starts`` (one point (3,) or several), all under
+    the α calibrated at the first, and the most likely end is kept. Returns that
+    end and the trace: the winning run's start and end, −2 log p at both,
+    α, every evaluation's point and value (``path``, all runs), the scene
+    grid and the misfit (χ²/ν per channel,
+    :meth:`SceneEvidence.misfit`) at the end.
+    """
+    evidence = SceneEvidence(y, setup.scene.shape, smoothness=config.smoothness)
+    path: list[tuple[list[float], float]] = []
+    pinned = TransportModel(setup)
+    points = np.atleast_2d(np.asarray(starts, dtype=np.float64))
+    candidates = [
+        q for k, q in enumerate(points) if not any(np.array_equal(q, r) for r in points[:k])
+    ]
+    reference = candidates[0]
+
+    def transport(p: NDArray) -> NDArray:
+        return pinned.matrix(as_xyz(p))
+
+    with threadpool_limits(limits=blas_threads, user_api="blas"):
+        evidence.calibrate(pinned.matrix(as_xyz(reference)))
+        runs = [
+            _simplex_run(evidence, transport, setup, origin, config, path, on_evaluation)
+            for origin in candidates
+        ]
+        last, origin, best, first = min(runs, key=lambda run: run[0])
+        misfit = evidence.misfit(transport(best)).tolist()
+    assert evidence.alpha is not None
+    trace = {
+        "start": origin.tolist(),
+        "end": best.tolist(),
+        "start_value": first,
+        "end_value": last,
+        "starts": [q.tolist() for q in candidates],
+        "alpha": evidence.alpha.tolist(),
+        "path": path,
+        "scene_shape": list(setup.scene.shape),
+        "misfit": misfit,
+    }
+    return best, trace
+
+
+def _simplex_run(
+    evidence: SceneEvidence,
+    transport: Callable[[NDArray], NDArray],
+    setup: Setup,
+    origin: NDArray,
+    config: EvidenceConfig,
+    path: list[tuple[list[float], float]],
+    on_evaluation: Callable[[int], None],
+) -> tuple[float, NDArray, NDArray, float]:
+    """One Nelder–Mead run of :func:`_evidence_simplex` from ``origin``.
+
+    Appends each evaluation to ``path``; returns (−2 log p at the end, the
+    start, the end, −2 log p at the start). The start is the first vertex,
+    so the end is never less likely than it.
+    """
+    scale = np.asarray(config.simplex, dtype=np.float64)
+    first_index = len(path)
+
+    def value(u: NDArray) -> float:
+        p = origin + u * scale
+        v = evidence.value(transport(p)) if is_valid(setup, p) else float("inf")
+        path.append((p.tolist(), v if np.isfinite(v) else float("nan")))
+        on_evaluation(len(path))
+        return v
+
+    result = scipy.optimize.minimize(
+        value,
+        np.zeros(3),
+        method="Nelder-Mead",
+        options={
+            "initial_simplex": np.vstack([np.zeros(3), np.eye(3)]),
+            "xatol": config.tolerance / float(scale.min()),
+            "fatol": 0.5,
+            "maxfev": config.max_evaluations,
+        },
+    )
+    end = origin + np.asarray(result.x) * scale
+    first, last = path[first_index][1], float(result.fun)
+    if not np.isfinite(last) or last > first:
+        end, last = origin, first
+    return (last if np.isfinite(last) else np.inf, origin, end, first)
