@@ -6,7 +6,7 @@ from __future__ import annotations
 #: what progress bars and the service's progress field report.
 STAGE_SHARES: dict[str, tuple[float, float]] = {
     # measured on a full-size job (bars 1e6, 2 cores): about 28 s for stages
-    # 1-3 (split as measured in an earlier round: 1.2, 2.8, 13.3, 0 and 8.5 s),
+    # 1-3 (coarse, refine, valley, polish and tv: 1.2, 2.8, 13.3, 0 and 8.5 s),
     # 24 s for stage 4 (the evidence, ~70 evaluations), then about 2.5 s of
     # transport and reconstruction
     "localize:coarse": (0.0, 0.02),

@@ -14,6 +14,7 @@ import json
 import numpy as np
 import pytest
 from conftest import SMALL_TOML, TRUE_POSITION, small_setup
+from periscope.engine.bench import mismatch as bm
 from periscope.engine.bench import pipeline as bp
 from periscope.engine.errors import InputError
 from periscope.engine.localize import SearchSchedule, SubspaceConfig, ValleyConfig
@@ -297,8 +298,8 @@ def test_bench_pipeline_rejects_bad_input(bench_setup):
 
 def test_bench_mismatch_structure(bench_setup):
     setup = bench_setup
-    r = bp.bench_mismatch(setup, kinds=["tilt", "albedo"], schedule=TINY_SCHEDULE)
-    assert isinstance(r, bp.MismatchBench)
+    r = bm.bench_mismatch(setup, kinds=["tilt", "albedo"], schedule=TINY_SCHEDULE)
+    assert isinstance(r, bm.MismatchBench)
     assert [c.kind for c in r.cases] == ["none", "tilt", "albedo", "albedo+flat"]
     assert r.true_position == TRUE_POSITION and r.scene == "mushroom"
     none = r.cases[0]
@@ -322,14 +323,14 @@ def test_bench_mismatch_structure(bench_setup):
     data = json.loads(json.dumps(r.to_dict()))
     assert data["benchmark"] == "mismatch"
     assert [c["kind"] for c in data["cases"]] == ["none", "tilt", "albedo", "albedo+flat"]
-    plain = bp.bench_mismatch(setup, kinds=["albedo"], schedule=TINY_SCHEDULE, flat_field=False)
+    plain = bm.bench_mismatch(setup, kinds=["albedo"], schedule=TINY_SCHEDULE, flat_field=False)
     assert [c.kind for c in plain.cases] == ["none", "albedo"]
 
 
 def test_bench_mismatch_rejects_unknown_kind(bench_setup):
     setup = bench_setup
     with pytest.raises(InputError, match="unknown mismatch"):
-        bp.bench_mismatch(setup, kinds=["wobble"], schedule=TINY_SCHEDULE)
+        bm.bench_mismatch(setup, kinds=["wobble"], schedule=TINY_SCHEDULE)
 
 
 @pytest.fixture
@@ -337,7 +338,8 @@ def tiny_cli(tmp_path, monkeypatch):
     """A small setup file, and the benchmarks' default search made tiny."""
     path = tmp_path / "small.toml"
     path.write_text(SMALL_TOML.replace("shape = [6, 7]", "shape = [8, 9]"))
-    monkeypatch.setattr(bp, "_default_schedule", lambda quick: TINY_SCHEDULE)
+    for module in (bp, bm):
+        monkeypatch.setattr(module, "default_schedule", lambda quick: TINY_SCHEDULE)
     monkeypatch.setattr(bp, "SWEEP_LAMBDAS", (1e-4,))
     return path
 
@@ -360,7 +362,24 @@ def test_cli_bench_pipeline_prints_tables_and_json(tiny_cli, tmp_path, capsys):
     data = json.loads(out.read_text())
     assert data["benchmark"] == "pipeline" and len(data["cases"]) == 1
     assert data["partial"] is False
-    assert data["machine"]["cpus"] >= 1
+    assert data["machine"]["cpus"] >= 1 and data["machine"]["date"].endswith("UTC")
+    # the docs' tables are re-made from the JSON: the same rows as printed
+    case = data["cases"][0]
+    error = f"{case['error_cm']:.2f}"
+    printed = next(line for line in text.splitlines() if line.strip().startswith("letters"))
+    assert error in printed.split()
+    md = tmp_path / "accuracy.md"
+    argv = ["bench", "markdown", str(out), str(out), "--out", str(md), "--part", "accuracy"]
+    assert main([*argv, "--title", "Accuracy"]) == 0
+    page = md.read_text()
+    assert page.startswith("# Accuracy") and data["machine"]["date"] in page
+    rows = [r for r in page.splitlines() if r.startswith("| letters |")]
+    # localization and lambda tables, each with the row of both results
+    assert len(rows) == 4 and all(f"| {error} |" in r for r in rows[:2])
+    assert "seconds per stage" not in page  # a performance table
+    perf = tmp_path / "performance.md"
+    assert main(["bench", "markdown", str(out), "--out", str(perf), "--part", "performance"]) == 0
+    assert "seconds per stage" in perf.read_text() and "err cm" not in perf.read_text()
 
 
 def test_cli_bench_mismatch_prints_table_and_json(tiny_cli, tmp_path, capsys):
@@ -372,6 +391,18 @@ def test_cli_bench_mismatch_prints_table_and_json(tiny_cli, tmp_path, capsys):
         assert label in text
     data = json.loads(out.read_text())
     assert [c["kind"] for c in data["cases"]] == ["none", "vignetting", "vignetting+flat"]
+
+
+def test_cli_bench_markdown_rejects_what_is_not_a_finished_result(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    partial = tmp_path / "partial.json"
+    bad.write_text("{not json")
+    partial.write_text(json.dumps({"benchmark": "pipeline", "partial": True, "cases": []}))
+    for path, word in ((bad, "JSON"), (partial, "partial"), (tmp_path / "none.json", "JSON")):
+        assert main(["bench", "markdown", str(path), "--out", str(tmp_path / "o.md")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert word in err and str(path) in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o.md").exists()
 
 
 @pytest.mark.parametrize(

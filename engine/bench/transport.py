@@ -4,7 +4,8 @@ Functions here measure and return dataclasses; they never print. The command
 line (``periscope bench ...``) formats the results and writes them as JSON.
 
 Timings use :func:`time.perf_counter`. Speed is never asserted by the tests:
-these numbers are reported (README, ``--json``), not checked.
+these numbers are reported (``--json``, ``--markdown``, ``docs/performance.md``),
+not checked.
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ region's edges.
 
 The bound counts noise only. Errors of the inverting model (its patch
 discretization, the wall pixels' area, the regularization) come on top; the
-benchmark's figures compare the two (README, Accuracy).
+benchmark's figures compare the two (``docs/accuracy.md``).
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ F alone is biased towards the wall at low photon counts (there the fit has
 more degrees of freedom with which to fit the noise), so it is corrected
 along depth by Stein's unbiased risk estimate, its divergence term
 estimated by Monte Carlo at the valley's floor. Depth moves follow the ray
-from the scene's centre, and the last rounds run on a wall grid of the
+from the scene's centre, and the final rounds run on a wall grid of the
 full width (52 × 126 for ``nature2019``), where x is pinned; a last check
 compares F one patch row above and below (:func:`hop_patch_lattice`).
 """
@@ -251,12 +251,9 @@ def channel_weights(y: NDArray, noise: NDArray, difference: bool = True) -> NDAr
     d_c = P D_v y_c the channel's projected data and σ̂_c its pixel noise
     (both on the stage's wall grid): the Gaussian log-likelihood summed
     over channels, in which a channel counts by its signal-to-noise ratio.
-    Unweighted, a dim channel's misfit, mostly its own noise, counted as
-    much as a bright one's (on 18 full-size captures the weighting took
-    mushroom at 1e6 from 1.7 to 0.5 mm and coffee at 1e6 from 2.7 to
-    1.4 mm; on 16 captures of another noise seed as many images stayed
-    within 1 dB of the truth's as without it: README, Accuracy). Where σ̂
-    is not positive for every channel, the weights are all 1.
+    Unweighted, a dim channel's misfit, mostly its own noise, would count
+    as much as a bright one's (``docs/decisions.md``). Where σ̂ is not
+    positive for every channel, the weights are all 1.
 
     Parameters
     ----------

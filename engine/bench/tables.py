@@ -1,0 +1,437 @@
+"""The benchmarks' figures as tables: plain text for the terminal, Markdown for ``docs/``.
+
+Every table is built from a benchmark's JSON dict (what ``--json`` writes),
+never from live objects, so that ``periscope bench markdown RESULT.json``
+re-makes exactly the tables a run printed. Each table is tagged with the
+part of the documentation it belongs to: ``accuracy`` (errors, PSNR, λ) or
+``performance`` (seconds, rays per second, memory).
+"""
+
+from __future__ import annotations
+
+import statistics
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+#: Seconds of the published MATLAB code for one job (18 min to localize,
+#: 48 s to reconstruct; a constant from the paper, not run here).
+PUBLISHED_JOB_S = 18 * 60 + 48
+
+PARTS = ("accuracy", "performance")
+
+
+@dataclass(frozen=True)
+class Table:
+    """One table: a title, column headers, rows of formatted cells and notes below it."""
+
+    title: str
+    headers: list[str]
+    rows: list[list[str]]
+    part: str = "accuracy"
+    notes: list[str] = field(default_factory=list)
+
+
+def _mib(n: float) -> str:
+    return f"{n / 1024**2:.0f}"
+
+
+def _xyz_cm(v: Sequence[float]) -> str:
+    return f"{v[0]:+.2f} {v[1]:+.2f} {v[2]:+.2f}"
+
+
+def _median_job_note(cases: list[dict]) -> list[str]:
+    jobs = [c.get("timings", {}).get("total", 0.0) for c in cases]
+    if not jobs:
+        return []
+    median = statistics.median(jobs)
+    return [
+        f"job (localize + reconstruct) median {median:.1f} s: "
+        f"{PUBLISHED_JOB_S / max(median, 1e-9):.0f}x faster than the published "
+        f"{PUBLISHED_JOB_S // 60} min {PUBLISHED_JOB_S % 60} s (MATLAB; a constant from the "
+        "paper, not run here)"
+    ]
+
+
+def pipeline_tables(data: dict[str, Any]) -> list[Table]:
+    """Tables of ``periscope bench pipeline``: localization, λ, seconds per stage."""
+    cases = data.get("cases", [])
+    seed = data.get("seed", 0)
+    head = ["scene", "photons", "seed"]
+
+    def key(c: dict) -> list[str]:
+        return [c["scene"], f"{c['photons']:.0e}", f"{seed}"]
+
+    within = sum(1 for c in cases if c["psnr_est_db"] - c["psnr_true_db"] >= -1.0)
+    localization = Table(
+        "localization (anchor; error = estimate - truth) and reconstruction (automatic lambda)",
+        [
+            *head,
+            "err cm",
+            "dx dy dz cm",
+            "stage-1 cm",
+            "PSNR est",
+            "PSNR true",
+            "diff dB",
+            "est regist.",
+            "SSIM est",
+            "SSIM true",
+        ],
+        [
+            [
+                *key(c),
+                f"{c['error_cm']:.2f}",
+                _xyz_cm(c["error_axes_cm"]),
+                f"{c['subspace_error_cm']:.2f}",
+                f"{c['psnr_est_db']:.2f}",
+                f"{c['psnr_true_db']:.2f}",
+                f"{c['psnr_est_db'] - c['psnr_true_db']:+.2f}",
+                f"{c['psnr_est_registered_db']:.2f}",
+                f"{c['ssim_est']:.3f}",
+                f"{c['ssim_true']:.3f}",
+            ]
+            for c in cases
+        ],
+        "accuracy",
+        [
+            f"seed {seed}: {within} of {len(cases)} images at the estimate within 1 dB of "
+            "the image at the true position; largest error "
+            + (f"{max(c['error_cm'] for c in cases):.2f} cm" if cases else "-"),
+            "est regist.: the estimate's image moved back by the displacement its x, z error "
+            "implies, against the truth (a diagnostic)",
+        ],
+    )
+    lam = Table(
+        "automatic lambda against the best of a fixed-lambda sweep (PSNR, dB)",
+        [
+            *head,
+            "auto lambda R/G/B",
+            "auto",
+            "best lambda",
+            "best",
+            "gap",
+            "auto@true",
+            "best@true",
+            "gap@true",
+        ],
+        [
+            [
+                *key(c),
+                "/".join(f"{v:.0e}" for v in c["sweep_est"]["auto_lambda"]),
+                f"{c['sweep_est']['auto_psnr_db']:.2f}",
+                f"{c['sweep_est']['best_lambda']:.0e}",
+                f"{c['sweep_est']['best_psnr_db']:.2f}",
+                f"{c['sweep_est']['gap_db']:.2f}",
+                f"{c['sweep_true']['auto_psnr_db']:.2f}",
+                f"{c['sweep_true']['best_psnr_db']:.2f}",
+                f"{c['sweep_true']['gap_db']:.2f}",
+            ]
+            for c in cases
+        ],
+        "accuracy",
+    )
+    seconds = Table(
+        "seconds per stage",
+        [
+            *head,
+            "simulate",
+            "localize",
+            "transport",
+            "reconstruct",
+            "job total",
+            "sweeps",
+            "peak MiB",
+        ],
+        [
+            [
+                *key(c),
+                *(
+                    f"{c['timings'].get(k, 0.0):.1f}"
+                    for k in ("simulate", "localize", "transport", "reconstruct", "total")
+                ),
+                f"{c['timings'].get('sweep_est', 0) + c['timings'].get('sweep_true', 0):.1f}",
+                _mib(c.get("peak_rss_bytes", 0)),
+            ]
+            for c in cases
+        ],
+        "performance",
+        [
+            f"shared: fine transport of the simulator {data.get('fine_transport_s', 0):.1f} s, "
+            f"A and normal system at the true position {data.get('true_system_s', 0):.1f} s; "
+            f"benchmark {data.get('total_s', 0):.0f} s, peak memory "
+            f"{_mib(data.get('peak_rss_bytes', 0))} MiB (ru_maxrss)",
+            *_median_job_note(cases),
+        ],
+    )
+    return [localization, lam, seconds]
+
+
+def mismatch_tables(data: dict[str, Any]) -> list[Table]:
+    """The table of ``periscope bench mismatch``: where each mismatch moves the estimate."""
+    cases = data.get("cases", [])
+    moved = [c["kind"] for c in cases if c["shift_norm_cm"] > 1.0]
+    notes = [
+        "moved: from the no-mismatch estimate; error: from the truth; stage-1: the subspace "
+        "search before the model-fit refinements; PSNR true: reconstruction at the true position",
+        f"benchmark {data.get('total_s', 0):.0f} s, peak memory "
+        f"{_mib(data.get('peak_rss_bytes', 0))} MiB",
+    ]
+    if moved:
+        notes.append(f"moved by more than 1 cm: {', '.join(moved)}")
+    return [
+        Table(
+            "estimate under each mismatch (inversion with the nominal setup); offsets in cm",
+            [
+                "mismatch",
+                "estimate x y z (m)",
+                "moved dx dy dz",
+                "|moved|",
+                "error dx dy dz",
+                "|error|",
+                "stage-1 |err|",
+                "PSNR est",
+                "PSNR true",
+            ],
+            [
+                [
+                    c["kind"],
+                    " ".join(f"{v:.4f}" for v in c["estimate"]),
+                    _xyz_cm(c["shift_cm"]),
+                    f"{c['shift_norm_cm']:.2f}",
+                    _xyz_cm(c["error_cm"]),
+                    f"{c['error_norm_cm']:.2f}",
+                    f"{sum(v * v for v in c['subspace_error_cm']) ** 0.5:.2f}",
+                    f"{c['psnr_est_db']:.2f}",
+                    f"{c['psnr_true_db']:.2f}",
+                ]
+                for c in cases
+            ],
+            "accuracy",
+            notes,
+        )
+    ]
+
+
+def transport_tables(data: dict[str, Any]) -> list[Table]:
+    """The table of ``periscope bench transport``: the kernel against the NumPy oracle."""
+    runs = ", ".join(f"{t:.3f}" for t in data.get("kernel_runs_s", []))
+    rows = [
+        ["model set-up", f"{data['build_s']:.3f}", "s", "once per setup: build, upload, sums W"],
+        ["kernel warm-up", f"{data['warmup_s']:.3f}", "s", "first run, not in the median"],
+        [
+            "kernel",
+            f"{data['kernel_s']:.3f}",
+            "s",
+            f"median of {len(data.get('kernel_runs_s', []))} ({runs})",
+        ],
+        ["throughput", f"{data['rays_per_s']:.3g}", "rays/s", "M*N*L / kernel time"],
+        [
+            "arithmetic",
+            f"{data['gflops']:.1f}",
+            "GFLOP/s",
+            f"{data['flop_per_ray']:.0f} flop/ray of the direct evaluation; "
+            f"{100 * data['peak_fraction']:.0f} % of {data['peak_gflops']:.0f} GFLOP/s peak",
+        ],
+    ]
+    c = data.get("comparison")
+    if data.get("oracle_s") is not None and data.get("ratio") is not None and c is not None:
+        rows += [
+            ["oracle", f"{data['oracle_s']:.3f}", "s", "NumPy, float64"],
+            ["ratio", f"{data['ratio']:.1f}", "x", "oracle / kernel"],
+            [
+                "max rel diff",
+                f"{c['max_rel_diff']:.1e}",
+                "",
+                f"max|A_k-A_o| / max|A_o|, worst at (m, n) = {tuple(c['worst_entry'])}, "
+                f"{c['entries_over_1e4']} entries over 1e-4",
+            ],
+        ]
+    rows.append(
+        [
+            "peak memory",
+            _mib(data["peak_rss_bytes"]),
+            "MiB",
+            f"ru_maxrss; {_mib(data['peak_rss_kernel_bytes'])} MiB after the kernel runs",
+        ]
+    )
+    (wr, wc), (sr, sc) = data["wall_shape"], data["scene_shape"]
+    title = (
+        f"transport A(p): {data['m']:,} x {data['n']:,} (wall {wr}x{wc}, scene {sr}x{sc}), "
+        f"L = {data['l_samples']}, {data['triangles']} triangles, visibility "
+        f"{data['visibility']}, device {data['device']}"
+    )
+    return [Table(title, ["quantity", "value", "unit", "note"], rows, "performance")]
+
+
+def scaling_tables(data: dict[str, Any]) -> list[Table]:
+    """The table of ``periscope bench scaling``: kernel time against M·N·L."""
+    base = data["base"]
+
+    def rays(pt: dict) -> int:
+        return int(pt["m"] * pt["n"] * pt["l_samples"])
+
+    rows = []
+    for pt in [base, *data.get("points", [])]:
+        (wr, wc), (sr, sc) = pt["wall_shape"], pt["scene_shape"]
+        rows.append(
+            [
+                f"{wr}x{wc}",
+                f"{sr}x{sc}",
+                f"{pt['l_samples']}",
+                f"{rays(pt):.3g}",
+                f"{pt['setup_s']:.2f}",
+                f"{pt['kernel_s']:.3f}",
+                f"{1e9 * pt['kernel_s'] / rays(pt):.2f}",
+                f"{pt['kernel_s'] / base['kernel_s']:.2f}",
+                f"{rays(pt) / rays(base):.2f}",
+            ]
+        )
+    return [
+        Table(
+            f"transport scaling, visibility {data['visibility']}, device {data['device']}",
+            ["wall", "scene", "L", "M*N*L", "set-up s", "kernel s", "ns/ray", "time x", "MNL x"],
+            rows,
+            "performance",
+            [f"peak memory {_mib(data['peak_rss_bytes'])} MiB (ru_maxrss)"],
+        )
+    ]
+
+
+def video_tables(data: dict[str, Any]) -> list[Table]:
+    """The table of ``periscope bench video``: frames per second with A cached."""
+    iters = data.get("iterations") or []
+    median_iters = f"{int(statistics.median(iters))}" if iters else "-"
+    psnr = data.get("psnr_db") or [float("nan")]
+    base_psnr = data.get("psnr_baseline_db") or [float("nan")]
+    (wr, wc), (sr, sc) = data["wall_shape"], data["scene_shape"]
+    rows = [
+        ["set-up", f"{data['setup_s']:.2f}", "s", "A(p) and the normal system, once"],
+        ["first frame", f"{data['first_frame_s']:.2f}", "s", "with the automatic lambda"],
+        [
+            "per frame",
+            f"{1e3 * data['seconds_per_frame']:.0f}",
+            "ms",
+            f"median; {median_iters} iterations",
+        ],
+        ["frame rate", f"{data['frames_per_second']:.1f}", "fps", "frames per second"],
+        ["baseline", f"{data['baseline_s_per_frame']:.2f}", "s", "per frame from scratch"],
+        ["ratio", f"{data['ratio']:.0f}", "x", "baseline / cached per frame"],
+        [
+            "PSNR",
+            f"{statistics.fmean(psnr):.2f}",
+            "dB",
+            f"cached, mean over frames (baseline {statistics.fmean(base_psnr):.2f} dB "
+            f"on its {len(base_psnr)})",
+        ],
+        ["peak memory", _mib(data["peak_rss_bytes"]), "MiB", "ru_maxrss"],
+    ]
+    title = (
+        f"video: {data['frames']} frames of '{data['scene']}' drifting, wall {wr}x{wc}, "
+        f"scene {sr}x{sc}, {data['photons']:.0e} photo-electrons, device {data['device']}"
+    )
+    return [Table(title, ["quantity", "value", "unit", "note"], rows, "performance")]
+
+
+#: Table builders by the ``benchmark`` field of a result.
+BUILDERS: dict[str, Callable[[dict[str, Any]], list[Table]]] = {
+    "pipeline": pipeline_tables,
+    "mismatch": mismatch_tables,
+    "transport": transport_tables,
+    "scaling": scaling_tables,
+    "video": video_tables,
+}
+
+
+def tables_for(data: dict[str, Any]) -> list[Table]:
+    """The tables of one benchmark result (its JSON dict)."""
+    kind = data.get("benchmark")
+    if kind not in BUILDERS:
+        raise ValueError(f"not a periscope benchmark result (benchmark = {kind!r})")
+    return BUILDERS[kind](data)
+
+
+def render_text(tables: Sequence[Table], *, indent: str = "  ") -> str:
+    """Tables as right-aligned plain-text columns (the first left-aligned)."""
+    blocks = []
+    for t in tables:
+        widths = [
+            max(len(h), *(len(r[i]) for r in t.rows)) if t.rows else len(h)
+            for i, h in enumerate(t.headers)
+        ]
+
+        def line(cells: list[str], widths: list[int] = widths) -> str:
+            out = [cells[0].ljust(widths[0])]
+            out += [c.rjust(w) for c, w in zip(cells[1:], widths[1:], strict=True)]
+            return indent + "  ".join(out).rstrip()
+
+        rule = indent + "  ".join("-" * w for w in widths)
+        lines = [t.title, line(t.headers), rule, *(line(r) for r in t.rows)]
+        blocks.append("\n".join(lines + [indent + n for n in t.notes]))
+    return "\n\n".join(blocks)
+
+
+def _markdown_table(t: Table) -> str:
+    def esc(cell: str) -> str:
+        return cell.replace("|", "\\|")
+
+    lines = [
+        "| " + " | ".join(esc(h) for h in t.headers) + " |",
+        "|" + "|".join("---" if i == 0 else "---:" for i in range(len(t.headers))) + "|",
+        *("| " + " | ".join(esc(c) for c in r) + " |" for r in t.rows),
+    ]
+    notes = [f"- {n}" for n in t.notes]
+    return "\n".join([f"**{t.title}**", "", *lines, *([""] + notes if notes else [])])
+
+
+def describe_run(data: dict[str, Any]) -> str:
+    """One line naming what was run, where and when (from the result's ``machine``)."""
+    m = data.get("machine", {})
+    cpu = m.get("cpu_model") or m.get("processor") or "unknown CPU"
+    when = m.get("date", "date not recorded")
+    what = data.get("benchmark", "?")
+    detail = ""
+    if what == "pipeline":
+        wall = "x".join(str(v) for v in data.get("wall_shape", []))
+        detail = (
+            f", {data.get('setup')}, wall {wall}, {100 * data.get('ambient', 0):.0f} % ambient, "
+            f"noise seed {data.get('seed')}"
+        )
+    elif what == "mismatch":
+        detail = f", {data.get('setup')}, scene {data.get('scene')}, {data.get('photons'):.0e}"
+    return (
+        f"`periscope bench {what}`{detail} — {cpu}, {m.get('cpus', '?')} CPUs, "
+        f"Python {m.get('python', '?')}, {when}"
+    )
+
+
+def render_markdown(results: Sequence[dict[str, Any]], *, title: str, part: str | None) -> str:
+    """A Markdown page of the tables of ``results`` (``part``: only that part's tables).
+
+    Consecutive results of the same benchmark (the pipeline with two noise
+    seeds, say) are merged into one table per kind, their rows
+    concatenated and their notes kept.
+    """
+    out = [
+        f"# {title}",
+        "",
+        "Made by `periscope bench markdown` from the benchmarks' JSON; do not edit by hand "
+        "(re-run the benchmark and the command instead).",
+        "",
+        "Runs:",
+        "",
+        *(f"- {describe_run(d)}" for d in results),
+        "",
+    ]
+    merged: list[Table] = []
+    for data in results:
+        for t in tables_for(data):
+            if part is not None and t.part != part:
+                continue
+            same = next((m for m in merged if m.title == t.title and m.headers == t.headers), None)
+            if same is None:
+                merged.append(Table(t.title, t.headers, list(t.rows), t.part, list(t.notes)))
+            else:
+                same.rows.extend(t.rows)
+                same.notes.extend(n for n in t.notes if n not in same.notes)
+    out += [_markdown_table(t) + "\n" for t in merged]
+    return "\n".join(out).rstrip() + "\n"
