@@ -380,6 +380,24 @@ def test_cli_bench_pipeline_prints_tables_and_json(tiny_cli, tmp_path, capsys):
     perf = tmp_path / "performance.md"
     assert main(["bench", "markdown", str(out), "--out", str(perf), "--part", "performance"]) == 0
     assert "seconds per stage" in perf.read_text() and "err cm" not in perf.read_text()
+    # against itself: nothing moved, nothing slower
+    capsys.readouterr()
+    assert main(["bench", "compare", str(out), "--baseline", str(out)]) == 0
+    assert "largest move of the estimate 0.000 mm" in capsys.readouterr().out
+    # against a baseline twice as fast and 1 dB better: both tolerances fail, exit 1
+    faster = json.loads(out.read_text())
+    faster["cases"][0]["timings"]["total"] /= 2.0
+    faster["cases"][0]["psnr_est_db"] += 1.0
+    base = tmp_path / "faster.json"
+    base.write_text(json.dumps(faster))
+    assert main(["bench", "compare", str(out), "--baseline", str(base)]) == 1
+    err = capsys.readouterr().err
+    assert "100 % slower" in err and "1.00 dB worse" in err
+    # a baseline of other captures compares nothing: a user error
+    faster["cases"][0]["scene"] = "bars"
+    base.write_text(json.dumps(faster))
+    assert main(["bench", "compare", str(out), "--baseline", str(base)]) == 2
+    assert "no case of the run is in the baseline" in capsys.readouterr().err
 
 
 def test_cli_bench_mismatch_prints_table_and_json(tiny_cli, tmp_path, capsys):

@@ -370,7 +370,7 @@ def render_text(tables: Sequence[Table], *, indent: str = "  ") -> str:
     return "\n\n".join(blocks)
 
 
-def _markdown_table(t: Table) -> str:
+def markdown_table(t: Table) -> str:
     def esc(cell: str) -> str:
         return cell.replace("|", "\\|")
 
@@ -433,5 +433,5 @@ def render_markdown(results: Sequence[dict[str, Any]], *, title: str, part: str 
             else:
                 same.rows.extend(t.rows)
                 same.notes.extend(n for n in t.notes if n not in same.notes)
-    out += [_markdown_table(t) + "\n" for t in merged]
+    out += [markdown_table(t) + "\n" for t in merged]
     return "\n".join(out).rstrip() + "\n"

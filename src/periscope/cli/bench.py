@@ -18,6 +18,7 @@ from pathlib import Path
 
 from periscope.cli._common import add_device_argument
 from periscope.cli.bench_run import (
+    run_compare,
     run_markdown,
     run_mismatch,
     run_pipeline,
@@ -56,6 +57,37 @@ def _add_markdown(sub: argparse._SubParsersAction) -> None:
         help="only the tables of this part (default: all)",
     )
     p.set_defaults(func=run_markdown)
+
+
+def _add_compare(sub: argparse._SubParsersAction) -> None:
+    from periscope.engine.bench.compare import MAX_PSNR_LOSS_DB, MAX_SLOWDOWN
+
+    p = sub.add_parser(
+        "compare",
+        help="two saved pipeline runs case by case: time, error, PSNR",
+        description="Match the cases of pipeline results with those of a baseline (by "
+        "scene, photo-electrons and noise seed) and print each one's error, PSNR at the "
+        "estimate and job time in both, how far the estimate moved (mm) and the time ratio. "
+        "Exit status 1 when a case is slower or worse than the tolerances.",
+    )
+    p.add_argument("results", nargs="+", type=Path, metavar="RESULT.json")
+    p.add_argument("--baseline", nargs="+", type=Path, required=True, metavar="BASELINE.json")
+    p.add_argument(
+        "--max-slowdown",
+        type=float,
+        default=MAX_SLOWDOWN,
+        metavar="F",
+        help=f"largest relative increase of a job's time (default {MAX_SLOWDOWN})",
+    )
+    p.add_argument(
+        "--max-psnr-loss",
+        type=float,
+        default=MAX_PSNR_LOSS_DB,
+        metavar="DB",
+        help=f"largest loss of PSNR at the estimate, dB (default {MAX_PSNR_LOSS_DB})",
+    )
+    p.add_argument("--markdown", type=Path, metavar="OUT", help="also write the table")
+    p.set_defaults(func=run_compare)
 
 
 def _add_transport(sub: argparse._SubParsersAction) -> None:
@@ -169,6 +201,14 @@ def _add_pipeline(sub: argparse._SubParsersAction) -> None:
         metavar="P",
         help="photo-electrons at the brightest pixel (default: 1e6 1e5)",
     )
+    p.add_argument(
+        "--compare",
+        nargs="+",
+        type=Path,
+        metavar="BASELINE.json",
+        help="also report each case's time and accuracy against a saved run and exit 1 "
+        "when any case is more than 10 %% slower or 0.5 dB worse",
+    )
     _add_common_job_options(p)
     p.set_defaults(func=run_pipeline)
 
@@ -278,6 +318,7 @@ BENCHMARKS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
     "video": _add_video,
     "scaling": _add_scaling,
     "markdown": _add_markdown,
+    "compare": _add_compare,
 }
 
 

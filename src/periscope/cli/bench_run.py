@@ -185,6 +185,8 @@ def run_pipeline(args: argparse.Namespace) -> int:
     setup = _job_setup(args)
     if any(not p > 0 for p in args.photons):
         raise InputError("--photons: expected positive numbers")
+    # the baselines are read before the run: a bad file fails now, not after an hour
+    baselines = _read_results(args.compare, benchmark="pipeline") if args.compare else []
     wall = QUICK_WALL if args.quick else setup.wall.shape
     px, py, pz = setup.occluder.position
     print(
@@ -219,7 +221,14 @@ def run_pipeline(args: argparse.Namespace) -> int:
         )
     finally:
         bar.close()
-    _finish(args, r.to_dict())
+    data = r.to_dict()
+    _finish(args, data)
+    if baselines:
+        from periscope.engine.bench.compare import MAX_PSNR_LOSS_DB, MAX_SLOWDOWN
+
+        return _report_comparison(
+            [data], baselines, max_slowdown=MAX_SLOWDOWN, max_psnr_loss=MAX_PSNR_LOSS_DB
+        )
     return 0
 
 
@@ -313,11 +322,10 @@ def run_scaling(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_markdown(args: argparse.Namespace) -> int:
-    from periscope.engine.bench.tables import render_markdown
-
+def _read_results(paths: list[Path], *, benchmark: str | None = None) -> list[dict[str, Any]]:
+    """Finished benchmark results from JSON files (``benchmark``: only that kind)."""
     results = []
-    for path in args.results:
+    for path in paths:
         try:
             data = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -326,7 +334,62 @@ def run_markdown(args: argparse.Namespace) -> int:
             raise InputError(f"{path}: not a periscope benchmark result (no 'benchmark' field)")
         if data.get("partial"):
             raise InputError(f"{path}: a partial result (the run was stopped); re-run it")
+        if benchmark is not None and data["benchmark"] != benchmark:
+            raise InputError(f"{path}: a {data['benchmark']} result, expected {benchmark}")
         results.append(data)
+    return results
+
+
+def _report_comparison(
+    results: list[dict[str, Any]],
+    baselines: list[dict[str, Any]],
+    *,
+    max_slowdown: float,
+    max_psnr_loss: float,
+    markdown: Path | None = None,
+) -> int:
+    """Print the comparison with the baselines; 1 when a case is over a tolerance."""
+    from periscope.engine.bench.compare import compare_pipeline
+    from periscope.engine.bench.tables import describe_run, markdown_table, render_text
+
+    if not (max_slowdown >= 0 and max_psnr_loss >= 0):
+        raise InputError("--max-slowdown and --max-psnr-loss must be non-negative")
+    c = compare_pipeline(results, baselines, max_slowdown=max_slowdown, max_psnr_loss=max_psnr_loss)
+    if not c.table.rows:
+        raise InputError("no case of the run is in the baseline (scene, photons and seed)")
+    print()
+    print(render_text([c.table]))
+    if markdown is not None:
+        runs = [*(f"- now: {describe_run(d)}" for d in results)]
+        runs += [f"- baseline: {describe_run(d)}" for d in baselines]
+        markdown.parent.mkdir(parents=True, exist_ok=True)
+        markdown.write_text(
+            "# periscope bench compare\n\n"
+            + "\n".join(runs)
+            + "\n\n"
+            + markdown_table(c.table)
+            + "\n"
+        )
+        print(f"wrote {markdown}")
+    for line in c.failures:
+        print(f"worse than the baseline: {line}", file=sys.stderr)
+    return 1 if c.failures else 0
+
+
+def run_compare(args: argparse.Namespace) -> int:
+    return _report_comparison(
+        _read_results(args.results, benchmark="pipeline"),
+        _read_results(args.baseline, benchmark="pipeline"),
+        max_slowdown=args.max_slowdown,
+        max_psnr_loss=args.max_psnr_loss,
+        markdown=args.markdown,
+    )
+
+
+def run_markdown(args: argparse.Namespace) -> int:
+    from periscope.engine.bench.tables import render_markdown
+
+    results = _read_results(args.results)
     try:
         text = render_markdown(results, title=args.title, part=args.part)
     except (KeyError, TypeError, ValueError) as exc:
