@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 PKG_DIRS := src engine kernels server client tests
 
-.PHONY: install browser demo test lint typecheck unit bench clean
+.PHONY: install browser demo test lint typecheck unit bench docs-tables clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -52,6 +52,15 @@ test: lint typecheck unit
 
 bench: install
 	$(VENV)/bin/periscope bench transport
+
+# docs/accuracy.md and docs/performance.md, re-made from the benchmark JSON kept in
+# docs/bench/: accuracy-*.json (runs whose figures are errors and PSNR) and
+# performance-*.json (runs on a quiet machine, whose times are the figures).
+docs-tables: install
+	$(VENV)/bin/periscope bench markdown $(sort $(wildcard docs/bench/accuracy-*.json)) \
+		--part accuracy --title Accuracy --out docs/accuracy.md
+	$(VENV)/bin/periscope bench markdown $(sort $(wildcard docs/bench/performance-*.json)) \
+		--part performance --title Performance --out docs/performance.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info periscope-demo

@@ -65,7 +65,7 @@ SWEEP_LAMBDAS: tuple[float, ...] = tuple(float(v) for v in np.logspace(-8, 0, 25
 QUICK_WALL: tuple[int, int] = (63, 63)
 
 #: Points per axis of the subspace search's refinement rounds in ``--quick``
-#: runs (the pipeline's default: ``SearchSchedule.refine_points``).
+#: runs (the pipeline's default: ``SubspaceConfig.refine_points``).
 QUICK_REFINE_POINTS = 10
 
 #: ``progress(label, fraction)``: label names the case and its stage.

@@ -332,6 +332,79 @@ def video_tables(data: dict[str, Any]) -> list[Table]:
     return [Table(title, ["quantity", "value", "unit", "note"], rows, "performance")]
 
 
+def real_tables(data: dict[str, Any]) -> list[Table]:
+    """Tables of ``periscope bench real``: each real capture against what is known of it."""
+    cases = data.get("cases", [])
+
+    def opt(v: float | None, fmt: str) -> str:
+        return "-" if v is None else format(v, fmt)
+
+    def triple(vs: list[float] | None, fmt: str) -> str:
+        return "-" if not vs else "/".join(format(v, fmt) for v in vs)
+
+    mode = "known position" if data.get("known_position") else "whole job"
+    accuracy = Table(
+        f"real captures ({mode}): error against the recorded position, the image against "
+        "the displayed one, the fit's misfit",
+        [
+            "capture",
+            "err cm",
+            "± cm",
+            "dx dy dz cm",
+            "corr",
+            "corr R/G/B",
+            "PSNR dB",
+            "published corr",
+            "lambda R/G/B",
+            "chi2/nu R/G/B",
+            "rel. resid R/G/B",
+        ],
+        [
+            [
+                c["name"],
+                opt(c.get("error_cm"), ".2f"),
+                opt(c.get("uncertainty_cm"), ".1f"),
+                "-" if c.get("error_axes_cm") is None else _xyz_cm(c["error_axes_cm"]),
+                opt(c.get("correlation"), ".3f"),
+                triple(c.get("correlation_channels"), ".2f"),
+                opt(c.get("psnr_db"), ".2f"),
+                opt(c.get("published_correlation"), ".2f"),
+                triple(c["lambdas"], ".0e"),
+                triple(c["chi2_nu"], ".1f"),
+                triple(c["relative_residual"], ".2f"),
+            ]
+            for c in cases
+        ],
+        "accuracy",
+        [
+            "corr: Pearson correlation with the displayed image over all pixels and channels; "
+            "PSNR after one least-squares gain for all channels; chi2/nu: the differenced "
+            "data's misfit in units of the pixel noise estimated from the capture (1: the "
+            "model explains the photo to its noise)"
+        ],
+    )
+    seconds = Table(
+        f"real captures ({mode}): seconds per stage",
+        ["capture", "load", "localize", "transport", "reconstruct", "job total"],
+        [
+            [
+                c["name"],
+                *(
+                    f"{c['timings'].get(k, 0.0):.1f}"
+                    for k in ("load", "localize", "transport", "reconstruct", "total")
+                ),
+            ]
+            for c in cases
+        ],
+        "performance",
+        [
+            f"benchmark {data.get('total_s', 0):.0f} s, peak memory "
+            f"{_mib(data.get('peak_rss_bytes', 0))} MiB"
+        ],
+    )
+    return [accuracy, seconds]
+
+
 #: Table builders by the ``benchmark`` field of a result.
 BUILDERS: dict[str, Callable[[dict[str, Any]], list[Table]]] = {
     "pipeline": pipeline_tables,
@@ -339,6 +412,7 @@ BUILDERS: dict[str, Callable[[dict[str, Any]], list[Table]]] = {
     "transport": transport_tables,
     "scaling": scaling_tables,
     "video": video_tables,
+    "real": real_tables,
 }
 
 

@@ -64,14 +64,18 @@ class OccluderEstimate:
     Attributes
     ----------
     position : (x, y, z)
-        The estimate, metres (stage 2 when run, else the combined stage 1).
+        The estimate, metres: the last stage's that ran.
     per_channel : list of (x, y, z)
         Stage-1 estimates of the R, G, B channels.
     subspace_position : (x, y, z)
         The combined stage-1 estimate.
     landscape : dict
-        ``coarse`` (grid axes and scores per channel), ``rounds`` (the score
-        along each refined axis) and ``polish`` (residual along each axis).
+        What each stage saw: ``coarse`` (grid axes and scores per channel)
+        and ``rounds`` (the score along each refined axis) of stage 1;
+        ``valley``, ``valley_rescan`` (and ``polish``) of stage 2; ``tv`` of
+        stage 3; ``evidence`` of stage 4.
+    evaluations : int
+        Transport matrices evaluated over all stages.
     """
 
     position: tuple[float, float, float]
@@ -100,7 +104,7 @@ def localize_occluder(
     schedule : SearchSchedule, optional
     progress : callable, optional
         ``progress(stage, fraction)`` with stage "coarse", "refine", "valley",
-        "polish", "tv".
+        "polish", "tv", "evidence".
 
     Returns
     -------

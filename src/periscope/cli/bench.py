@@ -22,6 +22,7 @@ from periscope.cli.bench_run import (
     run_markdown,
     run_mismatch,
     run_pipeline,
+    run_real,
     run_scaling,
     run_transport,
     run_video,
@@ -57,6 +58,29 @@ def _add_markdown(sub: argparse._SubParsersAction) -> None:
         help="only the tables of this part (default: all)",
     )
     p.set_defaults(func=run_markdown)
+
+
+def _add_real(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "real",
+        help="the whole job on real captures against their recorded position and image",
+        description="Each DIR holds a capture (any format 'periscope run' accepts), its "
+        "setup.toml and meshes, optionally truth.npy (the displayed image, float rows x cols "
+        "x 3 in [0, 1], the scene convention) and manifest.toml ([occluder] position and "
+        "uncertainty in metres; capture, setup and truth file names). Runs the whole job "
+        "(with --known-position the reconstruction alone at the manifest's position) and "
+        "prints the error and its uncertainty, the correlation and PSNR against truth.npy, "
+        "lambda, chi2/nu of the fit per channel and the seconds per stage.",
+    )
+    p.add_argument("dirs", nargs="+", type=Path, metavar="DIR")
+    p.add_argument(
+        "--known-position",
+        action="store_true",
+        help="reconstruct at the manifest's [occluder] position instead of localizing",
+    )
+    _add_output_options(p)
+    add_device_argument(p)
+    p.set_defaults(func=run_real)
 
 
 def _add_compare(sub: argparse._SubParsersAction) -> None:
@@ -319,6 +343,7 @@ BENCHMARKS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
     "scaling": _add_scaling,
     "markdown": _add_markdown,
     "compare": _add_compare,
+    "real": _add_real,
 }
 
 

@@ -279,6 +279,29 @@ def run_mismatch(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_real(args: argparse.Namespace) -> int:
+    from periscope.engine.bench.real import RealCase, bench_real, prepare_folders
+
+    prepare_folders(args.dirs, known_position=args.known_position)  # fail before the bar
+    apply_device(args)
+    mode = "known position" if args.known_position else "whole job"
+    print(f"bench real: {len(args.dirs)} capture folder(s), {mode}")
+    sys.stdout.flush()
+    bar, update = _progress("real")
+
+    def done(c: RealCase) -> None:
+        corr = "-" if c.correlation is None else f"{c.correlation:.3f}"
+        err = "-" if c.error_cm is None else f"{c.error_cm:.2f} cm"
+        bar.write(f"  {c.name}: error {err}, correlation {corr}", file=sys.stdout)
+
+    try:
+        r = bench_real(args.dirs, known_position=args.known_position, progress=update, on_case=done)
+    finally:
+        bar.close()
+    _finish(args, r.to_dict())
+    return 0
+
+
 def run_video(args: argparse.Namespace) -> int:
     from periscope.engine.bench.video import bench_video
 

@@ -1,0 +1,123 @@
+"""``periscope bench real``: capture folders in, the figures a lab needs out.
+
+The folders here are simulated (the real ones live outside the project, in
+``../shared/real``, and run in ``periscope bench real``, not in the tests):
+the nature2019 geometry on a 16 × 20 wall and a 6 × 7 scene grid, the
+scene drawn at 2 × 2 pixels per patch by the simulator's finer model, 1e4
+photo-electrons (there the patches' own approximation error is below the
+noise: χ²/ν 1.2–1.4 per channel, against 7–15 at 1e6). One capture is what
+the model explains; the other has a wall albedo of ± 25 % the inversion
+does not know, which χ²/ν must show (13–19).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import SMALL_TOML, TRUE_POSITION, small_setup
+from periscope.engine.bench.real import compare_with_truth, read_capture_folder
+from periscope.engine.errors import InputError
+from periscope.engine.sim.simulate import CaptureModel, draw_builtin_scene, simulate_capture
+
+from periscope.cli import main
+
+
+def _folder(
+    root: Path, name: str, *, albedo: float = 0.0, photons: float = 1e4, manifest: bool = True
+) -> Path:
+    setup = small_setup()
+    drawn, truth = draw_builtin_scene("letters", setup)
+    rows, cols = setup.wall.shape
+    v, u = np.meshgrid(np.linspace(0, 1, rows), np.linspace(0, 1, cols), indexing="ij")
+    gain = 1.0 + albedo * np.sin(2 * np.pi * 2.3 * u) * np.cos(2 * np.pi * 1.7 * v)
+    y = simulate_capture(
+        setup, drawn, TRUE_POSITION, model=CaptureModel(photons=photons), seed=4, wall_gain=gain
+    )
+    d = root / name
+    d.mkdir()
+    np.save(d / "capture.npy", y)
+    np.save(d / "truth.npy", (truth / truth.max()).astype(np.float32))
+    (d / "setup.toml").write_text(SMALL_TOML)
+    if manifest:
+        (d / "manifest.toml").write_text(
+            f'name = "{name}"\n[occluder]\nposition = {list(TRUE_POSITION)}\nuncertainty = 0.01\n'
+            "[reference]\npublished_correlation = 0.9\n"
+        )
+    return d
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("real")
+    return _folder(root, "clean"), _folder(root, "albedo", albedo=0.25)
+
+
+def test_known_position_reports_correlation_and_a_misfit_that_sees_model_error(
+    folders, tmp_path, capsys
+):
+    clean, albedo = folders
+    out, md = tmp_path / "real.json", tmp_path / "real.md"
+    argv = ["bench", "real", str(clean), str(albedo), "--known-position"]
+    assert main([*argv, "--json", str(out), "--markdown", str(md)]) == 0
+    text = capsys.readouterr().out
+    assert "chi2/nu" in text and "clean" in text and "albedo" in text
+    data = json.loads(out.read_text())
+    assert data["benchmark"] == "real" and data["known_position"] is True
+    a, b = data["cases"]
+    for c in (a, b):
+        assert c["error_cm"] == pytest.approx(0.0, abs=1e-9)  # reconstructed where it stands
+        assert c["uncertainty_cm"] == pytest.approx(1.0)
+        assert c["published_correlation"] == pytest.approx(0.9)
+        assert len(c["lambdas"]) == 3 and min(c["lambdas"]) > 0
+        assert c["timings"]["total"] > 0 and c["timings"]["load"] >= 0
+    print("clean", a["correlation"], a["chi2_nu"], "albedo", b["correlation"], b["chi2_nu"])
+    assert a["correlation"] > 0.6
+    # the clean capture's misfit is near the noise; the unmodelled albedo's far above it
+    assert max(a["chi2_nu"]) < 2.0
+    assert min(b["chi2_nu"]) > 3.0 * max(a["chi2_nu"])
+    page = md.read_text()
+    assert "| clean |" in page and "| albedo |" in page
+
+
+def test_compare_with_truth_is_invariant_to_scale_and_sees_a_wrong_image() -> None:
+    rng = np.random.default_rng(2)
+    truth = rng.uniform(0, 1, (6, 7, 3))
+    corr, per, psnr = compare_with_truth(3.7 * truth, truth)
+    assert corr == pytest.approx(1.0) and np.allclose(per, 1.0) and psnr > 100
+    corr, per, psnr = compare_with_truth(truth[::-1, ::-1], truth)
+    assert abs(corr) < 0.5 and psnr < 15
+
+
+def test_a_folder_without_a_manifest_is_read_by_its_file_names(tmp_path) -> None:
+    d = _folder(tmp_path, "plain", manifest=False)
+    folder = read_capture_folder(d)
+    assert folder.capture.name == "capture.npy" and folder.truth is not None
+    assert folder.position is None and folder.name == "plain"
+
+
+@pytest.mark.parametrize(
+    ("damage", "needle"),
+    [
+        (lambda d: (d / "setup.toml").unlink(), "no setup file"),
+        (lambda d: (d / "capture.npy").unlink(), "no capture file"),
+        (lambda d: (d / "manifest.toml").write_text("[occluder]\nposition = [1, 2]\n"), "three"),
+        (lambda d: (d / "manifest.toml").write_text("name = \n"), "invalid TOML"),
+    ],
+)
+def test_a_bad_folder_is_one_line_and_status_2(tmp_path, capsys, damage, needle) -> None:
+    d = _folder(tmp_path, "bad")
+    damage(d)
+    with pytest.raises(InputError, match=needle):
+        read_capture_folder(d)
+    assert main(["bench", "real", str(d), "--known-position"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1
+
+
+def test_known_position_needs_a_position(tmp_path, capsys) -> None:
+    d = _folder(tmp_path, "nopos", manifest=False)
+    assert main(["bench", "real", str(d), "--known-position"]) == 2
+    assert "needs [occluder] position" in capsys.readouterr().err
