@@ -141,3 +141,22 @@ def test_each_stage_config_has_at_most_15_fields() -> None:
             assert len(dataclasses.fields(config)) <= 15, f.name
             assert type(config).__dataclass_params__.frozen, f.name  # type: ignore[attr-defined]
     assert len(dataclasses.fields(schedule)) <= 15
+
+
+def test_public_names_import_from_the_engine_and_load_lazily() -> None:
+    """``periscope.engine.run_job`` and the other public names work; importing the
+    package alone loads no OpenCL (the service's API process imports it)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, periscope.engine as e; assert 'pyopencl' not in sys.modules; "
+        "[getattr(e, n) for n in e.__all__]; assert 'pyopencl' in sys.modules; "
+        "from periscope.engine import run_job, TransportModel, load_capture; print('ok')"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+    import periscope.engine as engine
+
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        _ = engine.nope  # type: ignore[attr-defined]

@@ -12,8 +12,10 @@ from periscope.engine.inverse.normal import back_project, background_model
 from periscope.engine.model.setup import Setup
 from periscope.engine.model.transport import TransportModel
 
+#: ``progress(stage, fraction)``: what every stage reports to.
 ProgressFn = Callable[[str, float], None]
 
+#: Axis names of a coordinate round and their index in a position (x, y, z).
 AXES = {"x": 0, "y": 1, "z": 2}
 
 
@@ -42,6 +44,7 @@ def block_resize(y: NDArray, shape: tuple[int, int]) -> NDArray[np.float64]:
 
 
 def is_valid(setup: Setup, p: NDArray) -> bool:
+    """Whether the occluder anchored at ``p`` lies strictly between the scene and the wall."""
     tris = setup.occluder.triangles(p)
     return bool(tris[..., 1].min() > 0.0 and tris[..., 1].max() < setup.wall.distance)
 
@@ -61,6 +64,7 @@ def projected_data(
 
 
 def as_xyz(p: NDArray | Sequence[float]) -> tuple[float, float, float]:
+    """A position as a tuple of three floats (metres)."""
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
