@@ -20,9 +20,27 @@ class SetupError(InputError):
 
 
 class LimitError(InputError):
-    """A capture over a configured size limit (pixels of an image or sensor).
+    """An input over a configured size limit, found before it is decoded.
 
-    Raised from the header, before any pixel data is decoded; the service
-    answers it with ``413`` rather than ``422``, as it does a body over the
-    byte limit.
+    ``limit`` says which: ``"pixels"`` (an image, sensor or array, from its
+    header, before any pixel data is decoded), ``"mesh_bytes"`` (a mesh
+    file's size) or ``"triangles"`` (a mesh's vertices or triangles, counted
+    while it is read, before they are built). The service answers it with
+    ``413`` rather than ``422``, as it does a body over the byte limit.
     """
+
+    def __init__(self, message: str, *, limit: str = "pixels") -> None:
+        super().__init__(message)
+        self.limit = limit
+
+
+class IsolationError(PeriscopeError):
+    """The isolated decoder process could not be confined (its memory limit).
+
+    Not the input's fault: nothing is decoded without the limits, and the
+    service answers ``500``.
+    """
+
+
+class StoppedError(PeriscopeError):
+    """Work given up on by request (a deadline passed, the client went away)."""

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.capture.cfa import bayer_planes, bayer_tile
-from periscope.engine.capture.isolate import DecodeLimits, one_line
+from periscope.engine.capture.isolate import DecodeLimits, one_line, register_result_type
 from periscope.engine.capture.rectify import Region, problem_in_image, resample
 from periscope.engine.errors import InputError, LimitError
 
@@ -51,6 +51,7 @@ RAW_SUFFIXES = frozenset(
 TIFF_SUFFIXES = frozenset({".tif", ".tiff"})
 PNG_SUFFIXES = frozenset({".png"})
 MAT_SUFFIXES = frozenset({".mat"})
+NPZ_SUFFIXES = frozenset({".npz"})
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,7 @@ class DecodeRequest:
     scene_shape: tuple[int, int] | None = None
 
 
+@register_result_type
 @dataclass
 class Frame:
     """One decoded file on the wall grid.
@@ -119,10 +121,64 @@ def decode_file(request: DecodeRequest, limits: DecodeLimits) -> Frame:
         return _decode_png(path, request, limits)
     if suffix in MAT_SUFFIXES:
         return _decode_mat(path, request, limits)
+    if suffix in NPZ_SUFFIXES:
+        return _decode_npz(path, request, limits)
     raise InputError(f"{name}: unsupported capture format '{suffix}'")
 
 
 # ------------------------------------------------------------------ shared
+
+
+def array_frame(
+    a: NDArray,
+    region: Region,
+    grid: tuple[int, int],
+    *,
+    name: str,
+    truth: NDArray | None = None,
+    fmt: str = "npy",
+) -> Frame:
+    """Validate a (rows, cols, 3) array and bring it to the wall grid over ``region``."""
+    rows, cols = grid
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise InputError(f"{name}: expected shape (rows, cols, 3), got {a.shape}")
+    if region.crop is None and region.corners is None and (a.shape[0] < rows or a.shape[1] < cols):
+        raise InputError(
+            f"{name}: {a.shape[0]}x{a.shape[1]} is smaller than the setup's wall grid {rows}x{cols}"
+        )
+    problem = problem_in_image(region, a.shape[:2], (rows, cols))
+    if problem:
+        raise InputError(f"{name}: {problem}")
+    a64 = a.astype(np.float64)
+    if not np.all(np.isfinite(a64)):
+        raise InputError(f"{name}: contains NaN or infinite values")
+    whole = region.corners is None and region.crop is None
+    data = a64 if whole and a.shape[:2] == (rows, cols) else resample(a64, region, (rows, cols))
+    camera = {"format": fmt, "make": None, "model": None, "sensor": [a.shape[1], a.shape[0]]}
+    info = {
+        "input_shape": list(a.shape),
+        "dtype": str(a.dtype),
+        "region": region.describe(a.shape[:2]),
+    }
+    gt = None if truth is None else np.asarray(truth, dtype=np.float64)
+    return Frame(name, data, None, None, camera, info, ground_truth=gt)
+
+
+def _decode_npz(path: Path, request: DecodeRequest, limits: DecodeLimits) -> Frame:
+    """An ``.npz``: every member's header checked against the pixel limit, then read."""
+    from periscope.engine.capture.npy import read_npz_checked
+
+    arrays = read_npz_checked(
+        path, names=("capture", "ground_truth"), max_pixels=limits.max_megapixels * 1e6
+    )
+    return array_frame(
+        arrays["capture"],
+        request.region,
+        request.grid,
+        name=path.name,
+        truth=arrays.get("ground_truth"),
+        fmt="npz",
+    )
 
 
 def _check_pixels(name: str, width: int, height: int, limits: DecodeLimits, what: str) -> None:

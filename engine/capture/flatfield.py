@@ -39,14 +39,14 @@ instead of 1.29 cm, PSNR 17.4 instead of 7.7 dB; the vignetting capture
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.capture.measurement import Measurement
-from periscope.engine.errors import InputError
+from periscope.engine.errors import InputError, LimitError
 
 if TYPE_CHECKING:
     from periscope.engine.capture.isolate import DecodeLimits
@@ -123,19 +123,23 @@ def load_flat_corrected(
     setup: Setup,
     *,
     limits: DecodeLimits | None = None,
+    stop: Callable[[], str | None] | None = None,
 ) -> Measurement:
     """:func:`~periscope.engine.capture.ingest.load_capture`, divided by the flat field when given.
 
     ``flat_paths`` (empty for none) are read like the capture (a burst is
-    averaged); their problems are reported as ``flat field: ...``.
+    averaged); their problems are reported as ``flat field: ...``. ``stop``
+    is passed on to :func:`~periscope.engine.capture.ingest.load_capture`.
     """
     from periscope.engine.capture.ingest import load_capture
 
-    measurement = load_capture(paths, setup, limits=limits)
+    measurement = load_capture(paths, setup, limits=limits, stop=stop)
     if not flat_paths:
         return measurement
     try:
-        flat = load_capture(flat_paths, setup, limits=limits)
+        flat = load_capture(flat_paths, setup, limits=limits, stop=stop)
+    except LimitError as exc:
+        raise LimitError(f"flat field: {exc}", limit=exc.limit) from None
     except InputError as exc:
         raise InputError(f"flat field: {exc}") from None
     return apply_flat_field(measurement, flat)

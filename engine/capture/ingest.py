@@ -5,14 +5,16 @@ service call it). A capture is one file or a burst of several files of one
 format from one camera:
 
 * camera raw files (DNG, CR2/CR3, NEF, ARW, RAF, ORF, RW2, …; any Bayer
-  sensor LibRaw reads), 16-bit TIFF, 8- or 16-bit RGB(A) PNG and the
-  published dataset's MATLAB files are decoded in an isolated,
+  sensor LibRaw reads), 16-bit TIFF, 8- or 16-bit RGB(A) PNG, the
+  published dataset's MATLAB files and ``.npz`` archives (one array or one
+  named ``capture``, optionally with ``ground_truth``; compressed, so
+  possibly a decompression bomb) are decoded in an isolated,
   resource-limited process (:mod:`periscope.engine.capture.isolate`,
-  :mod:`periscope.engine.capture.decoders`);
-* NumPy arrays (``.npy``, or ``.npz`` holding one array or one named
-  ``capture``, optionally with ``ground_truth``), (rows, cols, 3), any real
-  dtype, are read here: the header is checked before anything is allocated
-  and pickles are refused (NumPy's own header parser, no native decoder).
+  :mod:`periscope.engine.capture.decoders`), every ``.npz`` member's
+  header checked against the pixel limit first;
+* ``.npy`` arrays, (rows, cols, 3), any real dtype, are read here: the
+  header is checked before anything is allocated and pickles are refused
+  (NumPy's own header parser, no native decoder).
 
 The wall region is the setup's ``[camera] corners`` or ``crop``, else the
 whole image (:mod:`periscope.engine.capture.rectify`); bursts are combined by
@@ -23,7 +25,7 @@ from there into ``result.json``'s ``capture`` section.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,12 +39,13 @@ from periscope.engine.capture.decoders import (
     TIFF_SUFFIXES,
     DecodeRequest,
     Frame,
+    array_frame,
     decode_file,
 )
 from periscope.engine.capture.isolate import DecodeLimits, run_isolated
 from periscope.engine.capture.measurement import Measurement
-from periscope.engine.capture.npy import read_npy_checked, read_npz_checked
-from periscope.engine.capture.rectify import Region, problem_in_image, resample
+from periscope.engine.capture.npy import read_npy_checked
+from periscope.engine.capture.rectify import Region
 from periscope.engine.errors import InputError
 from periscope.engine.model.setup import Setup
 
@@ -64,33 +67,9 @@ def measurement_from_array(array: NDArray, setup: Setup, *, name: str = "capture
     return Measurement(frame.data, sources=[name], metadata={"input_shape": list(np.shape(array))})
 
 
-def _array_frame(
-    a: NDArray, setup: Setup, *, name: str, truth: NDArray | None = None, fmt: str = "npy"
-) -> Frame:
-    rows, cols = setup.wall.shape
-    if a.ndim != 3 or a.shape[2] != 3:
-        raise InputError(f"{name}: expected shape (rows, cols, 3), got {a.shape}")
+def _array_frame(a: NDArray, setup: Setup, *, name: str) -> Frame:
     region = Region(crop=setup.camera.crop, corners=setup.camera.corners)
-    if region.crop is None and region.corners is None and (a.shape[0] < rows or a.shape[1] < cols):
-        raise InputError(
-            f"{name}: {a.shape[0]}x{a.shape[1]} is smaller than the setup's wall grid {rows}x{cols}"
-        )
-    problem = problem_in_image(region, a.shape[:2], (rows, cols))
-    if problem:
-        raise InputError(f"{name}: {problem}")
-    a64 = a.astype(np.float64)
-    if not np.all(np.isfinite(a64)):
-        raise InputError(f"{name}: contains NaN or infinite values")
-    whole = region.corners is None and region.crop is None
-    data = a64 if whole and a.shape[:2] == (rows, cols) else resample(a64, region, (rows, cols))
-    camera = {"format": fmt, "make": None, "model": None, "sensor": [a.shape[1], a.shape[0]]}
-    info = {
-        "input_shape": list(a.shape),
-        "dtype": str(a.dtype),
-        "region": region.describe(a.shape[:2]),
-    }
-    gt = None if truth is None else np.asarray(truth, dtype=np.float64)
-    return Frame(name, data, None, None, camera, info, ground_truth=gt)
+    return array_frame(a, region, setup.wall.shape, name=name)
 
 
 def _check_values(name: str, data: NDArray) -> None:
@@ -100,17 +79,12 @@ def _check_values(name: str, data: NDArray) -> None:
         raise InputError(f"{name}: the image is all zero")
 
 
-def _read_array_file(path: Path, fmt: str, setup: Setup) -> Frame:
-    if fmt == "npy":
-        return _array_frame(read_npy_checked(path), setup, name=path.name)
-    arrays = read_npz_checked(path, names=("capture", "ground_truth"))
-    return _array_frame(
-        arrays["capture"], setup, name=path.name, truth=arrays.get("ground_truth"), fmt="npz"
-    )
-
-
 def load_capture(
-    paths: str | Path | Sequence[str | Path], setup: Setup, *, limits: DecodeLimits | None = None
+    paths: str | Path | Sequence[str | Path],
+    setup: Setup,
+    *,
+    limits: DecodeLimits | None = None,
+    stop: Callable[[], str | None] | None = None,
 ) -> Measurement:
     """Read a capture (one file or a burst) into a :class:`Measurement` at the wall grid.
 
@@ -122,6 +96,9 @@ def load_capture(
         Its wall grid, ``[camera]`` region, CFA (MATLAB files) and burst tolerance.
     limits : DecodeLimits, optional
         Time, memory and size limits of the decoder process.
+    stop : callable, optional
+        Asked while the decoder process works; a reason to stop ends it
+        (:class:`~periscope.engine.errors.StoppedError`).
 
     Raises
     ------
@@ -151,8 +128,8 @@ def load_capture(
             f"{items[1].name}: a burst must be files of one format, got {sorted(set(fmts))}"
         )
     fmt = fmts[0]
-    if fmt in ("npy", "npz"):
-        frames = [_read_array_file(p, fmt, setup) for p in items]
+    if fmt == "npy":
+        frames = [_array_frame(read_npy_checked(p), setup, name=p.name) for p in items]
     else:
         region = Region(crop=setup.camera.crop, corners=setup.camera.corners)
         requests = [
@@ -165,7 +142,8 @@ def load_capture(
             )
             for p in items
         ]
-        frames = run_isolated(decode_file, requests, [p.name for p in items], limits=limits)
+        names = [p.name for p in items]
+        frames = run_isolated(decode_file, requests, names, limits=limits, stop=stop)
     if len(frames) > 1:
         check_same_camera(frames)
     data, burst = combine_frames(frames, tolerance=setup.camera.burst_tolerance)
