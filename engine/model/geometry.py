@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from periscope.engine.errors import SetupError
+from periscope.engine.errors import LimitError, SetupError
 
 FloatArray = NDArray[np.float64]
 
@@ -56,30 +56,81 @@ def box_triangles(size: tuple[float, float, float]) -> FloatArray:
     return v[np.array(tris)]
 
 
-def load_obj(path: Path) -> FloatArray:
+@dataclass(frozen=True)
+class MeshLimits:
+    """Size limits of a mesh file, checked while it is read.
+
+    Attributes
+    ----------
+    max_bytes : int
+        Largest file, bytes (checked before it is read).
+    max_triangles : int
+        Most triangles after fan triangulation, counted per ``f`` record
+        before its triangles are built; vertices may number at most three
+        times this.
+    """
+
+    max_bytes: int = 50_000_000
+    max_triangles: int = 1_000_000
+
+    @property
+    def max_vertices(self) -> int:
+        """Most ``v`` records."""
+        return 3 * self.max_triangles
+
+
+def load_obj(path: Path, *, limits: MeshLimits | None = None) -> FloatArray:
     """Read a Wavefront OBJ file into triangles (polygons are fan-triangulated).
 
     Only ``v`` and ``f`` records are used (``f`` indices may be ``i``, ``i/t``,
     ``i/t/n`` or ``i//n``, negative indices count from the end); other records
     are ignored. Coordinates are metres relative to the occluder's anchor.
 
+    Parameters
+    ----------
+    path : Path
+    limits : MeshLimits, optional
+        File size, vertex and triangle limits (none when omitted).
+
     Raises
     ------
+    LimitError
+        Over ``limits`` (``limit`` is ``"mesh_bytes"`` or ``"triangles"``),
+        found before the file is read or while it is counted.
     SetupError
         When the file cannot be read, has a malformed record, an index out of
         range, or no faces.
     """
+    if limits is not None:
+        try:
+            size = path.stat().st_size
+        except OSError as exc:
+            raise SetupError(f"mesh {path.name}: cannot read ({exc.__class__.__name__})") from None
+        if size > limits.max_bytes:
+            raise LimitError(
+                f"mesh {path.name}: {size} bytes, more than the limit of {limits.max_bytes}",
+                limit="mesh_bytes",
+            )
     try:
         text = path.read_text(encoding="utf-8", errors="strict")
     except (OSError, UnicodeDecodeError) as exc:
         raise SetupError(f"mesh {path.name}: cannot read ({exc.__class__.__name__})") from None
+    max_vertices = limits.max_vertices if limits is not None else None
+    max_triangles = limits.max_triangles if limits is not None else None
     vertices: list[tuple[float, float, float]] = []
     faces: list[list[int]] = []
+    triangles = 0
     for lineno, raw in enumerate(text.splitlines(), start=1):
         parts = raw.split("#", 1)[0].split()
         if not parts:
             continue
         if parts[0] == "v":
+            if max_vertices is not None and len(vertices) >= max_vertices:
+                raise LimitError(
+                    f"mesh {path.name}: line {lineno}: more than {max_vertices} vertices "
+                    f"(three times the limit of {max_triangles} triangles)",
+                    limit="triangles",
+                )
             try:
                 xyz = tuple(float(p) for p in parts[1:4])
             except ValueError:
@@ -88,6 +139,13 @@ def load_obj(path: Path) -> FloatArray:
                 raise SetupError(f"mesh {path.name}: line {lineno}: malformed vertex")
             vertices.append((xyz[0], xyz[1], xyz[2]))
         elif parts[0] == "f":
+            triangles += max(len(parts) - 3, 0)  # a fan of n vertices is n - 2 triangles
+            if max_triangles is not None and triangles > max_triangles:
+                raise LimitError(
+                    f"mesh {path.name}: line {lineno}: more than the limit of "
+                    f"{max_triangles} triangles",
+                    limit="triangles",
+                )
             idx: list[int] = []
             for token in parts[1:]:
                 try:

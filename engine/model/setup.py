@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from periscope.engine.errors import SetupError
-from periscope.engine.model.geometry import Occluder, OccluderPart, load_obj
+from periscope.engine.errors import InputError, SetupError
+from periscope.engine.model.geometry import MeshLimits, Occluder, OccluderPart, load_obj
 from periscope.engine.model.quadrilateral import quadrilateral_problem
 
 FloatArray = NDArray[np.float64]
@@ -348,7 +348,9 @@ class _Reader:
         return int(value)
 
 
-def _read_part(r: _Reader, base_dir: Path | None) -> OccluderPart:
+def _read_part(
+    r: _Reader, base_dir: Path | None, mesh_limits: MeshLimits | None = None
+) -> OccluderPart:
     kinds = ("plate", "box")
     mesh = r.get("mesh", None)
     offset = r.numbers("offset", 3, [0.0, 0.0, 0.0])
@@ -363,7 +365,7 @@ def _read_part(r: _Reader, base_dir: Path | None) -> OccluderPart:
         path = path if path.is_absolute() else base_dir / path
         if not path.is_file():
             raise r.fail("mesh", f"file not found: {mesh}")
-        tris = load_obj(path)
+        tris = load_obj(path, limits=mesh_limits)
         stand = r.number("stand_width", 0.0)
         if stand < 0:
             raise r.fail("stand_width", f"must be 0 or positive, got {stand}")
@@ -434,14 +436,45 @@ def check_occluder_position(setup: Setup, position) -> None:
         )
 
 
-def parse_setup(data: dict[str, Any], *, origin: str, base_dir: Path | None) -> Setup:
+def parse_setup(
+    data: dict[str, Any],
+    *,
+    origin: str,
+    base_dir: Path | None,
+    mesh_limits: MeshLimits | None = None,
+) -> Setup:
     """Validate a parsed TOML document and build a :class:`Setup`.
+
+    Parameters
+    ----------
+    data : dict
+        The parsed TOML.
+    origin : str
+        The file's name, for messages.
+    base_dir : Path or None
+        Where ``mesh`` paths are relative to (None: meshes are refused).
+    mesh_limits : MeshLimits, optional
+        Limits of the mesh files (none when omitted).
 
     Raises
     ------
+    LimitError
+        A mesh over ``mesh_limits``.
     SetupError
-        One line naming the key and the problem.
+        One line naming the key and the problem; also for anything
+        unexpected a crafted document provokes (it names the file).
     """
+    try:
+        return _parse_setup(data, origin=origin, base_dir=base_dir, mesh_limits=mesh_limits)
+    except InputError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - whatever a crafted document provokes is its fault
+        raise SetupError(f"{origin}: cannot be read as a setup ({type(exc).__name__})") from None
+
+
+def _parse_setup(
+    data: dict[str, Any], *, origin: str, base_dir: Path | None, mesh_limits: MeshLimits | None
+) -> Setup:
     top = _Reader(data, "", origin)
     scene_r = _Reader(top.get("scene"), "scene", origin)
     scene = SceneGrid(
@@ -476,12 +509,13 @@ def parse_setup(data: dict[str, Any], *, origin: str, base_dir: Path | None) -> 
     if own:
         own_r = _Reader(own, "occluder.part", origin)
         own_r.where = "occluder"
-        parts.append(_read_part(own_r, base_dir))
+        parts.append(_read_part(own_r, base_dir, mesh_limits))
     if parts_data is not None:
         if not isinstance(parts_data, list) or not parts_data:
             raise occ_r.fail("part", "expected one or more [[occluder.part]] tables")
         for i, pd in enumerate(parts_data):
-            parts.append(_read_part(_Reader(pd, f"occluder.part[{i}]", origin), base_dir))
+            part_r = _Reader(pd, f"occluder.part[{i}]", origin)
+            parts.append(_read_part(part_r, base_dir, mesh_limits))
     if not parts:
         raise occ_r.fail("shape", "missing (give shape/size, mesh, or [[occluder.part]] tables)")
     position = occ_r.get("position", None)
@@ -542,7 +576,7 @@ def load_setup(source: str | Path) -> Setup:
         text = (
             resources.files("periscope.engine.model.presets") / f"{text_source}.toml"
         ).read_text()
-        return parse_setup(_parse_toml(text, text_source), origin=text_source, base_dir=None)
+        return parse_setup(parse_toml(text, text_source), origin=text_source, base_dir=None)
     path = Path(source)
     if not path.is_file():
         known = ", ".join(list_presets())
@@ -551,16 +585,34 @@ def load_setup(source: str | Path) -> Setup:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise SetupError(f"setup {path.name}: cannot read ({exc.__class__.__name__})") from None
-    return parse_setup(_parse_toml(text, path.name), origin=path.name, base_dir=path.parent)
+    return parse_setup(parse_toml(text, path.name), origin=path.name, base_dir=path.parent)
 
 
-def load_setup_text(text: str, *, origin: str = "setup", base_dir: Path | None = None) -> Setup:
+def load_setup_text(
+    text: str,
+    *,
+    origin: str = "setup",
+    base_dir: Path | None = None,
+    mesh_limits: MeshLimits | None = None,
+) -> Setup:
     """Load a setup from TOML text (e.g. an uploaded file)."""
-    return parse_setup(_parse_toml(text, origin), origin=origin, base_dir=base_dir)
+    data = parse_toml(text, origin)
+    return parse_setup(data, origin=origin, base_dir=base_dir, mesh_limits=mesh_limits)
 
 
-def _parse_toml(text: str, origin: str) -> dict[str, Any]:
+def parse_toml(text: str, origin: str) -> dict[str, Any]:
+    """TOML text as a dict; any failure (nesting that exhausts the stack too) a SetupError.
+
+    Raises
+    ------
+    SetupError
+        One line naming ``origin``.
+    """
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SetupError(f"{origin}: invalid TOML ({exc})") from None
+    except RecursionError:
+        raise SetupError(f"{origin}: invalid TOML (nested too deeply)") from None
+    except Exception as exc:  # noqa: BLE001 - whatever a crafted file provokes is its fault
+        raise SetupError(f"{origin}: invalid TOML ({type(exc).__name__})") from None
