@@ -2,8 +2,8 @@
 
 :func:`create_app` builds one application for one data folder. Starting it
 (uvicorn's lifespan) takes the folder's lock, queues again any job a killed
-predecessor left running, and starts the worker pool; stopping it ends the
-workers.
+predecessor left running (counting the attempt as one that died), and
+starts the worker pool and the validation threads; stopping it ends them.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from __future__ import annotations
 import fcntl
 import os
 from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import IO
@@ -23,10 +24,11 @@ from periscope.engine.errors import InputError
 from periscope.server.api import router
 from periscope.server.config import ServiceConfig
 from periscope.server.errors import error_response, install_error_handlers
+from periscope.server.guard import GuardMiddleware
 from periscope.server.jobs_store import JobStore
 from periscope.server.limits import BodyLimitMiddleware
 from periscope.server.models import ErrorBody, Health, Ready
-from periscope.server.workers import WorkerPool
+from periscope.server.workers import Validating, WorkerPool
 
 from periscope import __version__
 
@@ -57,13 +59,18 @@ def create_app(config: ServiceConfig) -> FastAPI:
         lock = lock_data_dir(config.data_dir)
         config.jobs_dir.mkdir(parents=True, exist_ok=True)
         store = JobStore(config.db_path)
-        store.recover()
-        pool = WorkerPool(config, store)
+        store.recover(max_retries=config.max_retries)
+        validating = Validating()
+        pool = WorkerPool(config, store, validating)
+        executor = ThreadPoolExecutor(config.max_validations, thread_name_prefix="validate")
         app.state.store, app.state.pool = store, pool
+        app.state.validating, app.state.validation_executor = validating, executor
+        app.state.validations = 0
         pool.start()
         try:
             yield
         finally:
+            executor.shutdown(wait=False, cancel_futures=True)
             pool.stop()
             store.close()
             lock.close()
@@ -78,14 +85,20 @@ def create_app(config: ServiceConfig) -> FastAPI:
     app.state.config = config
     install_error_handlers(app)
     app.include_router(router)
+    # the last added is the outermost: the guard, then CORS (so that every
+    # answer inside it, the body limit's 413 included, carries its headers)
+    app.add_middleware(BodyLimitMiddleware, limit=config.max_upload_bytes)
     if config.cors_origins:
         app.add_middleware(
             CORSMiddleware,
             allow_origins=list(config.cors_origins),
             allow_methods=["GET", "POST", "DELETE"],
-            allow_headers=["Authorization", "Content-Type"],
+            allow_headers=["Authorization", "Content-Type", "Idempotency-Key"],
+            expose_headers=["Location", "Retry-After"],
         )
-    app.add_middleware(BodyLimitMiddleware, limit=config.max_upload_bytes)
+    app.add_middleware(
+        GuardMiddleware, hosts=config.trusted_hosts, cors_origins=config.cors_origins
+    )
 
     @app.get("/healthz", response_model=Health, tags=["health"])
     async def healthz() -> Health:

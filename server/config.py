@@ -15,8 +15,18 @@ max_frames               ``PERISCOPE_MAX_FRAMES``     64 files per capture
 max_queued               ``PERISCOPE_MAX_QUEUED``     32 unfinished jobs
 job_timeout              ``PERISCOPE_JOB_TIMEOUT``    3600 s
 retention                ``PERISCOPE_RETENTION``      7 days, in seconds
+max_mesh_bytes           ``PERISCOPE_MAX_MESH_BYTES`` 50,000,000 per mesh
+max_triangles            ``PERISCOPE_MAX_TRIANGLES``  1,000,000 per mesh
+max_validations          ``PERISCOPE_MAX_VALIDATIONS`` 2 submissions at once
+validation_timeout       ``PERISCOPE_VALIDATION_TIMEOUT`` 300 s per submission
+max_data_bytes           ``PERISCOPE_MAX_DATA_BYTES`` 10 GiB in the data folder
 api_keys                 ``PERISCOPE_API_KEYS``       none (comma-separated)
 api_key_file             ``PERISCOPE_API_KEY_FILE``   none (one key a line)
+admin_keys               ``PERISCOPE_ADMIN_KEYS``     none (comma-separated)
+insecure_no_keys         ``PERISCOPE_INSECURE_NO_KEYS`` off (``1`` to serve
+                                                      beyond loopback without keys)
+allowed_hosts            ``PERISCOPE_ALLOWED_HOSTS``  loopback names and the bound
+                                                      address (comma-separated)
 cors_origins             ``PERISCOPE_CORS_ORIGINS``   none (comma-separated)
 device                   ``PERISCOPE_DEVICE``         PoCL's CPU device
 ======================== ============================ =================
@@ -68,7 +78,28 @@ class ServiceConfig:
     max_fields : int
         Most form fields (files included) in one request.
     max_retries : int
-        How many times a job whose worker died is run again.
+        How many times a job whose worker (or server) died is run again.
+    max_mesh_bytes : int
+        Largest uploaded mesh file, bytes.
+    max_triangles : int
+        Most triangles per mesh (and three times as many vertices).
+    max_validations : int
+        Submissions validated at once; one more gets ``429 busy``.
+    validation_timeout : float
+        Seconds the validation of one submission may take (``422
+        validation_timeout`` past it).
+    max_data_bytes : int
+        Bytes the data folder may hold; a submission that would pass it gets
+        ``507 insufficient_storage``.
+    admin_keys : frozenset of str
+        Keys that see every job (they are accepted keys too).
+    host : str
+        The address the server binds (for the default trusted hosts).
+    allowed_hosts : tuple of str
+        Accepted ``Host`` header names (``*`` for any, ``*.example.org``
+        for a domain's names); empty means the loopback names and ``host``.
+    insecure_no_keys : bool
+        Allow binding beyond loopback without API keys.
     """
 
     data_dir: Path = Path("periscope-data")
@@ -84,15 +115,49 @@ class ServiceConfig:
     device: str | None = None
     max_fields: int = 200
     max_retries: int = 1
+    max_mesh_bytes: int = 50_000_000
+    max_triangles: int = 1_000_000
+    max_validations: int = 2
+    validation_timeout: float = 300.0
+    max_data_bytes: int = 10 * 1024 * MiB
+    admin_keys: frozenset[str] = field(default_factory=frozenset)
+    host: str = "127.0.0.1"
+    allowed_hosts: tuple[str, ...] = ()
+    insecure_no_keys: bool = False
 
     def __post_init__(self) -> None:
-        positive = ("workers", "max_upload_bytes", "max_pixels", "max_frames", "max_queued")
+        positive = (
+            "workers",
+            "max_upload_bytes",
+            "max_pixels",
+            "max_frames",
+            "max_queued",
+            "max_mesh_bytes",
+            "max_triangles",
+            "max_validations",
+            "max_data_bytes",
+        )
         for name in positive:
             if getattr(self, name) < 1:
                 raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
-        for name in ("job_timeout", "retention"):
+        for name in ("job_timeout", "retention", "validation_timeout"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be a positive number of seconds")
+
+    @property
+    def all_keys(self) -> frozenset[str]:
+        """Every accepted key: the API keys and the admin keys."""
+        return self.api_keys | self.admin_keys
+
+    @property
+    def trusted_hosts(self) -> tuple[str, ...]:
+        """The ``Host`` names accepted: ``allowed_hosts``, else loopback names and ``host``."""
+        if self.allowed_hosts:
+            return self.allowed_hosts
+        names = ["localhost", "127.0.0.1", "::1"]
+        if self.host not in ("", "0.0.0.0", "::") and self.host not in names:
+            names.append(self.host)
+        return tuple(names)
 
     @property
     def db_path(self) -> Path:
@@ -114,7 +179,12 @@ class ServiceConfig:
             "max_queued": self.max_queued,
             "job_timeout": self.job_timeout,
             "retention": self.retention,
-            "auth": bool(self.api_keys),
+            "max_mesh_bytes": self.max_mesh_bytes,
+            "max_triangles": self.max_triangles,
+            "max_validations": self.max_validations,
+            "validation_timeout": self.validation_timeout,
+            "max_data_bytes": self.max_data_bytes,
+            "auth": bool(self.all_keys),
         }
 
 
@@ -128,8 +198,16 @@ _ENV: dict[str, tuple[str, type]] = {
     "max_queued": ("PERISCOPE_MAX_QUEUED", int),
     "job_timeout": ("PERISCOPE_JOB_TIMEOUT", float),
     "retention": ("PERISCOPE_RETENTION", float),
+    "max_mesh_bytes": ("PERISCOPE_MAX_MESH_BYTES", int),
+    "max_triangles": ("PERISCOPE_MAX_TRIANGLES", int),
+    "max_validations": ("PERISCOPE_MAX_VALIDATIONS", int),
+    "validation_timeout": ("PERISCOPE_VALIDATION_TIMEOUT", float),
+    "max_data_bytes": ("PERISCOPE_MAX_DATA_BYTES", int),
     "device": ("PERISCOPE_DEVICE", str),
 }
+
+_TRUE = {"1", "true", "yes", "on"}
+_FALSE = {"0", "false", "no", "off", ""}
 
 
 def _split(text: str) -> list[str]:
@@ -185,14 +263,29 @@ def load_config(
     if key_file is not None:
         keys += read_key_file(key_file)
     values["api_keys"] = frozenset(keys)
+    values["admin_keys"] = frozenset(_split(env.get("PERISCOPE_ADMIN_KEYS", "")))
     values["cors_origins"] = tuple(_split(env.get("PERISCOPE_CORS_ORIGINS", "")))
+    values["allowed_hosts"] = tuple(
+        _host_name(h) for h in _split(env.get("PERISCOPE_ALLOWED_HOSTS", ""))
+    )
+    insecure = env.get("PERISCOPE_INSECURE_NO_KEYS", "").strip().lower()
+    if insecure not in _TRUE | _FALSE:
+        raise InputError(f"PERISCOPE_INSECURE_NO_KEYS: expected 1 or 0, got {insecure!r}")
+    values["insecure_no_keys"] = insecure in _TRUE
     known = {f.name for f in dataclasses.fields(ServiceConfig)}
     for name, value in overrides.items():
         if name not in known:
             raise TypeError(f"unknown setting {name!r}")
         if value is not None:
             values[name] = value
+    values["allowed_hosts"] = tuple(_host_name(h) for h in values.get("allowed_hosts", ()))
     return ServiceConfig(**values)
+
+
+def _host_name(text: str) -> str:
+    """A trusted-host entry as compared: lowercased, IPv6 brackets dropped."""
+    name = text.strip().lower()
+    return name[1:-1] if name.startswith("[") and name.endswith("]") else name
 
 
 def is_loopback(host: str) -> bool:

@@ -41,9 +41,20 @@ CREATE TABLE IF NOT EXISTS jobs (
     spec TEXT NOT NULL,
     summary TEXT,
     error_code TEXT,
-    error_message TEXT
+    error_message TEXT,
+    owner TEXT,
+    idem TEXT
 );
 CREATE INDEX IF NOT EXISTS jobs_state ON jobs (state, seq);
+"""
+
+#: Columns added after the first release: name → declaration.
+_ADDED = {"owner": "TEXT", "idem": "TEXT"}
+
+_INDEXES = """
+CREATE INDEX IF NOT EXISTS jobs_owner ON jobs (owner, seq);
+CREATE UNIQUE INDEX IF NOT EXISTS jobs_idem ON jobs (COALESCE(owner, ''), idem)
+    WHERE idem IS NOT NULL;
 """
 
 
@@ -75,6 +86,10 @@ class JobRecord:
         A few fields of ``result.json`` once succeeded.
     error_code, error_message : str or None
         Why it failed.
+    owner : str or None
+        SHA-256 of the API key that submitted it (None without keys).
+    idem : str or None
+        The submission's ``Idempotency-Key``.
     """
 
     id: str
@@ -91,6 +106,8 @@ class JobRecord:
     summary: dict[str, Any] | None
     error_code: str | None
     error_message: str | None
+    owner: str | None = None
+    idem: str | None = None
 
     @property
     def final(self) -> bool:
@@ -100,7 +117,7 @@ class JobRecord:
 
 _COLUMNS = (
     "id, seq, state, created, started, finished, stage, fraction, attempts, failures, "
-    "spec, summary, error_code, error_message"
+    "spec, summary, error_code, error_message, owner, idem"
 )
 
 
@@ -121,6 +138,11 @@ class JobStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.executescript(_SCHEMA)
+        have = {row[1] for row in self._db.execute("PRAGMA table_info(jobs)")}
+        for name, kind in _ADDED.items():
+            if name not in have:
+                self._db.execute(f"ALTER TABLE jobs ADD COLUMN {name} {kind}")
+        self._db.executescript(_INDEXES)
 
     def close(self) -> None:
         """Close the database."""
@@ -142,14 +164,39 @@ class JobStore:
         """The job, or None."""
         return self._one("id = ?", (job_id,))
 
-    def page(self, *, limit: int, before: int | None = None) -> list[JobRecord]:
-        """Up to ``limit`` jobs, newest first, submitted before ``before`` (a ``seq``)."""
-        where, args = ("seq < ?", (before, limit)) if before is not None else ("1", (limit,))
+    def page(
+        self, *, limit: int, before: int | None = None, owner: str | None = None, every: bool = True
+    ) -> list[JobRecord]:
+        """Up to ``limit`` jobs, newest first, submitted before ``before`` (a ``seq``).
+
+        Only those of ``owner`` unless ``every``.
+        """
+        clauses, args = ["1"], []
+        if before is not None:
+            clauses.append("seq < ?")
+            args.append(before)
+        if not every:
+            clauses.append("owner IS ?")
+            args.append(owner)
+        where = " AND ".join(clauses)
         with self._lock:
             rows = self._db.execute(
-                f"SELECT {_COLUMNS} FROM jobs WHERE {where} ORDER BY seq DESC LIMIT ?", args
+                f"SELECT {_COLUMNS} FROM jobs WHERE {where} ORDER BY seq DESC LIMIT ?",
+                (*args, limit),
             ).fetchall()
         return [_record(r) for r in rows]
+
+    def by_idempotency_key(self, owner: str | None, idem: str) -> JobRecord | None:
+        """The job ``owner`` submitted with ``Idempotency-Key: idem``, if it is still kept."""
+        return self._one("COALESCE(owner, '') = ? AND idem = ?", (owner or "", idem))
+
+    def final_ids(self) -> list[str]:
+        """Ids of every job in a final state."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT id FROM jobs WHERE state IN ('succeeded', 'failed', 'cancelled')"
+            ).fetchall()
+        return [r[0] for r in rows]
 
     def unfinished(self) -> int:
         """How many jobs are queued or running."""
@@ -179,26 +226,47 @@ class JobStore:
 
     # ------------------------------------------------------------- moves
 
-    def insert(self, job_id: str, spec: dict[str, Any], *, max_unfinished: int) -> bool:
-        """Queue a new job unless ``max_unfinished`` jobs are already queued or running."""
+    def insert(
+        self,
+        job_id: str,
+        spec: dict[str, Any],
+        *,
+        max_unfinished: int,
+        owner: str | None = None,
+        idem: str | None = None,
+    ) -> str:
+        """Queue a new job unless ``max_unfinished`` jobs are already queued or running.
+
+        Returns ``"queued"``; ``"full"`` when the queue is full; ``"duplicate"``
+        when ``owner`` already has a job of the ``Idempotency-Key`` ``idem``.
+        """
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
             try:
                 (n,) = self._db.execute(
                     "SELECT COUNT(*) FROM jobs WHERE state IN ('queued', 'running')"
                 ).fetchone()
+                if idem is not None:
+                    dup = self._db.execute(
+                        "SELECT 1 FROM jobs WHERE COALESCE(owner, '') = ? AND idem = ?",
+                        (owner or "", idem),
+                    ).fetchone()
+                    if dup:
+                        self._db.execute("ROLLBACK")
+                        return "duplicate"
                 if n >= max_unfinished:
                     self._db.execute("ROLLBACK")
-                    return False
+                    return "full"
                 self._db.execute(
-                    "INSERT INTO jobs (id, state, created, spec) VALUES (?, 'queued', ?, ?)",
-                    (job_id, time.time(), json.dumps(spec)),
+                    "INSERT INTO jobs (id, state, created, spec, owner, idem) "
+                    "VALUES (?, 'queued', ?, ?, ?, ?)",
+                    (job_id, time.time(), json.dumps(spec), owner, idem),
                 )
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
-        return True
+        return "queued"
 
     def claim(self) -> JobRecord | None:
         """Move the oldest queued job to ``running`` (attempts + 1) and return it."""
@@ -256,13 +324,33 @@ class JobStore:
             (int(failure), job_id, attempt),
         )
 
-    def recover(self) -> int:
-        """At start: every job left ``running`` by a previous server is queued again."""
+    def recover(self, *, max_retries: int) -> tuple[int, int]:
+        """At start: the jobs a previous server left ``running`` (it died while they ran).
+
+        Each counts as an attempt that died (``failures + 1``): one with
+        ``failures`` already at ``max_retries`` fails with code
+        ``worker_died``, the others are queued again. Returns (queued, failed).
+        """
+        now = time.time()
         with self._lock:
-            return self._db.execute(
-                "UPDATE jobs SET state = 'queued', started = NULL, stage = NULL, fraction = 0 "
-                "WHERE state = 'running'"
-            ).rowcount
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                failed = self._db.execute(
+                    "UPDATE jobs SET state = 'failed', finished = ?, failures = failures + 1, "
+                    "error_code = 'worker_died', error_message = 'the server stopped while the "
+                    "job ran, on ' || (failures + 1) || ' attempts' "
+                    "WHERE state = 'running' AND failures >= ?",
+                    (now, max_retries),
+                ).rowcount
+                queued = self._db.execute(
+                    "UPDATE jobs SET state = 'queued', started = NULL, stage = NULL, fraction = 0, "
+                    "failures = failures + 1 WHERE state = 'running'"
+                ).rowcount
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        return queued, failed
 
     def cancel(self, job_id: str) -> bool:
         """Cancel a queued or running job; False if it was not unfinished."""

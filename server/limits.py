@@ -1,9 +1,11 @@
 """Request limits: the upload size (counted while the body streams) and image sizes.
 
-Image sizes: ``.npy`` headers are checked here; every other format is
-checked by ingestion's isolated decoder, from its header, against the same
-``max_pixels`` (:func:`decode_limits`). Both are answered ``413`` with code
-``too_many_pixels``.
+Image sizes: ``.npy`` headers, and the header of every member of an
+``.npz`` (capture, ground truth or anything else in it), are checked here,
+in the server process, before any array is read; every format is checked
+again by ingestion's isolated decoder, from its header, against the same
+``max_pixels`` (:func:`decode_limits`), and ``.npz`` archives are inflated
+only there. Both are answered ``413`` with code ``too_many_pixels``.
 
 Neither Starlette nor uvicorn limits the size of a request body, so
 :class:`BodyLimitMiddleware` counts the bytes of ``POST`` bodies as they
@@ -15,11 +17,14 @@ and answered ``413``.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 from periscope.engine.capture.isolate import DecodeLimits
+from periscope.engine.capture.npy import array_pixels, npz_headers
+from periscope.engine.errors import InputError, LimitError
 from periscope.server.errors import ApiError, error_response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -88,6 +93,26 @@ def _content_length(scope: Scope) -> int | None:
     return None
 
 
+def data_usage(folder: Path) -> int:
+    """Bytes of the files under ``folder`` (what ``max_data_bytes`` counts)."""
+    total = 0
+    stack = [folder]
+    while stack:
+        try:
+            entries = list(os.scandir(stack.pop()))
+        except OSError:
+            continue
+        for entry in entries:
+            try:
+                if entry.is_dir(follow_symlinks=False):
+                    stack.append(Path(entry.path))
+                elif entry.is_file(follow_symlinks=False):
+                    total += entry.stat(follow_symlinks=False).st_size
+            except OSError:
+                continue
+    return total
+
+
 def check_frames(count: int, *, max_frames: int) -> None:
     """Refuse a capture of more than ``max_frames`` files (``413``)."""
     if count > max_frames:
@@ -105,26 +130,37 @@ def decode_limits(max_pixels: int) -> DecodeLimits:
 
 
 def check_pixels(paths: Sequence[Path], names: Sequence[str], *, max_pixels: int) -> None:
-    """Refuse capture files whose image is larger than ``max_pixels`` (``413``).
+    """Refuse capture files whose arrays are larger than ``max_pixels`` (``413``).
 
-    Only headers are read. ``.npy`` headers are checked here; the formats
-    ingestion decodes in its isolated process (camera raw, TIFF, PNG, MAT)
-    are checked there, from their headers, against the same limit passed
-    as :func:`decode_limits` (a :class:`~periscope.engine.errors.LimitError`,
-    which the service also answers ``413``).
+    Only headers are read: a ``.npy`` file's, and for an ``.npz`` the zip
+    directory and the ``.npy`` header of every member (a few kilobytes of
+    each inflated, never a whole member), ground truth included. The
+    formats ingestion decodes in its isolated process (camera raw, TIFF,
+    PNG, MAT) are checked there, from their headers, against the same
+    limit passed as :func:`decode_limits` (a
+    :class:`~periscope.engine.errors.LimitError`, which the service also
+    answers ``413``).
     """
     for path, name in zip(paths, names, strict=True):
+        if path.suffix == ".npz":
+            try:
+                npz_headers(path, name=name, max_pixels=max_pixels)
+            except LimitError as exc:
+                raise ApiError(413, "too_many_pixels", str(exc)) from None
+            except InputError:
+                continue  # ingestion names the problem
+            continue
         if path.suffix != ".npy":
             continue
         shape = _npy_shape(path)
         if shape is None or len(shape) < 2:
             continue
-        pixels = int(shape[0]) * int(shape[1])
-        if pixels > max_pixels:
+        if array_pixels(shape) > max_pixels:
             raise ApiError(
                 413,
                 "too_many_pixels",
-                f"{name}: {shape[0]}x{shape[1]} pixels, more than the limit of {max_pixels}",
+                f"{name}: {'x'.join(map(str, shape))} array, more than the limit of "
+                f"{max_pixels} pixels",
             )
 
 

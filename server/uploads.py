@@ -22,13 +22,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import tomllib
+from collections.abc import Callable
 from pathlib import Path, PurePosixPath
 from typing import Any
 
 from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError, SetupError
-from periscope.engine.model.setup import Setup, list_presets, load_setup, parse_setup
+from periscope.engine.model.geometry import MeshLimits
+from periscope.engine.model.setup import Setup, list_presets, load_setup, parse_setup, parse_toml
 from periscope.engine.pipeline import JobOptions
 
 _SUFFIX = re.compile(r"\.[A-Za-z0-9]{1,5}")
@@ -147,13 +148,18 @@ def rewrite_meshes(data: dict[str, Any], meshes: dict[str, str], *, origin: str)
         table["mesh"] = meshes[key]
 
 
-def load_job_setup(spec: dict[str, Any], inputs: Path) -> Setup:
+def load_job_setup(
+    spec: dict[str, Any], inputs: Path, *, mesh_limits: MeshLimits | None = None
+) -> Setup:
     """The job's setup: a preset, or the stored TOML with its meshes from ``inputs``.
 
     Raises
     ------
+    LimitError
+        A mesh over ``mesh_limits``.
     SetupError
-        One line naming the problem.
+        One line naming the problem (anything a crafted file provokes
+        included: invalid or too deeply nested TOML, odd structures).
     """
     setup_spec = spec["setup"]
     if "preset" in setup_spec:
@@ -163,12 +169,14 @@ def load_job_setup(spec: dict[str, Any], inputs: Path) -> Setup:
         text = (inputs / setup_spec["file"]).read_text(encoding="utf-8")
     except UnicodeDecodeError:
         raise SetupError(f"{origin}: not UTF-8 text") from None
+    data = parse_toml(text, origin)
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SetupError(f"{origin}: invalid TOML ({exc})") from None
-    rewrite_meshes(data, setup_spec.get("meshes", {}), origin=origin)
-    return parse_setup(data, origin=origin, base_dir=inputs)
+        rewrite_meshes(data, setup_spec.get("meshes", {}), origin=origin)
+    except SetupError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - whatever a crafted file provokes is its fault
+        raise SetupError(f"{origin}: cannot be read as a setup ({type(exc).__name__})") from None
+    return parse_setup(data, origin=origin, base_dir=inputs, mesh_limits=mesh_limits)
 
 
 # ----------------------------------------------------------------- captures
@@ -185,14 +193,29 @@ def flat_field_paths(spec: dict[str, Any], inputs: Path) -> list[str | Path]:
 
 
 def load_job_measurement(
-    spec: dict[str, Any], inputs: Path, setup: Setup, *, limits: Any = None
+    spec: dict[str, Any],
+    inputs: Path,
+    setup: Setup,
+    *,
+    limits: Any = None,
+    stop: Callable[[], str | None] | None = None,
 ) -> Measurement:
     """The job's capture, divided by its flat field when it has one; InputError on bad files."""
     from periscope.engine.capture.flatfield import load_flat_corrected
 
     return load_flat_corrected(
-        capture_paths(spec, inputs), flat_field_paths(spec, inputs), setup, limits=limits
+        capture_paths(spec, inputs), flat_field_paths(spec, inputs), setup, limits=limits, stop=stop
     )
+
+
+def _stored_names(spec: dict[str, Any]) -> dict[str, str]:
+    """Stored file name → the client's name, for every upload of the spec."""
+    names = {c["file"]: c["name"] for c in [*spec["captures"], *spec.get("flat_field", [])]}
+    setup = spec.get("setup", {})
+    names.update({stored: given for given, stored in setup.get("meshes", {}).items()})
+    if "file" in setup:
+        names[setup["file"]] = setup.get("name", setup["file"])
+    return names
 
 
 def user_names(text: str, spec: dict[str, Any]) -> str:
@@ -201,12 +224,25 @@ def user_names(text: str, spec: dict[str, Any]) -> str:
     One pass, longest stored name first, so that ``capture-1`` never eats the
     start of ``capture-10`` and a client's name is never replaced again.
     """
-    names = {c["file"]: c["name"] for c in [*spec["captures"], *spec.get("flat_field", [])]}
+    names = _stored_names(spec)
     if not names:
         return text
     stored = sorted(names, key=len, reverse=True)
-    pattern = re.compile("|".join(re.escape(f) for f in stored))
+    pattern = re.compile(r"(?<![\w-])(?:" + "|".join(re.escape(f) for f in stored) + r")(?![\w-])")
     return pattern.sub(lambda m: names[m.group(0)], text)
+
+
+#: The folders of an absolute path (what is dropped from messages).
+_FOLDERS = re.compile(r"(?<![\w.~-])/(?:[^\s/'\"]+/)+")
+
+
+def public_text(text: str, spec: dict[str, Any]) -> str:
+    """A message fit for the client: no server paths, the uploads by the client's names.
+
+    Every absolute path is cut to its last component, then stored names are
+    replaced by the client's (:func:`user_names`).
+    """
+    return user_names(_FOLDERS.sub("", text), spec)
 
 
 def _renamed(value: Any, spec: dict[str, Any]) -> Any:

@@ -100,6 +100,7 @@ def main(conn: Connection, parent_pid: int, device: str | None) -> None:
 def run_task(task: dict[str, Any], conn: Connection) -> tuple:
     """Run one job attempt; returns the final message for the server."""
     from periscope.engine.errors import InputError
+    from periscope.engine.model.geometry import MeshLimits
     from periscope.engine.pipeline import run_job
     from periscope.engine.report import write_measurement_png, write_result
     from periscope.server.limits import decode_limits
@@ -107,7 +108,7 @@ def run_task(task: dict[str, Any], conn: Connection) -> tuple:
         job_options,
         load_job_measurement,
         load_job_setup,
-        user_names,
+        public_text,
         with_user_names,
     )
 
@@ -126,7 +127,11 @@ def run_task(task: dict[str, Any], conn: Connection) -> tuple:
 
     try:
         inputs = job_dir / "inputs"
-        setup = load_job_setup(spec, inputs)
+        meshes = MeshLimits(
+            max_bytes=task.get("max_mesh_bytes", MeshLimits.max_bytes),
+            max_triangles=task.get("max_triangles", MeshLimits.max_triangles),
+        )
+        setup = load_job_setup(spec, inputs, mesh_limits=meshes)
         progress("ingest", 0.0)
         limits = decode_limits(task["max_pixels"])
         captured = load_job_measurement(spec, inputs, setup, limits=limits)
@@ -136,11 +141,14 @@ def run_task(task: dict[str, Any], conn: Connection) -> tuple:
         write_measurement_png(measurement, work / "measurement.png")
     except InputError as exc:
         shutil.rmtree(work, ignore_errors=True)
-        return ("error", job_id, attempt, "invalid_input", user_names(str(exc), spec))
-    except Exception as exc:
+        return ("error", job_id, attempt, "invalid_input", public_text(str(exc), spec))
+    except Exception:
+        # the details (paths, the exception's text) are for the server's log only
+        print(f"periscope worker: job {job_id} attempt {attempt} failed:", file=sys.stderr)
         traceback.print_exc(file=sys.stderr)
         shutil.rmtree(work, ignore_errors=True)
-        return ("error", job_id, attempt, "internal_error", f"{type(exc).__name__}: {exc}")
+        message = "internal error while running the job (the server's log has the details)"
+        return ("error", job_id, attempt, "internal_error", message)
     brief = {
         k: summary[k] for k in ("occluder_position", "occluder_localized", "lambda", "timings")
     }

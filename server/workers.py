@@ -11,7 +11,15 @@ watches for the three ways an attempt ends early —
   the job fails with code ``timeout``;
 * the job is cancelled: its worker is killed and replaced.
 
-It also deletes finished jobs older than ``retention`` with their folders.
+A job whose results cannot be published (moving its files, or recording the
+move, raises) is failed with code ``internal_error``, and any job left
+``running`` with no worker attempting it is failed the same way: every
+attempt ends. Once a job is final its ``inputs`` folder is deleted (its
+result files stay until the retention time).
+
+It also deletes finished jobs older than ``retention`` with their folders,
+and folders with no job record, unless a submission is being validated in
+them (:class:`Validating`).
 """
 
 from __future__ import annotations
@@ -40,6 +48,33 @@ TICK = 0.1
 RESTART_BACKOFF = 2.0
 
 
+class Validating:
+    """The job ids whose submission is being validated now (their folders are not orphans).
+
+    An id is added before its folder is made and removed after its record is
+    inserted (or its folder deleted), so the janitor, which looks here before
+    it looks for the record, never deletes a folder that is in use.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._ids: set[str] = set()
+
+    def add(self, job_id: str) -> None:
+        """Mark ``job_id``'s folder as in use."""
+        with self._lock:
+            self._ids.add(job_id)
+
+    def discard(self, job_id: str) -> None:
+        """Unmark it."""
+        with self._lock:
+            self._ids.discard(job_id)
+
+    def __contains__(self, job_id: object) -> bool:
+        with self._lock:
+            return job_id in self._ids
+
+
 @dataclass
 class _Worker:
     process: BaseProcess
@@ -54,9 +89,12 @@ class _Worker:
 class WorkerPool:
     """``config.workers`` worker processes fed from ``store``."""
 
-    def __init__(self, config: ServiceConfig, store: JobStore) -> None:
+    def __init__(
+        self, config: ServiceConfig, store: JobStore, validating: Validating | None = None
+    ) -> None:
         self.config = config
         self.store = store
+        self.validating = validating if validating is not None else Validating()
         self._ctx = multiprocessing.get_context("spawn")
         self._workers: list[_Worker] = []
         self._lock = threading.Lock()
@@ -147,6 +185,7 @@ class WorkerPool:
         self._handle_cancels()
         self._enforce_timeouts()
         self._replace_dead()
+        self._fail_unattended()
         self._dispatch()
         self._janitor()
         with self._lock:
@@ -191,13 +230,45 @@ class WorkerPool:
         elif kind == "done":
             _, job_id, attempt, summary = message
             worker.job = None
-            self._publish(job_id, attempt)
-            if not self.store.finish(job_id, attempt, "succeeded", summary=summary):
-                shutil.rmtree(self._job_dir(job_id) / "out", ignore_errors=True)
+            try:
+                self._publish(job_id, attempt)
+                if not self.store.finish(job_id, attempt, "succeeded", summary=summary):
+                    shutil.rmtree(self._job_dir(job_id) / "out", ignore_errors=True)
+            except Exception:
+                log.exception("job %s: could not publish its results", job_id)
+                self._fail_attempt(job_id, attempt, "could not store the job's results")
+            self._drop_inputs(job_id)
         elif kind == "error":
             _, job_id, attempt, code, text = message
             worker.job = None
-            self.store.finish(job_id, attempt, "failed", error_code=code, error_message=text)
+            self._fail_attempt(job_id, attempt, text, code=code)
+            self._drop_inputs(job_id)
+
+    def _fail_attempt(
+        self, job_id: str, attempt: int, message: str, *, code: str = "internal_error"
+    ) -> None:
+        """Fail a running attempt; an error here is left to :meth:`_fail_unattended`."""
+        try:
+            self.store.finish(job_id, attempt, "failed", error_code=code, error_message=message)
+            shutil.rmtree(self._job_dir(job_id) / f"attempt-{attempt}", ignore_errors=True)
+        except Exception:
+            log.exception("job %s: could not record its failure", job_id)
+
+    def _fail_unattended(self) -> None:
+        """Fail every ``running`` job no worker is attempting (its end was lost)."""
+        held = {w.job for w in self._workers if w.job is not None}
+        for record in self.store.running():
+            if (record.id, record.attempts) in held:
+                continue
+            log.error("job %s: running with no worker; failing it", record.id)
+            self._fail_attempt(record.id, record.attempts, "the job's attempt ended unrecorded")
+            self._drop_inputs(record.id)
+
+    def _drop_inputs(self, job_id: str) -> None:
+        """Delete a final job's uploads (its results stay)."""
+        record = self.store.get(job_id)
+        if record is None or record.final:
+            shutil.rmtree(self._job_dir(job_id) / "inputs", ignore_errors=True)
 
     def _job_dir(self, job_id: str) -> Path:
         return self.config.jobs_dir / job_id
@@ -222,6 +293,8 @@ class WorkerPool:
             if w.job is not None and w.job[0] in cancels:
                 w.job = None
                 self._kill(w)
+        for job_id in cancels:
+            self._drop_inputs(job_id)
 
     def _enforce_timeouts(self) -> None:
         now = time.monotonic()
@@ -239,6 +312,7 @@ class WorkerPool:
                 error_message=f"the job ran past the time limit of {self.config.job_timeout:g} s",
             )
             shutil.rmtree(self._job_dir(job_id) / f"attempt-{attempt}", ignore_errors=True)
+            self._drop_inputs(job_id)
 
     def _replace_dead(self) -> None:
         now = time.monotonic()
@@ -278,6 +352,7 @@ class WorkerPool:
                 error_message=f"the worker process died (exit code {exit_code}) on "
                 f"{record.failures + 1} attempts",
             )
+            self._drop_inputs(job_id)
 
     def _dispatch(self) -> None:
         for w in list(self._workers):
@@ -292,6 +367,8 @@ class WorkerPool:
                 "spec": record.spec,
                 "dir": str(self._job_dir(record.id)),
                 "max_pixels": self.config.max_pixels,
+                "max_mesh_bytes": self.config.max_mesh_bytes,
+                "max_triangles": self.config.max_triangles,
             }
             try:
                 w.conn.send(task)
@@ -309,17 +386,22 @@ class WorkerPool:
         for job_id in self.store.expired(time.time() - self.config.retention):
             shutil.rmtree(self._job_dir(job_id), ignore_errors=True)
             self.store.delete(job_id)
-        remove_orphans(self.config.jobs_dir, self.store, older_than=300.0)
+        remove_orphans(self.config.jobs_dir, self.store, self.validating)
+        for job_id in self.store.final_ids():
+            if (self._job_dir(job_id) / "inputs").exists():
+                self._drop_inputs(job_id)
 
 
-def remove_orphans(jobs_dir: Path, store: JobStore, *, older_than: float) -> None:
-    """Delete job folders that have no record (a submission cut short, a deleted job)."""
+def remove_orphans(jobs_dir: Path, store: JobStore, validating: Validating) -> None:
+    """Delete job folders that have no record (a submission cut short, a deleted job).
+
+    A folder whose submission is being validated is in ``validating`` (looked
+    at first: an id leaves it only after its record exists), whatever its age.
+    """
     if not jobs_dir.is_dir():
         return
-    cutoff = time.time() - older_than
     for folder in jobs_dir.iterdir():
-        try:
-            if folder.stat().st_mtime < cutoff and store.get(folder.name) is None:
-                shutil.rmtree(folder, ignore_errors=True)
-        except OSError:
+        if folder.name in validating:
             continue
+        if store.get(folder.name) is None:
+            shutil.rmtree(folder, ignore_errors=True)

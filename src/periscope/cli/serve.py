@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -33,6 +34,32 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-queued", type=int, metavar="N", help="most queued or running jobs")
     p.add_argument("--job-timeout", type=float, metavar="S", help="seconds a job may run")
     p.add_argument("--retention", type=float, metavar="S", help="seconds finished jobs are kept")
+    p.add_argument("--max-mesh-bytes", type=int, metavar="B", help="largest mesh file (50 MB)")
+    p.add_argument("--max-triangles", type=int, metavar="N", help="most triangles per mesh (10^6)")
+    p.add_argument(
+        "--max-validations", type=int, metavar="N", help="submissions validated at once (2)"
+    )
+    p.add_argument(
+        "--validation-timeout",
+        type=float,
+        metavar="S",
+        help="seconds the validation of one submission may take (300)",
+    )
+    p.add_argument(
+        "--max-data-bytes", type=int, metavar="B", help="most bytes in the data folder (10 GiB)"
+    )
+    p.add_argument(
+        "--allowed-hosts",
+        metavar="NAMES",
+        help="accepted Host names, comma-separated ('*' any; default: loopback names and --host)",
+    )
+    p.add_argument(
+        "--insecure-no-keys",
+        action="store_true",
+        default=None,
+        help="allow listening beyond loopback without API keys (anyone who can reach it "
+        "can submit, see and delete jobs)",
+    )
     p.add_argument(
         "--api-key-file",
         type=Path,
@@ -47,11 +74,24 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from periscope.engine.errors import InputError
     from periscope.server.app import create_app
     from periscope.server.config import is_loopback, load_config
 
+    allowed = (
+        tuple(h for h in (p.strip() for p in args.allowed_hosts.split(",")) if h)
+        if args.allowed_hosts
+        else None
+    )
     config = load_config(
         api_key_file=args.api_key_file,
+        max_mesh_bytes=args.max_mesh_bytes,
+        max_triangles=args.max_triangles,
+        max_validations=args.max_validations,
+        validation_timeout=args.validation_timeout,
+        max_data_bytes=args.max_data_bytes,
+        allowed_hosts=allowed,
+        insecure_no_keys=args.insecure_no_keys,
         data_dir=args.data_dir,
         workers=args.workers,
         max_upload_bytes=args.max_upload_bytes,
@@ -62,13 +102,19 @@ def run(args: argparse.Namespace) -> int:
         retention=args.retention,
         device=args.device,
     )
-    host = args.host or ("0.0.0.0" if config.api_keys else "127.0.0.1")
-    if not config.api_keys and not is_loopback(host):
+    host = args.host or ("0.0.0.0" if config.all_keys else "127.0.0.1")
+    if not config.all_keys and not is_loopback(host):
+        if not config.insecure_no_keys:
+            raise InputError(
+                f"refusing to listen on {host} without API keys: set PERISCOPE_API_KEYS or "
+                "--api-key-file, or pass --insecure-no-keys to allow anyone who can reach it"
+            )
         print(
-            f"periscope serve: warning: listening on {host} without API keys; "
-            "anyone who can reach it can submit jobs",
+            f"periscope serve: warning: listening on {host} without API keys "
+            "(--insecure-no-keys); anyone who can reach it can submit, see and delete jobs",
             file=sys.stderr,
         )
+    config = dataclasses.replace(config, host=host)
     print(
         f"periscope serve: http://{host}:{args.port}/ (API /v1, docs /docs), "
         f"{config.workers} worker(s), data in {config.data_dir}",
