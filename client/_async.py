@@ -15,17 +15,20 @@ from typing import Any
 import httpx
 from periscope.client._http import (
     RESULT_FILES,
+    SUBMIT_TIMEOUT,
     FileLike,
     ProgressArg,
     RetryPolicy,
     connection_error,
     final_outcome,
     headers,
+    is_idempotent,
     progress_callback,
     raise_for_error,
     result_kwargs,
     should_retry,
     submit_form,
+    submit_options,
     wait_timeout,
 )
 from periscope.client._models import JobStatus, Result
@@ -40,11 +43,14 @@ class AsyncClient:
         api_key: str | None = None,
         *,
         timeout: float = 60.0,
+        submit_timeout: float = SUBMIT_TIMEOUT,
         retry: RetryPolicy | None = None,
         transport: httpx.AsyncBaseTransport | None = None,
     ) -> None:
         self.base_url = base_url.rstrip("/")
         self.retry = retry or RetryPolicy()
+        self.timeout = timeout
+        self.submit_timeout = submit_timeout
         self._http = httpx.AsyncClient(
             base_url=self.base_url, headers=headers(api_key), timeout=timeout, transport=transport
         )
@@ -60,13 +66,18 @@ class AsyncClient:
         await self._http.aclose()
 
     async def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
-        """One API call with retries; raises the typed error of an error answer."""
+        """One API call with retries; raises the typed error of an error answer.
+
+        A request with an ``Idempotency-Key`` header is retried after a
+        timeout or a broken connection too (the server deduplicates it).
+        """
+        idempotent = is_idempotent(kwargs)
         for attempt in range(self.retry.retries + 1):
             last = attempt >= self.retry.retries
             try:
                 response = await self._http.request(method, path, **kwargs)
             except httpx.TransportError as exc:
-                if last or not should_retry(None, exc):
+                if last or not should_retry(None, exc, idempotent=idempotent):
                     raise connection_error(self.base_url, exc) from None
                 await asyncio.sleep(self.retry.delay(attempt))
                 continue
@@ -87,6 +98,7 @@ class AsyncClient:
         flat_field: Sequence[FileLike] | FileLike | None = None,
     ) -> AsyncJob:
         """Submit a job (see :meth:`periscope.client.Client.submit`)."""
+        options = submit_options(self.timeout, self.submit_timeout)
         data, files = submit_form(
             captures,
             setup,
@@ -96,7 +108,7 @@ class AsyncClient:
             meshes=meshes,
             flat_field=flat_field,
         )
-        response = await self.request("POST", "/v1/jobs", data=data, files=files)
+        response = await self.request("POST", "/v1/jobs", data=data, files=files, **options)
         return AsyncJob(self, response.json()["id"])
 
     def job(self, job_id: str) -> AsyncJob:

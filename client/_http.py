@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,11 @@ ProgressArg = bool | Callable[[JobStatus], None] | None
 
 RETRY_STATUSES = frozenset({429, 503})
 _TRANSIENT = (httpx.ConnectError, httpx.ConnectTimeout)  # the request never left
+#: Failures after the request may have reached the server: retried only for
+#: requests the server deduplicates (``Idempotency-Key``).
+_MAYBE_SENT = (httpx.ReadTimeout, httpx.WriteTimeout, httpx.ReadError, httpx.RemoteProtocolError)
+#: Seconds a submission's answer may take: the server validates every file first.
+SUBMIT_TIMEOUT = 600.0
 
 
 @dataclass(frozen=True)
@@ -50,11 +56,32 @@ def headers(api_key: str | None) -> dict[str, str]:
     return {"Authorization": f"Bearer {api_key}"} if api_key else {}
 
 
-def should_retry(response: httpx.Response | None, exc: Exception | None) -> bool:
-    """Whether an outcome is transient (worth another try)."""
+def should_retry(
+    response: httpx.Response | None, exc: Exception | None, *, idempotent: bool = False
+) -> bool:
+    """Whether an outcome is transient (worth another try).
+
+    A request that carries an ``Idempotency-Key`` (``idempotent``) is also
+    retried after a timeout or a broken connection once it was sent: the
+    server answers a repeat with the job the first one made.
+    """
     if exc is not None:
-        return isinstance(exc, _TRANSIENT)
+        return isinstance(exc, _TRANSIENT) or (idempotent and isinstance(exc, _MAYBE_SENT))
     return response is not None and response.status_code in RETRY_STATUSES
+
+
+def is_idempotent(kwargs: dict[str, Any]) -> bool:
+    """Whether a request's keyword arguments carry an ``Idempotency-Key``."""
+    return any(k.lower() == "idempotency-key" for k in (kwargs.get("headers") or {}))
+
+
+def submit_options(timeout: float, submit_timeout: float) -> dict[str, Any]:
+    """``headers`` and ``timeout`` of one submission: a fresh ``Idempotency-Key``
+    (the same on every retry of it) and ``submit_timeout`` to read the answer."""
+    return {
+        "headers": {"Idempotency-Key": uuid.uuid4().hex},
+        "timeout": httpx.Timeout(timeout, read=max(timeout, submit_timeout)),
+    }
 
 
 def raise_for_error(response: httpx.Response) -> httpx.Response:

@@ -10,17 +10,20 @@ from typing import Any
 import httpx
 from periscope.client._http import (
     RESULT_FILES,
+    SUBMIT_TIMEOUT,
     FileLike,
     ProgressArg,
     RetryPolicy,
     connection_error,
     final_outcome,
     headers,
+    is_idempotent,
     progress_callback,
     raise_for_error,
     result_kwargs,
     should_retry,
     submit_form,
+    submit_options,
     wait_timeout,
 )
 from periscope.client._models import JobStatus, Result
@@ -37,8 +40,13 @@ class Client:
         Sent as ``Authorization: Bearer``.
     timeout : float
         Seconds for each HTTP request (not for a job; see :meth:`Job.wait`).
+    submit_timeout : float
+        Seconds to wait for the answer to a submission (the server validates
+        every file before it answers); default 600.
     retry : RetryPolicy, optional
-        Retries of connection failures, ``429`` and ``503``.
+        Retries of connection failures, ``429`` and ``503``; a submission
+        (sent with an ``Idempotency-Key``) also after a timeout or a broken
+        connection.
     transport : httpx.BaseTransport, optional
         For tests or custom networking.
     """
@@ -49,11 +57,14 @@ class Client:
         api_key: str | None = None,
         *,
         timeout: float = 60.0,
+        submit_timeout: float = SUBMIT_TIMEOUT,
         retry: RetryPolicy | None = None,
         transport: httpx.BaseTransport | None = None,
     ) -> None:
         self.base_url = base_url.rstrip("/")
         self.retry = retry or RetryPolicy()
+        self.timeout = timeout
+        self.submit_timeout = submit_timeout
         self._http = httpx.Client(
             base_url=self.base_url, headers=headers(api_key), timeout=timeout, transport=transport
         )
@@ -69,14 +80,20 @@ class Client:
         self._http.close()
 
     def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
-        """One API call with retries; raises the typed error of an error answer."""
+        """One API call with retries; raises the typed error of an error answer.
+
+        A request with an ``Idempotency-Key`` header is retried after a
+        timeout or a broken connection too (the server deduplicates it).
+        """
+        idempotent = is_idempotent(kwargs)
         attempt = 0
         while True:
             response: httpx.Response | None = None
             try:
                 response = self._http.request(method, path, **kwargs)
             except httpx.TransportError as exc:
-                if not should_retry(None, exc) or attempt >= self.retry.retries:
+                retry = should_retry(None, exc, idempotent=idempotent)
+                if not retry or attempt >= self.retry.retries:
                     raise connection_error(self.base_url, exc) from None
             else:
                 if not should_retry(response, None) or attempt >= self.retry.retries:
@@ -98,6 +115,9 @@ class Client:
     ) -> Job:
         """Submit a job: capture file(s), and a setup TOML file or a preset name.
 
+        The request carries a fresh ``Idempotency-Key`` (the same on its
+        retries), so a retry after a lost answer returns the same job.
+
         Parameters
         ----------
         captures : path, (name, bytes), or a sequence of them
@@ -116,6 +136,7 @@ class Client:
             Capture(s) of the bare, evenly lit wall from the same camera
             position; the capture is divided by it (wall albedo, vignetting).
         """
+        options = submit_options(self.timeout, self.submit_timeout)
         data, files = submit_form(
             captures,
             setup,
@@ -125,7 +146,7 @@ class Client:
             meshes=meshes,
             flat_field=flat_field,
         )
-        body = self.request("POST", "/v1/jobs", data=data, files=files).json()
+        body = self.request("POST", "/v1/jobs", data=data, files=files, **options).json()
         return Job(self, body["id"])
 
     def job(self, job_id: str) -> Job:
