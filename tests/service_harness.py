@@ -338,12 +338,15 @@ def wait_idle(http: httpx.Client, *, timeout: float = 120.0) -> None:
     raise AssertionError("jobs still unfinished")
 
 
-#: Limits of the shared server (small, so the limit tests stay small).
+#: Limits of the shared server (small, so the limit tests stay small; as many
+#: validation slots as queue places, so that eight submissions at once all
+#: reach the queue).
 SHARED_LIMITS = {
     "max_upload_bytes": 8 * 1024 * 1024,
     "max_pixels": 500_000,
     "max_frames": 4,
     "max_queued": 8,
+    "max_validations": 8,
 }
 
 

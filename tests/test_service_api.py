@@ -94,6 +94,11 @@ def test_dng_burst_localizes_like_periscope_run(shared_server: Server, raw_files
         assert r.status_code == 202, r.text
         job = r.json()
         assert job["captures"] == ["frame0.dng", "frame1.dng", "frame2.dng"]
+        # stored under safe names that keep the suffix ingestion goes by
+        # (looked at at once: a final job's uploads are deleted)
+        inputs = shared_server.data_dir / "jobs" / job["id"] / "inputs"
+        stored = sorted(p.name for p in inputs.iterdir())
+        assert stored == ["capture-0.dng", "capture-1.dng", "capture-2.dng", "setup.toml"]
         body = wait_final(http, job["id"])
         assert body["state"] == "succeeded", body
         assert "localize" in body["timings"]["stages"]
@@ -108,10 +113,7 @@ def test_dng_burst_localizes_like_periscope_run(shared_server: Server, raw_files
     assert cap["black_level"]["R"] == 512 and cap["white_level"]["R"] == 16383
     assert cap["region"] == {"kind": "crop", "crop": list(map(float, raw_files.crop))}
     assert [f["file"] for f in cap["frames"]] == ["frame0.dng", "frame1.dng", "frame2.dng"]
-    # stored under safe names that keep the suffix ingestion goes by
-    inputs = shared_server.data_dir / "jobs" / job["id"] / "inputs"
-    stored = sorted(p.name for p in inputs.iterdir())
-    assert stored == ["capture-0.dng", "capture-1.dng", "capture-2.dng", "setup.toml"]
+    assert not inputs.exists() and (inputs.parent / "out" / "result.json").is_file()
 
 
 def test_known_occluder_like_periscope_reconstruct(
@@ -450,13 +452,13 @@ def test_raw_names_never_become_paths(
         assert r.status_code == 202, r.text
         job = r.json()
         assert job["captures"] == ["a.DNG", "b.Dng", "d.dng"]
+        inputs = shared_server.data_dir / "jobs" / job["id"] / "inputs"
+        stored = sorted(p.name for p in inputs.iterdir())  # before the job is final
+        assert stored == ["capture-0.dng", "capture-1.dng", "capture-2.dng", "setup.toml"]
         assert wait_final(http, job["id"])["state"] == "succeeded"
         result = http.get(f"/v1/jobs/{job['id']}/result").json()
     assert result["measurement"]["sources"] == ["a.DNG", "b.Dng", "d.dng"]
     assert not list(tmp_path.iterdir())
-    inputs = shared_server.data_dir / "jobs" / job["id"] / "inputs"
-    stored = sorted(p.name for p in inputs.iterdir())
-    assert stored == ["capture-0.dng", "capture-1.dng", "capture-2.dng", "setup.toml"]
 
 
 def test_other_bad_requests_are_4xx(shared_server: Server, job_files: JobFiles) -> None:
@@ -525,10 +527,11 @@ def test_uploaded_names_never_become_paths(
         assert r.status_code == 202, r.text
         job = r.json()
         assert job["captures"] == ["escaped.npy"] and job["setup"] == "setup.toml"
+        inputs = shared_server.data_dir / "jobs" / job["id"] / "inputs"
+        stored = sorted(p.name for p in inputs.iterdir())  # before the job is final
+        assert stored == ["capture-0.npy", "setup.toml"]
         assert wait_final(http, job["id"])["state"] == "succeeded"
     assert not (tmp_path / "escaped.npy").exists()
-    inputs = shared_server.data_dir / "jobs" / job["id"] / "inputs"
-    assert sorted(p.name for p in inputs.iterdir()) == ["capture-0.npy", "setup.toml"]
 
 
 def test_health_ready_docs_and_presets(shared_server: Server) -> None:
