@@ -52,12 +52,14 @@ class BodyLimitMiddleware:
             await self._refuse(scope, receive, send, drain=declared <= self.limit + DRAIN_BYTES)
             return
         seen = 0
+        more = True  # whether the body goes on after what was received
 
         async def counting_receive() -> Message:
-            nonlocal seen
+            nonlocal seen, more
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
+                more = bool(message.get("more_body", False))
                 if seen > self.limit:
                     raise _BodyTooLarge
             return message
@@ -65,7 +67,9 @@ class BodyLimitMiddleware:
         try:
             await self.app(scope, counting_receive, send)
         except _BodyTooLarge:
-            await self._refuse(scope, receive, send, drain=True)
+            # drain only what is still to come: once the last part has been
+            # received, another receive() would wait for the client to leave
+            await self._refuse(scope, receive, send, drain=more)
 
     async def _refuse(self, scope: Scope, receive: Receive, send: Send, *, drain: bool) -> None:
         if drain:

@@ -362,7 +362,7 @@ def test_a_job_that_kills_its_server_twice_fails_with_worker_died(
                 timeout=90,
             )
         server.kill9()
-        server.start()
+        server.start(ready=False)  # its worker is busy at once with the job run again
     with server.client() as http:
         body = wait_final(http, job_id, timeout=30)
     assert body["state"] == "failed" and body["attempts"] == 2, body
@@ -435,20 +435,23 @@ def test_host_and_origin_checks_and_cors_on_413(server_factory, job_files: JobFi
         r = http.delete(f"/v1/jobs/{job_id}", headers={"Origin": "http://evil.test"})
         assert r.status_code == 403 and r.json()["code"] == "forbidden_origin"
         assert http.get(f"/v1/jobs/{job_id}", headers={"Origin": "http://evil.test"}).is_success
-        big = b"x" * 400_000
-        declared = http.post(
-            "/v1/jobs", content=big, headers={"Origin": page, "Content-Type": "multipart/form-data"}
+        boundary = "periscopeboundary"
+        big = (
+            (
+                f'--{boundary}\r\nContent-Disposition: form-data; name="captures"; '
+                'filename="a.npy"\r\nContent-Type: application/octet-stream\r\n\r\n'
+            ).encode()
+            + b"\0" * 400_000
+            + f"\r\n--{boundary}--\r\n".encode()
         )
+        headers = {"Origin": page, "Content-Type": f"multipart/form-data; boundary={boundary}"}
+        declared = http.post("/v1/jobs", content=big, headers=headers)
 
         def chunks():
-            for _ in range(8):
-                yield b"y" * 50_000
+            for i in range(0, len(big), 64 * 1024):
+                yield big[i : i + 64 * 1024]
 
-        streamed = http.post(
-            "/v1/jobs",
-            content=chunks(),
-            headers={"Origin": page, "Content-Type": "multipart/form-data; boundary=b"},
-        )
+        streamed = http.post("/v1/jobs", content=chunks(), headers=headers)
     for r in (declared, streamed):
         assert r.status_code == 413 and r.json()["code"] == "too_large", r.text
         assert r.headers.get("access-control-allow-origin") == page, dict(r.headers)
