@@ -56,12 +56,18 @@ def _status_kib(pid: int, field: str) -> int:
 
 
 def write_npz_bomb(
-    path: Path, shape: tuple[int, ...], *, member: str = "capture", extra: dict | None = None
+    path: Path,
+    shape: tuple[int, ...],
+    *,
+    member: str = "capture",
+    extra: dict | None = None,
+    data: bool = True,
 ) -> None:
     """An ``.npz`` whose ``member`` is zeros of ``shape`` (float64), deflated ~1000:1.
 
     Written a chunk at a time, so the test itself never holds the array.
-    ``extra`` arrays are stored as further members, first.
+    ``extra`` arrays are stored as further members, first. Without ``data``
+    the member is its ``.npy`` header only (a shape declared, nothing behind it).
     """
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         for name, array in (extra or {}).items():
@@ -71,7 +77,7 @@ def write_npz_bomb(
         with zf.open(member + ".npy", "w", force_zip64=True) as fh:
             header = {"descr": "<f8", "fortran_order": False, "shape": shape}
             np.lib.format.write_array_header_1_0(fh, header)
-            left = int(np.prod(shape)) * 8
+            left = int(np.prod(shape)) * 8 if data else 0
             chunk = bytes(16 * MiB)
             while left > 0:
                 fh.write(chunk[: min(left, len(chunk))])

@@ -201,13 +201,18 @@ def _limit_memory(extra: int) -> str | None:
         import resource
 
         soft, hard = resource.getrlimit(resource.RLIMIT_AS)
-        limit = _address_space_now() + extra
+        now = _address_space_now()
+        if now <= 0 or extra <= 0:
+            # an unknown start, or a limit the kernel would read as (nearly) none
+            return f"cannot limit the decoder's memory (no valid limit from {extra} bytes)"
+        limit = now + extra
         if hard != resource.RLIM_INFINITY:
             limit = min(limit, hard)
         resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
         resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
-        if resource.getrlimit(resource.RLIMIT_AS)[0] != limit:
-            return "the address-space limit did not take effect"
+        soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+        if soft != limit or soft == resource.RLIM_INFINITY:
+            return "cannot limit the decoder's memory (the limit did not take effect)"
     except (ImportError, OSError, ValueError) as exc:
         return f"cannot limit the decoder's memory ({type(exc).__name__}: {exc})"
     return None
