@@ -5,12 +5,18 @@
 # `ld` (nothing else).
 #
 #   docker build -t periscope .
-#   docker run --rm -p 8000:8000 -v periscope-data:/data periscope   # the service
+#   docker run --rm -p 127.0.0.1:8000:8000 -e PERISCOPE_API_KEYS=change-me \
+#       -v periscope-data:/data periscope                              # the service
 #   docker run --rm periscope bench transport                        # any subcommand
 #
 # Job records and files live in the volume /data (PERISCOPE_DATA_DIR). The
-# service listens on 0.0.0.0 inside the container; set PERISCOPE_API_KEYS (or
-# mount a key file and pass --api-key-file) before exposing it beyond this host.
+# service listens on 0.0.0.0 inside the container, which `periscope serve`
+# refuses without API keys: give them in PERISCOPE_API_KEYS (or mount a key
+# file and pass --api-key-file), or, only where the published port is
+# reachable from this machine alone, choose PERISCOPE_INSECURE_NO_KEYS=1 (as
+# docker-compose.yml does). Requests must name a trusted host: loopback names
+# by default; set PERISCOPE_ALLOWED_HOSTS to the names clients use (see
+# docs/security.md).
 FROM python:3.11-slim
 
 ENV PYTHONUNBUFFERED=1 \

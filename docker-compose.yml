@@ -3,8 +3,13 @@
 #   docker compose up --build
 # Any other subcommand:
 #   docker compose run --rm periscope simulate --setup nature2019 ...
-# Set PERISCOPE_API_KEYS (comma-separated) before publishing the port beyond
-# this machine; every PERISCOPE_* limit (see the README) can be set here too.
+# The port is published on 127.0.0.1 only, so this file runs the service
+# without API keys as an explicit choice (PERISCOPE_INSECURE_NO_KEYS: the
+# server listens on 0.0.0.0 inside the container and refuses that without
+# keys otherwise). Before publishing the port beyond this machine, remove
+# that line, set PERISCOPE_API_KEYS (comma-separated) and list the names
+# clients use in PERISCOPE_ALLOWED_HOSTS. Every PERISCOPE_* limit (see
+# docs/security.md and the README) can be set here too.
 services:
   periscope:
     build: .
@@ -15,7 +20,9 @@ services:
     environment:
       PERISCOPE_DATA_DIR: /data
       PERISCOPE_WORKERS: "1"
+      PERISCOPE_INSECURE_NO_KEYS: "1"   # loopback-only port; see above
       # PERISCOPE_API_KEYS: "change-me"
+      # PERISCOPE_ALLOWED_HOSTS: "localhost,127.0.0.1,periscope.example.org"
     volumes:
       - ./periscope-data:/data
     restart: unless-stopped
