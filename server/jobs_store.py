@@ -171,7 +171,8 @@ class JobStore:
 
         Only those of ``owner`` unless ``every``.
         """
-        clauses, args = ["1"], []
+        clauses: list[str] = ["1"]
+        args: list[int | str | None] = []
         if before is not None:
             clauses.append("seq < ?")
             args.append(before)

@@ -122,7 +122,7 @@ def send_message(conn: Any, kind: str, index: int, payload: Any = None) -> None:
     header = {"kind": kind, "index": index, "payload": body, "arrays": specs}
     conn.send_bytes(json.dumps(header).encode())
     for a in arrays:
-        conn.send_bytes(memoryview(a.reshape(-1).view(np.uint8)))
+        conn.send_bytes(a.reshape(-1).view(np.uint8).data)
 
 
 def _array_from(spec: Any, buffer: bytes) -> np.ndarray:
