@@ -298,20 +298,29 @@ def test_the_janitor_spares_folders_under_validation_only(
 ) -> None:
     """A folder being validated is kept however old it looks; a true orphan goes.
 
-    The janitor runs every 0.5 s here (``--retention 2``); while the
-    submission is validated, its folder's time is set an hour back every
-    20 ms (the old cleanup went by that time).
+    The janitor runs every 0.5 s here (``--retention 2``); while a
+    submission is validated, every folder's time is set an hour back every
+    20 ms (the old cleanup went by that time). An orphan folder made just
+    before each submission shows when a janitor round ran: submissions are
+    repeated until one round fell within a validation (the orphan vanished
+    after the submission's folder appeared and before the answer came), and
+    every submission must be accepted.
     """
     server = server_factory(args=("--retention", "2")).start()
     jobs = server.data_dir / "jobs"
-    orphan = jobs / uuid.uuid4().hex
-    (orphan / "inputs").mkdir(parents=True)
     done = threading.Event()
+    vanished: dict[Path, float] = {}  # orphan → when it was seen gone
+    appeared: dict[str, float] = {}  # a submission's folder → when it was first seen
 
     def age_folders() -> None:
         while not done.is_set():
+            old = time.time() - 3600
+            for folder in list(vanished):
+                if not vanished[folder] and not folder.exists():
+                    vanished[folder] = time.monotonic()
             for folder in jobs.iterdir():
-                old = time.time() - 3600
+                if folder not in vanished:
+                    appeared.setdefault(folder.name, time.monotonic())
                 try:
                     os.utime(folder, (old, old))
                 except OSError:
@@ -320,19 +329,28 @@ def test_the_janitor_spares_folders_under_validation_only(
 
     ager = threading.Thread(target=age_folders)
     ager.start()
+    rounds_within = 0
     try:
         with server.client() as http:
-            t0 = time.monotonic()
-            r = http.post("/v1/jobs", files=raw_upload(raw_files), data={"occluder": OCCLUDER})
-            took = time.monotonic() - t0
+            for _ in range(8):
+                orphan = jobs / uuid.uuid4().hex
+                (orphan / "inputs").mkdir(parents=True)
+                vanished[orphan] = 0.0
+                r = http.post("/v1/jobs", files=raw_upload(raw_files), data={"occluder": OCCLUDER})
+                answered = time.monotonic()
+                assert r.status_code == 202, r.text
+                time.sleep(0.05)
+                seen = appeared.get(r.json()["id"], answered)
+                if seen < vanished[orphan] < answered:  # the orphan went mid-validation
+                    rounds_within += 1
+                    break
     finally:
         done.set()
         ager.join()
-    assert r.status_code == 202, (r.text, took)
-    assert took > 0.5, f"the validation ({took:.2f} s) was shorter than a janitor round"
+    assert rounds_within, "no janitor round fell within a validation"
     deadline = time.monotonic() + 10
-    while orphan.exists():
-        assert time.monotonic() < deadline, "the orphan folder was never deleted"
+    while any(folder.exists() for folder in vanished):
+        assert time.monotonic() < deadline, "an orphan folder was never deleted"
         time.sleep(0.1)
 
 
