@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 from periscope.engine.model.geometry import Occluder, OccluderPart
-from periscope.engine.model.setup import Emitter, Setup, load_setup
+from periscope.engine.model.grids import Emitter
+from periscope.engine.model.setup import Setup, load_setup
 
 #: A small version of the paper's geometry as TOML (the published ranges,
 #: tiny grids). Tests derive bad setups from it by text substitution.

@@ -13,7 +13,8 @@ import tifffile
 from conftest import SMALL_TOML, TRUE_POSITION, small_setup
 from periscope.engine.capture.ingest import load_capture
 from periscope.engine.errors import InputError
-from periscope.engine.model.setup import Camera, load_setup_text
+from periscope.engine.model.grids import Camera
+from periscope.engine.model.setup import load_setup_text
 from periscope.engine.sim.scenes import builtin_scene
 from periscope.engine.sim.simulate import CaptureModel, simulate_capture
 from PIL import Image

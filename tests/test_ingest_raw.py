@@ -17,7 +17,7 @@ import rawpy
 from conftest import small_setup
 from periscope.engine.capture.ingest import load_capture
 from periscope.engine.errors import InputError
-from periscope.engine.model.setup import Camera
+from periscope.engine.model.grids import Camera
 from rawfiles import write_dng
 
 CFAS = ("RGGB", "BGGR", "GRBG", "GBRG")

@@ -10,8 +10,9 @@ import pytest
 from conftest import SMALL_TOML, assert_one_line_error, run_cli, small_setup
 from periscope.engine.capture.rectify import Region, homography, resample
 from periscope.engine.errors import SetupError
+from periscope.engine.model.grids import Camera
 from periscope.engine.model.quadrilateral import quadrilateral_problem
-from periscope.engine.model.setup import Camera, load_setup_text
+from periscope.engine.model.setup import load_setup_text
 
 GRID = (16, 20)
 OBLIQUE = ((41.3, 30.2), (236.0, 52.5), (225.4, 186.1), (50.7, 171.6))

@@ -65,7 +65,8 @@ from periscope.engine.localize.tv_fit import (
     hop_patch_lattice,
 )
 from periscope.engine.model.geometry import OccluderPart, load_obj
-from periscope.engine.model.setup import SearchBox, Setup, load_setup
+from periscope.engine.model.grids import SearchBox
+from periscope.engine.model.setup import Setup, load_setup
 from periscope.engine.model.transport import TransportModel
 from periscope.engine.pipeline import JobOptions, run_job
 from periscope.engine.report import psnr

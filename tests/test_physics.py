@@ -19,8 +19,9 @@ from conftest import (
     wall_pixel_centres,
 )
 from periscope.engine.model.geometry import OccluderPart
+from periscope.engine.model.grids import SceneGrid
 from periscope.engine.model.oracle import oracle_transport
-from periscope.engine.model.setup import SceneGrid, Setup
+from periscope.engine.model.setup import Setup
 from periscope.engine.model.transport import TransportModel
 from periscope.engine.sim.simulate import CaptureModel, simulate_capture
 

@@ -23,8 +23,9 @@ from conftest import (
 )
 from periscope.engine.model import transport as transport_module
 from periscope.engine.model.geometry import OccluderPart
+from periscope.engine.model.grids import SceneGrid, WallGrid
 from periscope.engine.model.oracle import oracle_area_transport, oracle_transport
-from periscope.engine.model.setup import SceneGrid, Setup, WallGrid
+from periscope.engine.model.setup import Setup
 from periscope.engine.model.transport import TransportModel
 
 TOL = 1e-4
