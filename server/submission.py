@@ -293,7 +293,8 @@ async def validate(
     """Run :func:`build_job` on the validation threads, within the deadline.
 
     The client's connection is watched meanwhile; the deadline or a
-    disconnect stops the validation (its decoder process is killed).
+    disconnect stops the validation (its decoder process is killed). A
+    validation that ends after its deadline is refused like one stopped by it.
     """
     loop = asyncio.get_running_loop()
     executor = request.app.state.validation_executor
@@ -311,6 +312,10 @@ async def validate(
         if stopper() is not None:
             await asyncio.wait({future}, timeout=STOP_GRACE)
             break
+    if stopper() is None and loop.time() > deadline:
+        # finished, but after its deadline (the loop may wake late on a busy
+        # machine): the limit is on the time taken, not on when it was noticed
+        stopper.stop("deadline")
     future.add_done_callback(lambda f: f.cancelled() or f.exception())
     why = stopper()
     if why == "deadline":

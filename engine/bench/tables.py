@@ -464,12 +464,18 @@ def describe_run(data: dict[str, Any]) -> str:
     when = m.get("date", "date not recorded")
     what = data.get("benchmark", "?")
     detail = ""
+    cases = data.get("cases", [])
     if what == "pipeline":
         wall = "x".join(str(v) for v in data.get("wall_shape", []))
+        scenes = ", ".join(dict.fromkeys(c["scene"] for c in cases))
+        photons = ", ".join(f"{p:.0e}" for p in dict.fromkeys(c["photons"] for c in cases))
         detail = (
-            f", {data.get('setup')}, wall {wall}, {100 * data.get('ambient', 0):.0f} % ambient, "
-            f"noise seed {data.get('seed')}"
+            f", {data.get('setup')}, wall {wall}, {scenes} at {photons} photo-electrons, "
+            f"{100 * data.get('ambient', 0):.0f} % ambient, noise seed {data.get('seed')}"
         )
+    elif what == "real":
+        mode = "known position" if data.get("known_position") else "whole job"
+        detail = f" ({mode}), " + ", ".join(f"{c['name']} ({c['directory']})" for c in cases)
     elif what == "mismatch":
         detail = f", {data.get('setup')}, scene {data.get('scene')}, {data.get('photons'):.0e}"
     return (
