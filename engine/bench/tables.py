@@ -20,6 +20,9 @@ PUBLISHED_JOB_S = 18 * 60 + 48
 
 PARTS = ("accuracy", "performance")
 
+#: Columns of words, left-aligned in text (numbers are right-aligned).
+TEXT_COLUMNS = ("note", "verdict", "unit")
+
 
 @dataclass(frozen=True)
 class Table:
@@ -425,7 +428,7 @@ def tables_for(data: dict[str, Any]) -> list[Table]:
 
 
 def render_text(tables: Sequence[Table], *, indent: str = "  ") -> str:
-    """Tables as right-aligned plain-text columns (the first left-aligned)."""
+    """Tables as plain-text columns: numbers right-aligned, the first column and words left."""
     blocks = []
     for t in tables:
         widths = [
@@ -433,9 +436,13 @@ def render_text(tables: Sequence[Table], *, indent: str = "  ") -> str:
             for i, h in enumerate(t.headers)
         ]
 
-        def line(cells: list[str], widths: list[int] = widths) -> str:
-            out = [cells[0].ljust(widths[0])]
-            out += [c.rjust(w) for c, w in zip(cells[1:], widths[1:], strict=True)]
+        left = {0} | {i for i, h in enumerate(t.headers) if h in TEXT_COLUMNS}
+
+        def line(cells: list[str], widths: list[int] = widths, left: set[int] = left) -> str:
+            out = [
+                c.ljust(w) if i in left else c.rjust(w)
+                for i, (c, w) in enumerate(zip(cells, widths, strict=True))
+            ]
             return indent + "  ".join(out).rstrip()
 
         rule = indent + "  ".join("-" * w for w in widths)
@@ -450,7 +457,11 @@ def markdown_table(t: Table) -> str:
 
     lines = [
         "| " + " | ".join(esc(h) for h in t.headers) + " |",
-        "|" + "|".join("---" if i == 0 else "---:" for i in range(len(t.headers))) + "|",
+        "|"
+        + "|".join(
+            "---" if i == 0 or h in TEXT_COLUMNS else "---:" for i, h in enumerate(t.headers)
+        )
+        + "|",
         *("| " + " | ".join(esc(c) for c in r) + " |" for r in t.rows),
     ]
     notes = [f"- {n}" for n in t.notes]
