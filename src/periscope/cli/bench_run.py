@@ -120,6 +120,28 @@ def _finish(args: argparse.Namespace, data: dict[str, Any]) -> None:
         print(f"wrote {args.markdown}")
 
 
+def _run_cases(
+    args: argparse.Namespace,
+    benchmark: str,
+    run: Callable[[Callable[[str, float], None], Callable[[Any], None]], Any],
+    line: Callable[[Any], str],
+) -> Any:
+    """``run(progress, on_case)`` under a progress bar; each finished case is printed
+    (``line(case)``) and the cases so far written to ``--json`` as a partial result."""
+    bar, update = _progress(benchmark)
+    finished: list[Any] = []
+
+    def done(case: Any) -> None:
+        finished.append(case)
+        _write_partial(args.json, benchmark, finished)
+        bar.write(line(case), file=sys.stdout)
+
+    try:
+        return run(update, done)
+    finally:
+        bar.close()
+
+
 def _write_partial(path: Path | None, benchmark: str, cases: list[Any]) -> None:
     """The cases finished so far, so that a long run that is stopped leaves its figures."""
     if path is None:
@@ -196,20 +218,17 @@ def run_pipeline(args: argparse.Namespace) -> int:
         + (" (--quick)" if args.quick else "")
     )
     sys.stdout.flush()
-    bar, update = _progress("pipeline")
-    finished: list[PipelineCase] = []
 
-    def done(c: PipelineCase) -> None:
-        finished.append(c)
-        _write_partial(args.json, "pipeline", finished)
-        bar.write(
+    def line(c: PipelineCase) -> str:
+        return (
             f"  {c.scene} {c.photons:.0e}: error {c.error_cm:.2f} cm, PSNR "
-            f"{c.psnr_est_db:.2f} dB (true position {c.psnr_true_db:.2f} dB)",
-            file=sys.stdout,
+            f"{c.psnr_est_db:.2f} dB (true position {c.psnr_true_db:.2f} dB)"
         )
 
-    try:
-        r = bench_pipeline(
+    r = _run_cases(
+        args,
+        "pipeline",
+        lambda update, done: bench_pipeline(
             setup,
             scenes=args.scenes,
             photons=args.photons,
@@ -218,9 +237,9 @@ def run_pipeline(args: argparse.Namespace) -> int:
             quick=args.quick,
             progress=update,
             on_case=done,
-        )
-    finally:
-        bar.close()
+        ),
+        line,
+    )
     data = r.to_dict()
     _finish(args, data)
     if baselines:
@@ -248,20 +267,17 @@ def run_mismatch(args: argparse.Namespace) -> int:
         + (" (--quick)" if args.quick else "")
     )
     sys.stdout.flush()
-    bar, update = _progress("mismatch")
-    finished: list[MismatchCase] = []
 
-    def done(c: MismatchCase) -> None:
-        finished.append(c)
-        _write_partial(args.json, "mismatch", finished)
-        bar.write(
+    def line(c: MismatchCase) -> str:
+        return (
             f"  {c.kind}: moved {c.shift_norm_cm:.2f} cm, error {c.error_norm_cm:.2f} cm, "
-            f"PSNR {c.psnr_est_db:.2f} dB",
-            file=sys.stdout,
+            f"PSNR {c.psnr_est_db:.2f} dB"
         )
 
-    try:
-        r = bench_mismatch(
+    r = _run_cases(
+        args,
+        "mismatch",
+        lambda update, done: bench_mismatch(
             setup,
             kinds=args.kinds,
             scene=args.scene,
@@ -272,9 +288,9 @@ def run_mismatch(args: argparse.Namespace) -> int:
             progress=update,
             on_case=done,
             flat_field=not args.no_flat_field,
-        )
-    finally:
-        bar.close()
+        ),
+        line,
+    )
     _finish(args, r.to_dict())
     return 0
 
