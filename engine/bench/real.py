@@ -235,7 +235,7 @@ def prepare_folders(
 
 
 def bench_real(
-    directories: Sequence[str | Path],
+    directories: Sequence[str | Path] | Sequence[tuple[CaptureFolder, Setup]],
     *,
     known_position: bool = False,
     progress: ProgressFn | None = None,
@@ -245,8 +245,9 @@ def bench_real(
 
     Parameters
     ----------
-    directories : sequence of paths
-        Capture folders; each is checked before any job runs.
+    directories : sequence of paths, or of (CaptureFolder, Setup)
+        Capture folders, each checked before any job runs; or what
+        :func:`prepare_folders` made of them (not read again).
     known_position : bool
         Reconstruct at the manifest's position instead of localizing (the
         manifest must give one).
@@ -256,7 +257,11 @@ def bench_real(
         Called with each finished case.
     """
     t0 = time.perf_counter()
-    prepared = prepare_folders(directories, known_position=known_position)
+    if directories and all(isinstance(d, tuple) for d in directories):
+        prepared = [d for d in directories if isinstance(d, tuple)]
+    else:
+        paths = [d for d in directories if not isinstance(d, tuple)]
+        prepared = prepare_folders(paths, known_position=known_position)
     report = progress or (lambda label, fraction: None)
     bench = RealBench(known_position=known_position)
     for i, (f, setup) in enumerate(prepared):

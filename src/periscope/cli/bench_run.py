@@ -298,7 +298,8 @@ def run_mismatch(args: argparse.Namespace) -> int:
 def run_real(args: argparse.Namespace) -> int:
     from periscope.engine.bench.real import RealCase, bench_real, prepare_folders
 
-    prepare_folders(args.dirs, known_position=args.known_position)  # fail before the bar
+    # every folder read before the bar, and not again
+    prepared = prepare_folders(args.dirs, known_position=args.known_position)
     apply_device(args)
     mode = "known position" if args.known_position else "whole job"
     print(f"bench real: {len(args.dirs)} capture folder(s), {mode}")
@@ -311,7 +312,7 @@ def run_real(args: argparse.Namespace) -> int:
         bar.write(f"  {c.name}: error {err}, correlation {corr}", file=sys.stdout)
 
     try:
-        r = bench_real(args.dirs, known_position=args.known_position, progress=update, on_case=done)
+        r = bench_real(prepared, known_position=args.known_position, progress=update, on_case=done)
     finally:
         bar.close()
     _finish(args, r.to_dict())
