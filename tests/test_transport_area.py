@@ -101,10 +101,10 @@ def test_matrix_is_continuous_in_the_position() -> None:
     assert jump_rays > 10 * jump_area, (jump_rays, jump_area)
 
 
-def test_auto_takes_area_for_a_plate_and_rays_otherwise() -> None:
+def test_auto_takes_area_for_a_plate_and_coverage_otherwise() -> None:
     assert TransportModel(small_setup()).visibility == "area"
     box = small_setup(parts=[OccluderPart.box((0.05, 0.05, 0.05))])
-    assert TransportModel(box).visibility == "rays"
+    assert TransportModel(box).visibility == "coverage"
     with pytest.raises(ValueError, match="flat plate"):
         TransportModel(box, visibility="area")
     with pytest.raises(ValueError, match="visibility"):

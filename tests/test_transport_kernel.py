@@ -24,7 +24,11 @@ from conftest import (
 from periscope.engine.model import transport as transport_module
 from periscope.engine.model.geometry import OccluderPart
 from periscope.engine.model.grids import SceneGrid, WallGrid
-from periscope.engine.model.oracle import oracle_area_transport, oracle_transport
+from periscope.engine.model.oracle import (
+    oracle_area_transport,
+    oracle_coverage_transport,
+    oracle_transport,
+)
 from periscope.engine.model.setup import Setup
 from periscope.engine.model.transport import TransportModel
 
@@ -310,11 +314,15 @@ def test_kernel_orderings_match_the_documented_grids() -> None:
 # ------------------------------------------------------------- batching
 
 
-@pytest.mark.parametrize("visibility", ["rays", "area"])
+@pytest.mark.parametrize("visibility", ["rays", "area", "coverage"])
 def test_batched_matrices_equal_single_evaluations(visibility: str) -> None:
     setup = small_setup(wall=(16, 16))
     model = TransportModel(setup, visibility=visibility)
-    oracle = oracle_transport if visibility == "rays" else oracle_area_transport
+    oracle = {
+        "rays": oracle_transport,
+        "area": oracle_area_transport,
+        "coverage": oracle_coverage_transport,
+    }[visibility]
     rng = np.random.default_rng(7)
     positions = np.array(TRUE_POSITION) + rng.uniform(-0.05, 0.05, size=(5, 3))
     batch = model.matrices(positions)
@@ -326,7 +334,7 @@ def test_batched_matrices_equal_single_evaluations(visibility: str) -> None:
     assert relative_error(batch[2], oracle(setup, positions[2])) <= TOL
 
 
-@pytest.mark.parametrize("visibility", ["rays", "area"])
+@pytest.mark.parametrize("visibility", ["rays", "area", "coverage"])
 def test_batches_split_across_launches(monkeypatch: pytest.MonkeyPatch, visibility: str) -> None:
     """Batches larger than one launch's output budget are split, with progress reports."""
     setup = small_setup(wall=(16, 16))
@@ -341,7 +349,7 @@ def test_batches_split_across_launches(monkeypatch: pytest.MonkeyPatch, visibili
     assert calls == [(2, 5), (4, 5), (5, 5)]
 
 
-@pytest.mark.parametrize("visibility", ["rays", "area"])
+@pytest.mark.parametrize("visibility", ["rays", "area", "coverage"])
 def test_model_reuse_does_not_leak_between_calls(visibility: str) -> None:
     """Evaluating other positions in between does not change A at a given position."""
     setup = small_setup(wall=(16, 16))

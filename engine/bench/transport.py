@@ -21,7 +21,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.model.opencl import get_state
-from periscope.engine.model.oracle import oracle_area_transport, oracle_transport
+from periscope.engine.model.oracle import (
+    oracle_area_transport,
+    oracle_coverage_transport,
+    oracle_transport,
+)
 from periscope.engine.model.setup import Setup, check_occluder_position
 from periscope.engine.model.transport import TransportModel
 
@@ -94,8 +98,9 @@ class TransportBench:
     triangles : int
         Occluder triangles each ray is tested against.
     visibility : str
-        The kernel measured: "rays" (ray casting) or "area" (exact cell
-        coverage of the flat plate); the oracle is the matching one.
+        The kernel measured: "rays" (ray casting), "area" (exact cell
+        coverage of the flat plate) or "coverage" (exact cell coverage of a
+        mesh); the oracle is the matching one.
     position : (float, float, float)
         Occluder anchor, metres.
     build_s : float
@@ -202,7 +207,7 @@ def bench_transport(
         Also run the oracle (slow at full size: minutes) and compare.
     oracle_progress : callable, optional
         Passed to the oracle as ``progress(done, total)``.
-    visibility : {"auto", "rays", "area"}
+    visibility : {"auto", "rays", "area", "coverage"}
         The kernel (:class:`TransportModel`); compared with
         :func:`oracle_transport` (rays) or :func:`oracle_area_transport` (area).
     peak_gflops : float
@@ -271,7 +276,10 @@ def bench_transport(
 
     if oracle:
         t0 = time.perf_counter()
-        reference = oracle_area_transport if model.visibility == "area" else oracle_transport
+        reference = {
+            "area": oracle_area_transport,
+            "coverage": oracle_coverage_transport,
+        }.get(model.visibility, oracle_transport)
         a_oracle = reference(setup, pos, progress=oracle_progress)
         result.oracle_s = time.perf_counter() - t0
         result.ratio = result.oracle_s / kernel_s if kernel_s > 0 else float("inf")

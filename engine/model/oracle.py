@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
+from periscope.engine.errors import InputError
 from periscope.engine.model.setup import Setup
 
 
@@ -101,6 +102,52 @@ def oracle_transport(
     return out
 
 
+def _cell_integral(
+    setup: Setup,
+    visible_fraction: Callable[[NDArray[np.float64], NDArray, NDArray], NDArray[np.float64]],
+    progress: Callable[[int, int], None] | None,
+) -> NDArray[np.float64]:
+    """A(p_o) from each cell's visible fraction, weight D²/r⁴·μ at the cell centre.
+
+    ``visible_fraction(w, cell_x, cell_z)`` gives, for wall point ``w`` (3,),
+    the visible fraction of every cell, shape (rows·S, cols·S), for cell
+    centres ``cell_x`` (cols·S,) and ``cell_z`` (rows·S,). ``progress`` is
+    called as ``progress(done, total)`` every 64 wall pixels (rows of A).
+    """
+    d = setup.wall.distance
+    scene, wall = setup.scene, setup.wall
+    ox, oz = scene.subsample_offsets()
+    cell_x = (scene.column_x()[:, None] + ox[None, :]).ravel()  # (cols*S,)
+    cell_z = (scene.row_z()[:, None] + oz[None, :]).ravel()  # (rows*S,)
+    s = scene.subsamples
+    weight = d**2 * scene.patch_width * scene.patch_height / s**2
+    out = np.empty((wall.size, scene.size))
+    for m in range(wall.size):
+        w = np.array([wall.column_x()[m % wall.shape[1]], d, wall.row_z()[m // wall.shape[1]]])
+        wz_mu = (
+            wall.z_range[0] + wall.z_range[1] - w[2] if setup.emitter.matlab_vertical_axis else w[2]
+        )
+        visible = visible_fraction(w, cell_x, cell_z)
+        dx = cell_x[None, :] - w[0]
+        dz = cell_z[:, None] - w[2]
+        r2 = d**2 + dx**2 + dz**2
+        mu = (1 + (dx / d) ** 2) ** (-0.5 * setup.emitter.falloff_horizontal) * (
+            1 + ((cell_z[:, None] - wz_mu) / d) ** 2
+        ) ** (-0.5 * setup.emitter.falloff_vertical)
+        val = np.clip(visible, 0, None) * mu / r2**2  # (rows*S, cols*S)
+        rows, cols = scene.shape
+        out[m] = weight * val.reshape(rows, s, cols, s).sum(axis=(1, 3)).ravel()
+        if progress is not None and ((m + 1) % 64 == 0 or m + 1 == wall.size):
+            progress(m + 1, wall.size)
+    return out
+
+
+def _project_onto_scene(w: NDArray[np.float64], points: NDArray[np.float64]) -> NDArray:
+    """Where the rays from wall point ``w`` through ``points`` (..., 3) meet y = 0, (..., 3)."""
+    t = w[1] / (w[1] - points[..., 1])
+    return w + t[..., None] * (points - w)
+
+
 def oracle_area_transport(
     setup: Setup,
     position: Sequence[float] | NDArray,
@@ -117,26 +164,14 @@ def oracle_area_transport(
     taken at the cell centre, as in :func:`oracle_transport`. ``progress``
     is called as ``progress(done, total)`` every 64 wall pixels (rows of A).
     """
-    d = setup.wall.distance
-    scene, wall = setup.scene, setup.wall
+    scene = setup.scene
     rects = setup.occluder.rectangles(np.asarray(position, dtype=np.float64))
-    ox, oz = scene.subsample_offsets()
     cw, ch = scene.patch_width / scene.subsamples, scene.patch_height / scene.subsamples
-    cell_x = (scene.column_x()[:, None] + ox[None, :]).ravel()  # (cols*S,)
-    cell_z = (scene.row_z()[:, None] + oz[None, :]).ravel()  # (rows*S,)
-    s = scene.subsamples
-    weight = d**2 * scene.patch_width * scene.patch_height / s**2
-    out = np.empty((wall.size, scene.size))
-    for m in range(wall.size):
-        w = np.array([wall.column_x()[m % wall.shape[1]], d, wall.row_z()[m // wall.shape[1]]])
-        wz_mu = (
-            wall.z_range[0] + wall.z_range[1] - w[2] if setup.emitter.matlab_vertical_axis else w[2]
-        )
+
+    def visible_fraction(w: NDArray[np.float64], cell_x: NDArray, cell_z: NDArray) -> NDArray:
         visible = np.ones((cell_z.size, cell_x.size))
         for x0, x1, z0, z1, y in rects:
-            corners = np.array([[x0, y, z0], [x1, y, z1]])
-            t = w[1] / (w[1] - corners[:, 1])  # ray w + t (corner - w) meets y = 0
-            hit = w + t[:, None] * (corners - w)
+            hit = _project_onto_scene(w, np.array([[x0, y, z0], [x1, y, z1]]))
             sx0, sx1 = np.sort(hit[:, 0])
             sz0, sz1 = np.sort(hit[:, 2])
             fx = np.clip(
@@ -146,15 +181,50 @@ def oracle_area_transport(
                 np.minimum(sz1, cell_z + ch / 2) - np.maximum(sz0, cell_z - ch / 2), 0, None
             )
             visible -= np.outer(fz / ch, fx / cw)
-        dx = cell_x[None, :] - w[0]
-        dz = cell_z[:, None] - w[2]
-        r2 = d**2 + dx**2 + dz**2
-        mu = (1 + (dx / d) ** 2) ** (-0.5 * setup.emitter.falloff_horizontal) * (
-            1 + ((cell_z[:, None] - wz_mu) / d) ** 2
-        ) ** (-0.5 * setup.emitter.falloff_vertical)
-        val = np.clip(visible, 0, None) * mu / r2**2  # (rows*S, cols*S)
-        rows, cols = scene.shape
-        out[m] = weight * val.reshape(rows, s, cols, s).sum(axis=(1, 3)).ravel()
-        if progress is not None and ((m + 1) % 64 == 0 or m + 1 == wall.size):
-            progress(m + 1, wall.size)
-    return out
+        return visible
+
+    return _cell_integral(setup, visible_fraction, progress)
+
+
+def oracle_coverage_transport(
+    setup: Setup,
+    position: Sequence[float] | NDArray,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+) -> NDArray[np.float64]:
+    """A(p_o) in float64 with the exact visible area of each cell, any mesh, shape (M, N).
+
+    The reference for ``kernels/transport_mesh.cl``. For each wall point it
+    projects every triangle onto the scene plane (3-D line–plane
+    intersection of the rays through its vertices), forms the union of the
+    projections and intersects it with every cell as polygons (Shapely,
+    GEOS: exact up to float64 rounding, and a computation unrelated to the
+    kernel's lines); the weight D²/r⁴·μ is taken at the cell centre, as in
+    :func:`oracle_area_transport`. ``progress`` is called as
+    ``progress(done, total)`` every 64 wall pixels (rows of A).
+
+    Raises
+    ------
+    InputError
+        When Shapely (the ``oracle`` extra) is not installed.
+    """
+    try:
+        import shapely
+    except ImportError as exc:
+        raise InputError(
+            "the mesh coverage oracle needs Shapely: pip install 'periscope[oracle]'"
+        ) from exc
+
+    scene = setup.scene
+    tris = setup.occluder.triangles(np.asarray(position, dtype=np.float64))
+    cw, ch = scene.patch_width / scene.subsamples, scene.patch_height / scene.subsamples
+
+    def visible_fraction(w: NDArray[np.float64], cell_x: NDArray, cell_z: NDArray) -> NDArray:
+        hit = _project_onto_scene(w, tris)[..., ::2]  # (T, 3, 2): x, z
+        polygons = shapely.polygons(hit)
+        shadow = shapely.union_all(polygons[shapely.area(polygons) > 0])
+        gx, gz = np.meshgrid(cell_x, cell_z)  # (rows*S, cols*S)
+        cells = shapely.box(gx - cw / 2, gz - ch / 2, gx + cw / 2, gz + ch / 2)
+        return 1.0 - shapely.area(shapely.intersection(cells, shadow)) / (cw * ch)
+
+    return _cell_integral(setup, visible_fraction, progress)

@@ -12,20 +12,25 @@ evaluated with the midpoint rule on ``subsamples × subsamples`` cells per
 patch (see :meth:`SceneGrid.subsample_offsets`). μ is the emitter fall-off of
 :class:`Emitter`; V is 1 where the segment from x to p_w misses the occluder.
 
-Two kernels evaluate V:
+Three kernels evaluate V:
 
-* ``rays`` (``kernels/transport.cl``, any occluder): V at each cell centre by
-  ray casting against the occluder's triangles, so A(p_o) is piecewise
-  constant in p_o;
 * ``area`` (``kernels/transport_area.cl``, the flat plate with its stand):
   the exact visible fraction of each cell, because a fronto-parallel
   rectangle's shadow on an axis-aligned cell is a product of two interval
-  overlaps. A(p_o) is then continuous in p_o (what a search over p_o needs)
-  and the cost per cell is a few operations per rectangle instead of a
-  point-in-triangle test per triangle.
+  overlaps;
+* ``coverage`` (``kernels/transport_mesh.cl``, any triangle mesh): the
+  exact visible fraction of each cell, by a sweep over the z-events of the
+  triangles' shadows (the union of the shadows merged exactly on one line
+  per slab between events); its triangles are culled through clusters and
+  groups of nearby triangles (:func:`cluster_triangles`);
+* ``rays`` (``kernels/transport.cl``, any occluder): V at each cell centre by
+  ray casting against the occluder's triangles.
 
-Both converge to the same integral as the number of cells grows; ``auto``
-(the default) takes ``area`` whenever the occluder allows it.
+With ``area`` and ``coverage`` A(p_o) is continuous (piecewise smooth) in
+p_o, what a search over p_o needs; with ``rays`` it is piecewise constant.
+All three converge to the same integral as the number of cells grows;
+``auto`` (the default) takes ``area`` for a flat plate and ``coverage``
+otherwise.
 
 :class:`TransportModel` uploads the static geometry (grids, fall-off tables)
 once, computes the occluder-independent sums W (``transport_unoccluded.cl``:
@@ -51,7 +56,23 @@ from periscope.engine.model.setup import Setup
 MAX_LAUNCH_BYTES = 512 * 1024**2
 
 #: How visibility is evaluated (see the module docstring).
-VISIBILITY_MODES = ("auto", "rays", "area")
+VISIBILITY_MODES = ("auto", "rays", "area", "coverage")
+
+#: Triangles per cluster and clusters per group of ``coverage``'s culling.
+CLUSTER_SIZE = 8
+GROUP_SIZE = 16
+
+#: ``coverage``'s first capacities (clusters and triangles kept per patch
+#: row, triangles and events per patch, shadow pieces per line); a launch
+#: that exceeds one of the last three is redone with it doubled (past
+#: ``ROW_CAP`` or ``BIN_CAP`` the kernel walks the clusters instead).
+COVERAGE_CAPACITY = {
+    "ROW_CAP": 32,
+    "BIN_CAP": 48,
+    "TRI_CAP": 32,
+    "EVENT_CAP": 96,
+    "PIECE_CAP": 8,
+}
 
 
 def falloff_tables(setup: Setup) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -102,6 +123,110 @@ def rectangle_coefficients(rects: NDArray[np.float64], distance: float) -> NDArr
     )
 
 
+def _morton_codes(points: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Z-order codes of ``points`` (P, 3) on a 1024³ grid over their bounding box."""
+    lo, hi = points.min(0), points.max(0)
+    q = ((points - lo) / np.where(hi > lo, hi - lo, 1.0) * 1023).astype(np.int64)
+    code = np.zeros(len(points), dtype=np.int64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
+    return code
+
+
+def distinct_triangles(triangles: NDArray[np.float64]) -> NDArray[np.intp]:
+    """Indices of the triangles that can cast a shadow, each shape once.
+
+    Drops triangles with no area and all but the first of triangles with the
+    same three vertices (in any order): neither changes the union of the
+    shadows. A translation keeps both properties.
+    """
+    area = np.linalg.norm(
+        np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1
+    )
+    flat = triangles.reshape(-1, 3)
+    _, vertex = np.unique(flat, axis=0, return_inverse=True)
+    keys = np.sort(vertex.reshape(-1, 3), axis=1)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    keep = np.zeros(len(triangles), dtype=bool)
+    keep[first] = True
+    return np.flatnonzero(keep & (area > 0))
+
+
+def cluster_triangles(
+    triangles: NDArray[np.float64],
+    *,
+    cluster_size: int = CLUSTER_SIZE,
+    group_size: int = GROUP_SIZE,
+) -> tuple[NDArray[np.intp], NDArray[np.int32], NDArray[np.int32]]:
+    """Order triangles into clusters of neighbours and clusters into groups.
+
+    Triangles are sorted along the Z-order curve of their centroids and cut
+    into runs of ``cluster_size``; runs of ``group_size`` clusters form the
+    groups. A translation of the mesh keeps the order, so it is computed
+    once per occluder.
+
+    Returns
+    -------
+    order : ndarray, shape (T,)
+        ``triangles[order]`` is the clustered order.
+    cluster_start : ndarray, shape (K + 1,), int32
+        Cluster k holds clustered triangles ``cluster_start[k]`` to
+        ``cluster_start[k + 1] − 1``.
+    group_start : ndarray, shape (G + 1,), int32
+        Group g holds clusters ``group_start[g]`` to ``group_start[g + 1] − 1``.
+    """
+    n = triangles.shape[0]
+    order = np.argsort(_morton_codes(triangles.mean(axis=1)), kind="stable")
+    cluster_start = np.append(np.arange(0, n, cluster_size), n).astype(np.int32)
+    k = cluster_start.size - 1
+    group_start = np.append(np.arange(0, k, group_size), k).astype(np.int32)
+    return order, cluster_start, group_start
+
+
+def box_coefficients(
+    triangles: NDArray[np.float64],
+    cluster_start: NDArray[np.int32],
+    group_start: NDArray[np.int32],
+    distance: float,
+) -> NDArray[np.float64]:
+    """Projection coefficients of the clusters' and groups' bounding boxes, shape (K + G, 10).
+
+    For the box [x0, x1] × [y0, y1] × [z0, z1] of clustered ``triangles``
+    (T, 3, 3), row (s0·x0, s0·x1, s0·z0, s0·z1, 1 − s0, s1·x0, s1·x1, s1·z0,
+    s1·z1, 1 − s1) with s = D / (D − y) at y0 and y1: a point of the box
+    projects from wall point W to W + s·(p − W), monotone in x (z) and linear
+    in s, so its projection lies within the box spanned by the four corner
+    projections. Clusters first, then groups.
+    """
+    v = triangles.reshape(-1, 9)
+    lo = np.minimum.reduceat(
+        np.minimum(np.minimum(v[:, 0:3], v[:, 3:6]), v[:, 6:9]), cluster_start[:-1]
+    )
+    hi = np.maximum.reduceat(
+        np.maximum(np.maximum(v[:, 0:3], v[:, 3:6]), v[:, 6:9]), cluster_start[:-1]
+    )
+    lo = np.concatenate([lo, np.minimum.reduceat(lo, group_start[:-1])])
+    hi = np.concatenate([hi, np.maximum.reduceat(hi, group_start[:-1])])
+    s0 = distance / (distance - lo[:, 1])
+    s1 = distance / (distance - hi[:, 1])
+    return np.stack(
+        [
+            s0 * lo[:, 0],
+            s0 * hi[:, 0],
+            s0 * lo[:, 2],
+            s0 * hi[:, 2],
+            1.0 - s0,
+            s1 * lo[:, 0],
+            s1 * hi[:, 0],
+            s1 * lo[:, 2],
+            s1 * hi[:, 2],
+            1.0 - s1,
+        ],
+        axis=1,
+    )
+
+
 class TransportModel:
     """Evaluates A(p_o) for one setup on the process's OpenCL device.
 
@@ -110,9 +235,9 @@ class TransportModel:
     setup : Setup
         Grids, emitter and occluder shape (the occluder's position is given
         per call).
-    visibility : {"auto", "rays", "area"}
+    visibility : {"auto", "rays", "area", "coverage"}
         The visibility kernel (module docstring); ``auto`` takes ``area`` for
-        a flat plate and ``rays`` otherwise.
+        a flat plate and ``coverage`` otherwise.
     """
 
     def __init__(self, setup: Setup, *, visibility: str = "auto") -> None:
@@ -121,16 +246,15 @@ class TransportModel:
         if visibility == "area" and not setup.occluder.is_flat_plate:
             raise ValueError("area visibility needs an occluder made of one flat plate")
         if visibility == "auto":
-            visibility = "area" if setup.occluder.is_flat_plate else "rays"
+            visibility = "area" if setup.occluder.is_flat_plate else "coverage"
         self.setup = setup
         self.visibility = visibility
         state = get_state()
         self._state = state
         self._real = np.float64 if state.has_fp64 else np.float32
         s = setup.scene.subsamples
-        name = "transport_area" if visibility == "area" else "transport"
-        self._program = build_program(name, {"S": s, "GEOM_DOUBLE": int(state.has_fp64)})
-        self._kernel = cl.Kernel(self._program, name)
+        self._capacity = dict(COVERAGE_CAPACITY)
+        self._kernel = self._build_kernel()
         mu_h, mu_v = falloff_tables(setup)
         ox, oz = setup.scene.subsample_offsets()
         ctx = state.context
@@ -156,12 +280,33 @@ class TransportModel:
             if visibility == "area"
             else setup.occluder.triangle_count
         )
+        if visibility == "coverage":
+            tris = setup.occluder.triangles((0.0, 0.5, 0.1))
+            kept = distinct_triangles(tris)
+            order, cluster_start, group_start = cluster_triangles(tris[kept])
+            self._order = kept[order]
+            self._n_prims = len(self._order)
+            self._cluster_start, self._group_start = cluster_start, group_start
+            self._clusters = [upload(cluster_start, np.int32), upload(group_start, np.int32)]
         patch_area = setup.scene.patch_width * setup.scene.patch_height
         self._scale = np.float32(setup.wall.distance**2 * patch_area / s**2)
         self._unoccluded = self._unoccluded_sums(s)
         # output buffers of finished launches, by size, for the next ones: a
         # fresh allocation per launch costs page faults on every first touch
         self._spare: dict[int, list[cl.Buffer]] = {}
+
+    def _build_kernel(self) -> cl.Kernel:
+        """The visibility kernel, built for this setup's cells (and capacities)."""
+        defines: dict[str, int] = {
+            "S": self.setup.scene.subsamples,
+            "GEOM_DOUBLE": int(self._state.has_fp64),
+        }
+        name = {"area": "transport_area", "coverage": "transport_mesh"}.get(
+            self.visibility, "transport"
+        )
+        if self.visibility == "coverage":
+            defines |= self._capacity
+        return cl.Kernel(build_program(name, defines), name)
 
     def _unoccluded_sums(self, subsamples: int) -> cl.Buffer:
         """W[m][n] on the device: the sample sums with nothing in the way (unscaled).
@@ -196,7 +341,8 @@ class TransportModel:
         """Per candidate, what the kernel takes of the occluder, as device arrays.
 
         Area kernel: the projected rectangles. Ray kernel: the projected
-        triangles.
+        triangles. Coverage kernel: the projected triangles in cluster order
+        and the clusters' and groups' boxes.
         """
         d = self.setup.wall.distance
         occ = self.setup.occluder
@@ -206,6 +352,14 @@ class TransportModel:
 
         if self.visibility == "area":
             return [stack([rectangle_coefficients(occ.rectangles(p), d) for p in positions])]
+        if self.visibility == "coverage":
+            tris = [occ.triangles(p)[self._order] for p in positions]
+            return [
+                stack([projection_coefficients(t, d) for t in tris]),
+                stack(
+                    [box_coefficients(t, self._cluster_start, self._group_start, d) for t in tris]
+                ),
+            ]
         return [stack([projection_coefficients(occ.triangles(p), d) for p in positions])]
 
     def matrices(
@@ -290,31 +444,64 @@ class TransportModel:
         )
         scene, wall = self.setup.scene, self.setup.wall
         r = self._real
-        # the ray kernel takes the patch's half extents, the area kernel a cell's
-        cells = scene.subsamples if self.visibility == "area" else 1
+        # the ray kernel takes the patch's half extents, the others a cell's
+        cells = 1 if self.visibility == "rays" else scene.subsamples
+        counts = [np.int32(self._n_prims)]
+        tail = [self._unoccluded, result]
+        overflow = None
+        if self.visibility == "coverage":
+            counts += [np.int32(len(self._cluster_start) - 1), np.int32(len(self._group_start) - 1)]
+            primitives += self._clusters
+            overflow = np.zeros(1, dtype=np.int32)
+            tail.append(
+                cl.Buffer(
+                    state.context,
+                    cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
+                    hostbuf=overflow,
+                )
+            )
         self._kernel.set_args(
             np.int32(wall.shape[1]),
             np.int32(scene.shape[1]),
-            np.int32(self._n_prims),
+            *counts,
             r(wall.distance),
             r(0.5 * scene.patch_width / cells),
             r(0.5 * scene.patch_height / cells),
             self._scale,
             *self._static,
             *primitives,
-            self._unoccluded,
-            result,
+            *tail,
         )
-        # both kernels: a work-item per patch row of A[c][m]. The ray kernel
-        # bins the triangles for its row, a work-group per (m, c) (PoCL's
-        # own, larger groups crashed a worker thread's stack with an earlier,
-        # larger private bin); the area kernel tests its row once per rectangle
+        # every kernel: a work-item per patch row of A[c][m]. The ray and
+        # coverage kernels cull the triangles for their row, a work-group per
+        # (m, c) (PoCL's own, larger groups crashed a worker thread's stack
+        # with an earlier, larger private bin); the area kernel tests its row
+        # once per rectangle
         size = (scene.shape[0], m, c)
-        local = (scene.shape[0], 1, 1) if self.visibility == "rays" else None
+        local = None if self.visibility == "area" else (scene.shape[0], 1, 1)
         cl.enqueue_nd_range_kernel(state.queue, self._kernel, size, local)
         event = cl.enqueue_copy(state.queue, out, result, is_blocking=False)
+        check = None
+        if overflow is not None:
+            flag = overflow
+            # the queue is in order: this copy ends after the matrices' copy
+            event = cl.enqueue_copy(state.queue, flag, tail[-1], is_blocking=False)
+
+            def check() -> bool:
+                """True when the launch stayed within its capacities; else redo it."""
+                if not flag[0]:
+                    return True
+                for bit, name in enumerate(("TRI_CAP", "EVENT_CAP", "PIECE_CAP")):
+                    if flag[0] & (1 << bit):
+                        self._capacity[name] *= 2
+                self._kernel = self._build_kernel()
+                self.enqueue(positions, out=out).result()
+                return False
+
         state.queue.flush()
-        return PendingMatrices(out, event, tuple(primitives), lambda: spare.append(result))
+        return PendingMatrices(
+            out, event, tuple(primitives) + tuple(tail), lambda: spare.append(result), check
+        )
 
 
 class PendingMatrices:
@@ -326,8 +513,10 @@ class PendingMatrices:
         event: cl.Event,
         buffers: tuple,
         release: Callable[[], None],
+        check: Callable[[], bool] | None = None,
     ) -> None:
         self._out = out
+        self._check = check  # redoes the launch past a kernel's capacity
         self._event: cl.Event | None = event
         self._buffers: tuple | None = buffers  # kept alive until the copy is done
         self._release = release  # hands the output buffer back for reuse
@@ -338,6 +527,9 @@ class PendingMatrices:
             self._event.wait()
             self._event, self._buffers = None, None
             self._release()
+            if self._check is not None:
+                self._check()
+                self._check = None
         return self._out
 
 

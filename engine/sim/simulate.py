@@ -73,7 +73,7 @@ class CaptureModel:
         Factor on the setup's subsamples per patch axis.
     wall_oversample : int
         Points per wall-pixel axis averaged into each measurement.
-    visibility : {"auto", "rays", "area"}
+    visibility : {"auto", "rays", "area", "coverage"}
         The transport kernel of the fine model (:class:`TransportModel`).
     """
 

@@ -146,7 +146,7 @@ def _add_transport(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--visibility",
-        choices=("auto", "rays", "area"),
+        choices=("auto", "rays", "area", "coverage"),
         default="auto",
         help="kernel: ray casting, or the exact cell coverage of a flat plate "
         "(default auto: area for a plate, rays otherwise)",
@@ -324,7 +324,7 @@ def _add_scaling(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--setup", default="nature2019", metavar="S", help="default: nature2019")
     p.add_argument(
         "--visibility",
-        choices=["auto", "rays", "area"],
+        choices=("auto", "rays", "area", "coverage"),
         default="auto",
         help="kernel (default auto: area for a plate)",
     )
