@@ -28,8 +28,10 @@
  * linear function).  Rounding (float, in coordinates relative to the patch
  * centre) is the only error, and the shadowed area is continuous in the
  * vertices, so A(p_o) is continuous in p_o, where point sampling is
- * piecewise constant.  Front- and back-facing triangles are all projected:
- * open meshes and triangle soups are handled like closed ones.
+ * piecewise constant.  Front- and back-facing triangles are all projected
+ * for open meshes and triangle soups; of a closed orientable surface
+ * (facing != 0) only those of one projected orientation are, since a line
+ * through it crosses one of each.
  *
  * Culling.  The host orders the triangles into clusters of nearby triangles
  * (cluster_start) and the clusters into groups (group_start), and gives each
@@ -62,6 +64,9 @@
  *            its projection from W lies in the box spanned by these corners
  *   cluster_start [n_clusters + 1]   int     first triangle of each cluster
  *   group_start   [n_groups + 1]     int     first cluster of each group
+ *   facing        [n_tris]           char    +1 / -1: a closed surface's triangle,
+ *                                            kept only where its projection has
+ *                                            that orientation; 0: always kept
  *   unoccluded [M][N]                float   the sum without visibility
  *                                            (transport_unoccluded.cl), which
  *                                            the shadowed part is subtracted from
@@ -263,9 +268,10 @@ static int add_crossing(float *ev, int n, const float xa, const float za, const 
  * append it to (vx, vz) when its projection has area in common with the
  * patch.  TAKE_FULL when it contains the patch, TAKE_OVER when TRI_CAP
  * triangles are already kept, else TAKE_NONE. */
-static int take_triangle(__global const geom_t *p, const geom_t wx, const geom_t wz,
-                         const geom_t cx, const geom_t cz, const float hw, const float hh,
-                         float (*vx)[3], float (*vz)[3], int *n_t, float *zlo, float *zhi)
+static int take_triangle(__global const geom_t *p, const int facing, const geom_t wx,
+                         const geom_t wz, const geom_t cx, const geom_t cz, const float hw,
+                         const float hh, float (*vx)[3], float (*vz)[3], int *n_t, float *zlo,
+                         float *zhi)
 {
     float qx[3], qz[3];
     for (int v = 0; v < 3; ++v) {
@@ -279,8 +285,8 @@ static int take_triangle(__global const geom_t *p, const geom_t wx, const geom_t
     if (xmax <= -hw || xmin >= hw || zmax <= -hh || zmin >= hh)
         return TAKE_NONE;
     const float area2 = (qx[1] - qx[0]) * (qz[2] - qz[0]) - (qz[1] - qz[0]) * (qx[2] - qx[0]);
-    if (area2 == 0.0f)
-        return TAKE_NONE; /* edge-on: no area */
+    if (area2 == 0.0f || facing * area2 < 0)
+        return TAKE_NONE; /* edge-on, or a closed surface's other side */
     const int meets = meets_patch(qx, qz, area2 > 0 ? 1.0f : -1.0f, hw, hh);
     if (meets == 0)
         return TAKE_NONE;
@@ -307,6 +313,7 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
                              __global const float *mu_h, __global const float *mu_v,
                              __global const geom_t *proj, __global const geom_t *boxes,
                              __global const int *cluster_start, __global const int *group_start,
+                             __global const char *facing,
                              __global const float *unoccluded, __global float *out,
                              __global int *overflow)
 {
@@ -412,8 +419,8 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
             for (int i = 0; i < n_bin && !full && !over; ++i) {
                 if (bin_hi[i] - cx < -half_w || bin_lo[i] - cx > half_w)
                     continue;
-                const int r = take_triangle(tri + (size_t)bin[i] * 9, wx, wz, cx, cz, hw, hh, vx,
-                                            vz, &n_t, &zlo, &zhi);
+                const int r = take_triangle(tri + (size_t)bin[i] * 9, facing[bin[i]], wx, wz, cx,
+                                            cz, hw, hh, vx, vz, &n_t, &zlo, &zhi);
                 full = r == TAKE_FULL;
                 over = r == TAKE_OVER;
             }
@@ -432,8 +439,8 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
                     continue;
             }
             for (int t = cluster_start[k]; t < cluster_start[k + 1] && !full && !over; ++t) {
-                const int r = take_triangle(tri + (size_t)t * 9, wx, wz, cx, cz, hw, hh, vx, vz,
-                                            &n_t, &zlo, &zhi);
+                const int r = take_triangle(tri + (size_t)t * 9, facing[t], wx, wz, cx, cz, hw,
+                                            hh, vx, vz, &n_t, &zlo, &zhi);
                 full = r == TAKE_FULL;
                 over = r == TAKE_OVER;
             }

@@ -168,6 +168,60 @@ def load_obj(path: Path, *, limits: MeshLimits | None = None) -> FloatArray:
     return v[np.asarray(tris)]
 
 
+def closed_surface_orientation(triangles: FloatArray) -> NDArray[np.int8] | None:
+    """Signs that orient ``triangles`` (T, 3, 3) consistently, when they form closed surfaces.
+
+    Vertices are identified by equal coordinates. The triangles form closed,
+    orientable surfaces when every edge is shared by exactly two triangles
+    and the triangles can be given orientations (+1 keeps a triangle's
+    vertex order, −1 reverses it) such that each shared edge is traversed
+    once in each direction; then a line that crosses the surfaces crosses
+    one triangle of each projected orientation, so the shadow is the union
+    of the projections of the triangles of one orientation alone.
+
+    Returns
+    -------
+    ndarray of int8, shape (T,), or None
+        The signs (one surface's choice of the two is arbitrary), or None
+        when the triangles are not closed orientable surfaces.
+    """
+    _, index = np.unique(triangles.reshape(-1, 3), axis=0, return_inverse=True)
+    tri = index.reshape(-1, 3)
+    n = len(tri)
+    directed = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    owner = np.tile(np.arange(n), 3)
+    if np.any(directed[:, 0] == directed[:, 1]):
+        return None
+    undirected = np.sort(directed, axis=1)
+    _, edge, counts = np.unique(undirected, axis=0, return_inverse=True, return_counts=True)
+    if np.any(counts != 2):
+        return None
+    order = np.argsort(edge, kind="stable")  # the two uses of each edge, side by side
+    first, second = order[0::2], order[1::2]
+    # +1 where the two triangles traverse the shared edge in opposite directions
+    opposite = np.where(directed[first, 0] == directed[second, 1], 1, -1)
+    neighbours: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    for a, b, o in zip(owner[first], owner[second], opposite, strict=True):
+        neighbours[a].append((b, int(o)))
+        neighbours[b].append((a, int(o)))
+    sign = np.zeros(n, dtype=np.int8)
+    for seed in range(n):
+        if sign[seed]:
+            continue
+        sign[seed] = 1
+        stack = [seed]
+        while stack:
+            t = stack.pop()
+            for u, o in neighbours[t]:
+                want = sign[t] * o
+                if sign[u] == 0:
+                    sign[u] = want
+                    stack.append(u)
+                elif sign[u] != want:
+                    return None  # not orientable
+    return sign
+
+
 @dataclass(frozen=True)
 class OccluderPart:
     """One rigid part of the occluder, placed relative to the anchor.
@@ -308,6 +362,20 @@ class Occluder:
             top = max(float(z0), 0.0)
             rects.append((xc - half, xc + half, 0.0, top, y))
         return np.asarray(rects, dtype=np.float64)
+
+    def facing_signs(self) -> NDArray[np.int8]:
+        """Per triangle of :meth:`triangles`: ±1 for a closed surface's, 0 for any other.
+
+        A part whose own triangles form closed orientable surfaces gets the
+        orientation signs of :func:`closed_surface_orientation`; open parts
+        and stands get 0 (every triangle counts).
+        """
+        signs = []
+        for p in self.parts:
+            closed = closed_surface_orientation(p.local_triangles)
+            signs.append(np.zeros(len(p.local_triangles), np.int8) if closed is None else closed)
+            signs.append(np.zeros(2 if p.stand_width > 0.0 else 0, np.int8))
+        return np.concatenate(signs)
 
     @property
     def triangle_count(self) -> int:

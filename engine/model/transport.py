@@ -287,7 +287,12 @@ class TransportModel:
             self._order = kept[order]
             self._n_prims = len(self._order)
             self._cluster_start, self._group_start = cluster_start, group_start
-            self._clusters = [upload(cluster_start, np.int32), upload(group_start, np.int32)]
+            facing = setup.occluder.facing_signs()[self._order]
+            self._clusters = [
+                upload(cluster_start, np.int32),
+                upload(group_start, np.int32),
+                upload(facing, np.int8),
+            ]
         patch_area = setup.scene.patch_width * setup.scene.patch_height
         self._scale = np.float32(setup.wall.distance**2 * patch_area / s**2)
         self._unoccluded = self._unoccluded_sums(s)
