@@ -2,8 +2,8 @@
 
 Configuration (every test here unless it says otherwise): the ``nature2019``
 geometry on a 32 × 32 wall grid, an 8 × 10 scene grid and 4 × 4 cells per
-patch (the plate's exact-area kernel; the box and the chair, ray-cast, get
-the paper's 8 × 8 samples); captures simulated with the simulator's finer
+patch (exact-area visibility: the plate's kernel, and the coverage kernel
+for the box and the chair); captures simulated with the simulator's finer
 model (twice the cells per patch axis and 2 × 2 points per wall pixel: no
 inverse crime), Poisson noise and a smooth tilted ambient light. The search
 follows :data:`SCHEDULE`, the published schedule made small enough for a
@@ -23,9 +23,7 @@ few seconds per search:
 
 The issue's targets (≤ 1 cm at 1e6 photo-electrons with 20 % ambient light
 for four scenes, ≤ 2 cm at 1e5, 50 % tilted ambient light, a box and a
-chair-like mesh) are asserted as they are; where this configuration misses
-them the test is marked xfail with the measured error (see
-:data:`MISSES`) instead of a looser threshold. These small captures draw
+chair-like mesh) are asserted as they are. These small captures draw
 their scenes on the 8 × 10 grid itself; the last test runs one full-size
 job on a scene rendered with 2 × 2 pixels per patch, as the benchmarks do.
 """
@@ -526,43 +524,16 @@ def test_stein_term_is_reproducible_and_scales_with_the_noise_variance() -> None
 
 # ------------------------------------------------------------- accuracy
 
-#: Cases that miss the issue's target on this small configuration, with the
-#: error measured when the test was written (seed 0). The plate cases meet
-#: it (0.01–0.42 cm; letters 0.12 cm since the TV-fit stage, 2 cm before)
-#: since the exact-area visibility kernel and the valley scan. The box and the
-#: chair go through the ray-casting
-#: kernel (here with the paper's L = 64 samples per patch, the simulator 256),
-#: whose point-sampled visibility makes A(p) piecewise constant in p and the
-#: residual jagged: the chair lands 0.8–2.0 cm off, the box about 2 cm (on 8 x 8
-#: samples in stage 3; 5.24 cm on 4 x 4).
-MISSES: dict[str, str] = {
-    "box-1e6": "4.27 cm (dx -3.10, dy -2.94 cm) with stage 4 (the evidence), 10.02 cm without it "
-    "(dx -6.95, dy -7.21 cm: a wrong depth), with the valley on 4 x 4 point "
-    "samples per patch for meshes (1.87 cm on 2 x 2, which left the full-size chair's estimate "
-    "to the last bits; at full size the box lands 0.33-0.48 cm off either way): point-sampled "
-    "visibility, jagged residual on this 8 x 10 scene grid",
-    "chair-1e6": "1.08 cm (dy +0.91 cm) with stage 4 (the evidence); without it 2.57 cm "
-    "(dz +1.52 cm; 1.84 cm with the valley on 2 x 2 samples per patch, "
-    "1.95 cm with stage 3's x scan at 1 mm): on this 8 x 10 scene grid the jagged residual "
-    "amplifies last-bit differences",
-}
-
-
-def _accuracy_case(case_id: str, *args) -> pytest.param:
-    marks = [pytest.mark.xfail(reason=MISSES[case_id], strict=False)] if case_id in MISSES else []
-    return pytest.param(*args, id=case_id, marks=marks)
-
-
 ACCURACY = [
-    # id, scene, photons, ambient, tilt, occluder, limit (cm)
-    _accuracy_case("bars-1e6", "bars", 1e6, 0.2, (0.3, -0.2), "plate", 1.0),
-    _accuracy_case("letters-1e6", "letters", 1e6, 0.2, (0.3, -0.2), "plate", 1.0),
-    _accuracy_case("mushroom-1e6", "mushroom", 1e6, 0.2, (0.3, -0.2), "plate", 1.0),
-    _accuracy_case("blobs-1e6", "blobs", 1e6, 0.2, (0.3, -0.2), "plate", 1.0),
-    _accuracy_case("mushroom-1e5", "mushroom", 1e5, 0.2, (0.3, -0.2), "plate", 2.0),
-    _accuracy_case("mushroom-1e6-ambient50", "mushroom", 1e6, 0.5, (0.6, -0.5), "plate", 1.0),
-    _accuracy_case("box-1e6", "mushroom", 1e6, 0.2, (0.3, -0.2), "box", 1.0),
-    _accuracy_case("chair-1e6", "mushroom", 1e6, 0.2, (0.3, -0.2), "chair", 1.0),
+    # scene, photons, ambient, tilt, occluder, limit (cm)
+    pytest.param("bars", 1e6, 0.2, (0.3, -0.2), "plate", 1.0, id="bars-1e6"),
+    pytest.param("letters", 1e6, 0.2, (0.3, -0.2), "plate", 1.0, id="letters-1e6"),
+    pytest.param("mushroom", 1e6, 0.2, (0.3, -0.2), "plate", 1.0, id="mushroom-1e6"),
+    pytest.param("blobs", 1e6, 0.2, (0.3, -0.2), "plate", 1.0, id="blobs-1e6"),
+    pytest.param("mushroom", 1e5, 0.2, (0.3, -0.2), "plate", 2.0, id="mushroom-1e5"),
+    pytest.param("mushroom", 1e6, 0.5, (0.6, -0.5), "plate", 1.0, id="mushroom-1e6-ambient50"),
+    pytest.param("mushroom", 1e6, 0.2, (0.3, -0.2), "box", 1.0, id="box-1e6"),
+    pytest.param("mushroom", 1e6, 0.2, (0.3, -0.2), "chair", 1.0, id="chair-1e6"),
 ]
 
 
@@ -573,11 +544,10 @@ def test_localization_accuracy(
     if occluder == "plate":
         setup, truth = base_setup(), TRUE_POSITION
     elif occluder == "box":
-        # meshes go through the ray-casting kernel: the paper's L = 64 samples per patch
-        setup, truth = base_setup(parts=BOX_PARTS).with_subsamples(8), BOX_POSITION
+        setup, truth = base_setup(parts=BOX_PARTS), BOX_POSITION
     else:
         mesh = OccluderPart.mesh(load_obj(chair_obj(tmp_path / "chair.obj")))
-        setup, truth = base_setup(parts=[mesh]).with_subsamples(8), CHAIR_POSITION
+        setup, truth = base_setup(parts=[mesh]), CHAIR_POSITION
     y = capture(setup, scene, truth, photons=photons, ambient=ambient, tilt=tilt)
     est = localize_occluder(setup, y, schedule=SCHEDULE)
     err = error_cm(est.position, truth)
@@ -602,8 +572,8 @@ def full_size_transport() -> np.ndarray:
 @pytest.mark.parametrize(
     "scene, photons, limit",
     [
-        pytest.param("bars", 1e6, 1.0, id="bars-1e6"),
-        pytest.param("blobs", 1e5, 2.0, id="blobs-1e5"),
+        pytest.param(1e6, 1.0, id="bars-1e6", id="bars"),
+        pytest.param(1e5, 2.0, id="blobs-1e5", id="blobs"),
     ],
 )
 def test_full_size_job_on_a_scene_finer_than_the_reconstruction_grid(

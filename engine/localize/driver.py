@@ -17,6 +17,8 @@ to ``None`` is skipped (stage 1 always runs).
 
 from __future__ import annotations
 
+import time
+
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -73,7 +75,8 @@ class OccluderEstimate:
         What each stage saw: ``coarse`` (grid axes and scores per channel)
         and ``rounds`` (the score along each refined axis) of stage 1;
         ``valley``, ``valley_rescan`` (and ``polish``) of stage 2; ``tv`` of
-        stage 3; ``evidence`` of stage 4.
+        stage 3; ``evidence`` of stage 4; ``stages``: per stage that ran,
+        its wall time (``seconds``) and ``evaluations``.
     evaluations : int
         Transport matrices evaluated over all stages.
     """
@@ -129,16 +132,27 @@ def _localize(
         raise InputError(f"measurement must be (rows, cols, channels), got shape {y.shape}")
     report = progress or (lambda stage_name, fraction: None)
     diff = schedule.difference
+    clock = time.perf_counter()
+    stages: dict[str, dict[str, float]] = {}
+
+    def finished(stage: str, n_eval: int) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        stages[stage] = {"seconds": now - clock, "evaluations": n_eval}
+        clock = now
+
     first = search_subspace(setup, y, config=schedule.subspace, difference=diff, progress=report)
     landscape = first.landscape
     evaluations = first.evaluations
     position = first.position
+    finished("subspace", first.evaluations)
     if schedule.valley is not None:
         position, more, n_eval = follow_valley(
             setup, y, position, config=schedule.valley, difference=diff, progress=report
         )
         landscape.update(more)
         evaluations += n_eval
+        finished("valley", n_eval)
     if schedule.tv_fit is not None:
         alternatives = [
             np.asarray(t["position"])
@@ -155,11 +169,14 @@ def _localize(
             alternatives=alternatives,
         )
         evaluations += n_eval
+        finished("tv_fit", n_eval)
     if schedule.evidence is not None:
         position, landscape["evidence"], n_eval = refine_by_evidence(
             setup, y, position, config=schedule.evidence, progress=report
         )
         evaluations += n_eval
+        finished("evidence", n_eval)
+    landscape["stages"] = stages
     return OccluderEstimate(
         position=as_xyz(position),
         per_channel=[as_xyz(p) for p in first.per_channel],

@@ -45,11 +45,10 @@ class EvidenceConfig:
 
     Attributes
     ----------
-    wall_shape, subsamples, mesh_subsamples :
+    wall_shape, subsamples :
         Its grids (the scene grid is the setup's): the full-width wall of
-        stage 3's final rounds (capped at the measurement's), 4 × 4
-        exact-area cells per patch for the plate and 8 × 8 point samples for
-        ray-cast occluders.
+        stage 3's final rounds (capped at the measurement's) and 4 × 4
+        exact-area cells per patch.
     smoothness : float
         ε of the prior's precision ∇ᵀ∇ + ε I (correlations over about
         ε^{-1/2} patches).
@@ -57,7 +56,7 @@ class EvidenceConfig:
         The first simplex's steps (m in x, y, z), the size (m) at which the
         simplex stops and the cap on evaluations (about 70 are used).
     refine_misfit, refine_move, refine_columns :
-        The second pass (flat plate only) runs on ``refine_columns`` times
+        The second pass runs on ``refine_columns`` times
         the scene columns where the first pass's fit leaves χ²/ν above
         ``refine_misfit`` in some channel
         (:meth:`~periscope.engine.inverse.evidence.SceneEvidence.misfit`) or
@@ -76,7 +75,6 @@ class EvidenceConfig:
 
     wall_shape: tuple[int, int] = (52, 126)
     subsamples: int | None = 4
-    mesh_subsamples: int | None = 8
     smoothness: float = 0.1
     simplex: tuple[float, float, float] = (0.001, 0.0015, 0.001)
     tolerance: float = 2e-5
@@ -100,7 +98,7 @@ def refine_by_evidence(
 
     ``setup`` is the full setup and ``y`` the measurement (rows, cols, C).
     """
-    sub = config.subsamples if setup.occluder.is_flat_plate else config.mesh_subsamples
+    sub = config.subsamples
     wall = at_most(config.wall_shape, y.shape[:2])
     return polish_by_evidence(
         stage_setup(setup, wall, None, sub), y, start, config=config, progress=progress
@@ -131,9 +129,8 @@ def polish_by_evidence(
     ``config.tolerance`` (m) or after ``config.max_evaluations``; the
     start is one of its vertices, so the
     result is never less likely than the start. The evidence is smooth in p
-    for the flat plate (exact-area visibility) and needs no warm start, so
-    a simplex fits it better than coordinate rounds. For the flat plate,
-    where the fit at the end leaves χ²/ν above ``config.refine_misfit``
+    (exact-area visibility) and needs no warm start, so a simplex fits it
+    better than coordinate rounds. Where the fit at the end leaves χ²/ν above ``config.refine_misfit``
     in some channel (:meth:`SceneEvidence.misfit`), or where it moved
     along x by more than ``config.refine_move`` periods of the patch
     lattice (:func:`lattice_step`), a second pass runs on
@@ -171,9 +168,7 @@ def polish_by_evidence(
     factor = config.refine_columns
     poor_fit = max(trace["misfit"]) > config.refine_misfit
     far_move = trace["moved_periods"] > config.refine_move
-    # ray-cast meshes: their point-sampled visibility leaves a misfit of its own
-    plate = setup.occluder.is_flat_plate
-    if plate and factor > 1 and (poor_fit or far_move) and not too_far(best):
+    if factor > 1 and (poor_fit or far_move) and not too_far(best):
         finer = setup.with_scene_shape((rows, cols * factor))
         # from the first pass's end and from stage 3's estimate, the more likely
         # end kept: on the finer grid's own lattice ripple (one period 2.6 mm

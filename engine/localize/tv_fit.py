@@ -49,14 +49,8 @@ class TVFitConfig:
         from the occluder (about 5 mm), so a local step can stop a ripple
         away; the parabolic step and the local round after it refine within
         the ripple.
-    mesh_rounds :
-        ``rounds`` where the occluder goes through the ray-casting kernel;
-        they keep a third, 0.8-mm round.
     wall_shape, subsamples :
-        The rounds' grids for the flat plate (the scene grid is the setup's).
-    mesh_wall_shape, mesh_subsamples :
-        The same for ray-cast occluders: at 4 × 4 point samples per patch F
-        is biased; 8 × 8 on a 42 × 42 wall cost about the same.
+        The rounds' grids (the scene grid is the setup's).
     lam : float
         λ of the fit (dimensionless, B normalized to σ₁ = 1).
     iterations, inner_iterations : int
@@ -85,15 +79,8 @@ class TVFitConfig:
         ((0.02, 0.0, 0.0), 21, "x"),
         ((0.002, 0.004, 0.002), 5, "xzy"),
     )
-    mesh_rounds: tuple[Round, ...] = (
-        ((0.02, 0.0, 0.0), 21, "x"),
-        ((0.002, 0.004, 0.002), 5, "xzy"),
-        ((0.0008, 0.0015, 0.0008), 5, "xzy"),
-    )
     wall_shape: tuple[int, int] | None = (52, 52)
     subsamples: int | None = 4
-    mesh_wall_shape: tuple[int, int] | None = (42, 42)
-    mesh_subsamples: int | None = 8
     lam: float = 1e-3
     iterations: int = 50
     inner_iterations: int = 3
@@ -117,15 +104,10 @@ def refine_by_tv_fit(
 ) -> tuple[NDArray, list[dict], int]:
     """Stage 3 as a whole: :func:`polish_by_tv_fit` on the stage's grids.
 
-    ``setup`` is the full setup; the grids are ``config``'s for the flat
-    plate or for a ray-cast occluder.
+    ``setup`` is the full setup; the grids are ``config``'s.
     """
-    if setup.occluder.is_flat_plate:
-        wall, sub = config.wall_shape, config.subsamples
-    else:
-        wall, sub = config.mesh_wall_shape, config.mesh_subsamples
     return polish_by_tv_fit(
-        stage_setup(setup, wall, None, sub),
+        stage_setup(setup, config.wall_shape, None, config.subsamples),
         y,
         start,
         config=config,
@@ -352,8 +334,7 @@ def polish_by_tv_fit(
         )
 
     crit = criterion(setup, config.stein_probes)
-    plate = setup.occluder.is_flat_plate
-    rounds = config.rounds if plate else config.mesh_rounds
+    rounds = config.rounds
     final_rounds = config.final_rounds
     ray_centre = scene_centre(setup) if config.depth_along_ray else None
     first = np.asarray(start, dtype=np.float64)

@@ -11,8 +11,8 @@ residual of the full model fitted to all three channels,
            \\,/\\, \\lVert d_c \\rVert^2,
 
 (regularized least squares on the differenced data, B normalized to
-σ₁(B) = 1 so that μ is dimensionless), with the exact-area visibility of
-the flat plate (there R is continuous in p).
+σ₁(B) = 1 so that μ is dimensionless), with exact-area visibility (the
+plate's or a mesh's coverage: R is continuous in p).
 
 R is lowest at the truth but, from centimetres away, a local search
 stalls: R is sharply determined across the ray from the middle of the
@@ -68,11 +68,6 @@ class ValleyConfig:
         The scan's grids (``None``: the setup's). The reduced scene grid
         makes the scan about 10× cheaper and its minimum stays at the true
         depth; its (x, z) are coarser, hence the re-scan.
-    mesh_subsamples : int or None
-        Samples per patch axis of the scan and re-scan instead of
-        ``subsamples`` where the occluder goes through the ray-casting
-        kernel (anything but the flat plate): at 2 × 2 point samples per
-        patch R is too jagged in (x, z) for its line minima.
     fine_step, fine_span, fine_rounds :
         The re-scan around the scan's lowest point: depth step and
         half-width (m; span 0 skips it) and its (x, z) rounds, to 0.8 mm.
@@ -93,7 +88,6 @@ class ValleyConfig:
     wall_shape: tuple[int, int] | None = (42, 42)
     scene_shape: tuple[int, int] | None = (15, 18)
     subsamples: int | None = 2
-    mesh_subsamples: int | None = 4
     fine_step: float = 0.01
     fine_span: float = 0.03
     fine_scene_shape: tuple[int, int] | None = (22, 27)
@@ -120,7 +114,7 @@ def follow_valley(
     transport evaluations.
     """
     report = progress or (lambda stage_name, fraction: None)
-    sub = config.subsamples if setup.occluder.is_flat_plate else config.mesh_subsamples
+    sub = config.subsamples
     landscape: dict = {}
     evaluations = 0
     valley_setup = stage_setup(setup, config.wall_shape, config.scene_shape, sub)

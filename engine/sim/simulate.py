@@ -74,7 +74,9 @@ class CaptureModel:
     wall_oversample : int
         Points per wall-pixel axis averaged into each measurement.
     visibility : {"auto", "rays", "area", "coverage"}
-        The transport kernel of the fine model (:class:`TransportModel`).
+        The transport kernel of the fine model (:class:`TransportModel`);
+        ``auto`` takes the exact area for a flat plate and point-sampled
+        rays for any other occluder, a kernel other than the inversion's.
     """
 
     photons: float = 1e6
@@ -157,6 +159,9 @@ def fine_transport(
     height = (wall.z_range[1] - wall.z_range[0]) / wall.shape[0]
     offsets = (np.arange(k) + 0.5) / k - 0.5  # sub-pixel centres, in pixels
     total = np.zeros((wall.size, render.scene.size))
+    vis = model.visibility
+    if vis == "auto":
+        vis = "area" if setup.occluder.is_flat_plate else "rays"
     for fx in offsets:
         for fz in offsets:
             shifted = dataclasses.replace(
@@ -164,9 +169,7 @@ def fine_transport(
                 x_range=(wall.x_range[0] + fx * width, wall.x_range[1] + fx * width),
                 z_range=(wall.z_range[0] + fz * height, wall.z_range[1] + fz * height),
             )
-            model_at = TransportModel(
-                dataclasses.replace(render, wall=shifted), visibility=model.visibility
-            )
+            model_at = TransportModel(dataclasses.replace(render, wall=shifted), visibility=vis)
             total += model_at.matrix(position)
     total /= k * k
     return total
