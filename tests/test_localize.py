@@ -572,8 +572,8 @@ def full_size_transport() -> np.ndarray:
 @pytest.mark.parametrize(
     "scene, photons, limit",
     [
-        pytest.param(1e6, 1.0, id="bars-1e6", id="bars"),
-        pytest.param(1e5, 2.0, id="blobs-1e5", id="blobs"),
+        pytest.param("bars", 1e6, 1.0, id="bars-1e6"),
+        pytest.param("blobs", 1e5, 2.0, id="blobs-1e5"),
     ],
 )
 def test_full_size_job_on_a_scene_finer_than_the_reconstruction_grid(

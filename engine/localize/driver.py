@@ -18,7 +18,6 @@ to ``None`` is skipped (stage 1 always runs).
 from __future__ import annotations
 
 import time
-
 from dataclasses import dataclass, field, replace
 
 import numpy as np

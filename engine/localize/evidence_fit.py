@@ -127,11 +127,11 @@ def polish_by_evidence(
     grid). Nelder–Mead from ``start`` with a first simplex of
     ``config.simplex`` (m per axis), until the simplex is within
     ``config.tolerance`` (m) or after ``config.max_evaluations``; the
-    start is one of its vertices, so the
-    result is never less likely than the start. The evidence is smooth in p
-    (exact-area visibility) and needs no warm start, so a simplex fits it
-    better than coordinate rounds. Where the fit at the end leaves χ²/ν above ``config.refine_misfit``
-    in some channel (:meth:`SceneEvidence.misfit`), or where it moved
+    start is one of its vertices, so the result is never less likely than
+    the start. The evidence is smooth in p (exact-area visibility) and
+    needs no warm start, so a simplex fits it better than coordinate
+    rounds. Where the fit at the end leaves χ²/ν above
+    ``config.refine_misfit`` in some channel (:meth:`SceneEvidence.misfit`), or where it moved
     along x by more than ``config.refine_move`` periods of the patch
     lattice (:func:`lattice_step`), a second pass runs on
     ``config.refine_columns`` times the scene columns, from the first
