@@ -1,7 +1,8 @@
 """One job, end to end: measurement + setup → occluder estimate → hidden scene.
 
 :func:`run_job` is the single way a job runs; the command line, the
-service's workers and any batch backend call it. It does no file I/O: the
+service's workers and the cluster backend call it (the cluster runs its two
+parts, :func:`locate` and :func:`complete_job`, as separate tasks). It does no file I/O: the
 caller ingests the capture (:mod:`periscope.engine.capture.ingest`) and writes the
 result (:mod:`periscope.engine.report`).
 """
@@ -72,6 +73,71 @@ def model_fit(a: NDArray, image: NDArray, y: NDArray) -> NDArray[np.float64]:
     return fit + offset
 
 
+@dataclass(frozen=True)
+class Located:
+    """Where the occluder is, as the first part of a job found it.
+
+    Attributes
+    ----------
+    position : (x, y, z)
+        The anchor position used for the reconstruction, metres.
+    estimate : OccluderEstimate or None
+        Localization's estimate (None when the position was given).
+    seconds : float or None
+        Localization's wall time (None when the position was given).
+    """
+
+    position: tuple[float, float, float]
+    estimate: OccluderEstimate | None
+    seconds: float | None
+
+
+def locate(
+    setup: Setup,
+    measurement: Measurement,
+    options: JobOptions | None = None,
+    *,
+    progress: ProgressFn | None = None,
+) -> Located:
+    """The first part of :func:`run_job`: the occluder's position (localized unless known).
+
+    Parameters
+    ----------
+    setup : Setup
+    measurement : Measurement
+        At the setup's wall grid.
+    options : JobOptions, optional
+    progress : callable, optional
+        ``progress(stage, fraction)``; stages "localize:…".
+    """
+    options = options or JobOptions()
+    report = progress or (lambda stage, fraction: None)
+    if measurement.shape != setup.wall.shape:
+        raise InputError(
+            f"measurement grid {measurement.shape} does not match the setup's {setup.wall.shape}"
+        )
+    estimate: OccluderEstimate | None = None
+    seconds: float | None = None
+    t0 = time.perf_counter()
+    if options.occluder is not None:
+        position = options.occluder
+    elif options.localize:
+        estimate = localize_occluder(
+            setup,
+            measurement.data,
+            schedule=options.schedule,
+            progress=lambda stage, f: report(f"localize:{stage}", f),
+        )
+        position = estimate.position
+        seconds = time.perf_counter() - t0
+    elif setup.occluder.position is not None:
+        position = setup.occluder.position
+    else:
+        raise InputError("no occluder position: localize, or give one")
+    check_occluder_position(setup, position)
+    return Located((float(position[0]), float(position[1]), float(position[2])), estimate, seconds)
+
+
 def run_job(
     setup: Setup,
     measurement: Measurement,
@@ -90,32 +156,36 @@ def run_job(
     progress : callable, optional
         ``progress(stage, fraction)``; stages "localize", "reconstruct".
     """
+    located = locate(setup, measurement, options, progress=progress)
+    return complete_job(setup, measurement, located, options, progress=progress)
+
+
+def complete_job(
+    setup: Setup,
+    measurement: Measurement,
+    located: Located,
+    options: JobOptions | None = None,
+    *,
+    progress: ProgressFn | None = None,
+) -> JobResult:
+    """The second part of :func:`run_job`: the reconstruction at ``located.position``.
+
+    Parameters
+    ----------
+    setup : Setup
+    measurement : Measurement
+    located : Located
+        From :func:`locate` (on this or another process).
+    options : JobOptions, optional
+    progress : callable, optional
+        ``progress(stage, fraction)``; stage "reconstruct".
+    """
     options = options or JobOptions()
     report = progress or (lambda stage, fraction: None)
-    if measurement.shape != setup.wall.shape:
-        raise InputError(
-            f"measurement grid {measurement.shape} does not match the setup's {setup.wall.shape}"
-        )
+    position = located.position
     timings: dict[str, float] = {}
-    estimate: OccluderEstimate | None = None
-    t0 = time.perf_counter()
-    if options.occluder is not None:
-        position = options.occluder
-    elif options.localize:
-        estimate = localize_occluder(
-            setup,
-            measurement.data,
-            schedule=options.schedule,
-            progress=lambda stage, f: report(f"localize:{stage}", f),
-        )
-        position = estimate.position
-        timings["localize"] = time.perf_counter() - t0
-    elif setup.occluder.position is not None:
-        position = setup.occluder.position
-    else:
-        raise InputError("no occluder position: localize, or give one")
-    check_occluder_position(setup, position)
-
+    if located.seconds is not None:
+        timings["localize"] = located.seconds
     t1 = time.perf_counter()
     report("reconstruct", 0.0)
     a = TransportModel(setup).matrix(position)
@@ -146,12 +216,12 @@ def run_job(
         else rec.image / np.asarray(measurement.channel_gains),
         measurement.data,
     )
-    timings["total"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t1 + (located.seconds or 0.0)
     return JobResult(
         setup=setup,
         measurement=measurement,
-        position=(float(position[0]), float(position[1]), float(position[2])),
-        estimate=estimate,
+        position=position,
+        estimate=located.estimate,
         reconstruction=rec,
         model_fit=fit,
         timings=timings,
