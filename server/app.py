@@ -3,7 +3,8 @@
 :func:`create_app` builds one application for one data folder. Starting it
 (uvicorn's lifespan) takes the folder's lock, queues again any job a killed
 predecessor left running (counting the attempt as one that died), and
-starts the worker pool and the validation threads; stopping it ends them.
+starts the worker pool (or, with ``scheduler``, the client of a Dask
+cluster) and the validation threads; stopping it ends them.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from periscope.engine.errors import InputError
 from periscope.server.api import router
+from periscope.server.cluster_pool import ClusterPool
 from periscope.server.config import ServiceConfig
 from periscope.server.errors import error_response, install_error_handlers
 from periscope.server.guard import GuardMiddleware
@@ -61,7 +63,11 @@ def create_app(config: ServiceConfig) -> FastAPI:
         store = JobStore(config.db_path)
         store.recover(max_retries=config.max_retries)
         validating = Validating()
-        pool = WorkerPool(config, store, validating)
+        pool: WorkerPool | ClusterPool = (
+            ClusterPool(config, store, validating)
+            if config.scheduler
+            else WorkerPool(config, store, validating)
+        )
         executor = ThreadPoolExecutor(config.max_validations, thread_name_prefix="validate")
         app.state.store, app.state.pool = store, pool
         app.state.validating, app.state.validation_executor = validating, executor
@@ -108,12 +114,27 @@ def create_app(config: ServiceConfig) -> FastAPI:
     @app.get(
         "/readyz",
         response_model=Ready,
-        responses={503: {"model": ErrorBody, "description": "no worker free"}},
+        responses={503: {"model": ErrorBody, "description": "no worker free, or no cluster"}},
         tags=["health"],
     )
     async def readyz(request: Request) -> Ready | JSONResponse:
-        """The OpenCL device answered in the workers, and one of them is free."""
+        """The OpenCL device answered in the workers, and one of them is free.
+
+        With a Dask scheduler: the scheduler answers and has workers.
+        """
         status = request.app.state.pool.status()
+        if config.scheduler:
+            if not status["reachable"] or status["workers"] < 1:
+                why = status["error"] or "the cluster has no workers"
+                return error_response(503, "not_ready", why, {"Retry-After": "1"})
+            return Ready(
+                status="ready",
+                device=status["device"],
+                free_workers=status["free"],
+                limits=config.public(),
+                scheduler=status["scheduler"],
+                workers=status["workers"],
+            )
         if status["free"] < 1:
             why = status["error"] or (
                 "all workers are busy" if status["device"] else "the workers are starting"

@@ -20,6 +20,7 @@ max_triangles            ``PERISCOPE_MAX_TRIANGLES``  1,000,000 per mesh
 max_validations          ``PERISCOPE_MAX_VALIDATIONS`` 2 submissions at once
 validation_timeout       ``PERISCOPE_VALIDATION_TIMEOUT`` 300 s per submission
 max_data_bytes           ``PERISCOPE_MAX_DATA_BYTES`` 10 GiB in the data folder
+scheduler                ``PERISCOPE_SCHEDULER``      none (embedded workers)
 api_keys                 ``PERISCOPE_API_KEYS``       none (comma-separated)
 api_key_file             ``PERISCOPE_API_KEY_FILE``   none (one key a line)
 admin_keys               ``PERISCOPE_ADMIN_KEYS``     none (comma-separated)
@@ -100,6 +101,9 @@ class ServiceConfig:
         for a domain's names); empty means the loopback names and ``host``.
     insecure_no_keys : bool
         Allow binding beyond loopback without API keys.
+    scheduler : str or None
+        ``tcp://HOST:PORT`` of a Dask scheduler: jobs run on its cluster
+        instead of ``workers`` local processes.
     """
 
     data_dir: Path = Path("periscope-data")
@@ -124,6 +128,7 @@ class ServiceConfig:
     host: str = "127.0.0.1"
     allowed_hosts: tuple[str, ...] = ()
     insecure_no_keys: bool = False
+    scheduler: str | None = None
 
     def __post_init__(self) -> None:
         positive = (
@@ -143,6 +148,10 @@ class ServiceConfig:
         for name in ("job_timeout", "retention", "validation_timeout"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be a positive number of seconds")
+        if self.scheduler is not None:
+            from periscope.engine.distributed.cluster import check_address
+
+            object.__setattr__(self, "scheduler", check_address(self.scheduler))
 
     @property
     def all_keys(self) -> frozenset[str]:
@@ -185,6 +194,7 @@ class ServiceConfig:
             "validation_timeout": self.validation_timeout,
             "max_data_bytes": self.max_data_bytes,
             "auth": bool(self.all_keys),
+            "backend": "dask" if self.scheduler else "embedded",
         }
 
 
@@ -204,6 +214,7 @@ _ENV: dict[str, tuple[str, type]] = {
     "validation_timeout": ("PERISCOPE_VALIDATION_TIMEOUT", float),
     "max_data_bytes": ("PERISCOPE_MAX_DATA_BYTES", int),
     "device": ("PERISCOPE_DEVICE", str),
+    "scheduler": ("PERISCOPE_SCHEDULER", str),
 }
 
 _TRUE = {"1", "true", "yes", "on"}

@@ -90,3 +90,5 @@ class Ready(BaseModel):
     device: str | None
     free_workers: int
     limits: dict[str, object]
+    scheduler: str | None = None
+    workers: int | None = None

@@ -149,10 +149,15 @@ def run_task(task: dict[str, Any], conn: Connection) -> tuple:
         shutil.rmtree(work, ignore_errors=True)
         message = "internal error while running the job (the server's log has the details)"
         return ("error", job_id, attempt, "internal_error", message)
+    return ("done", job_id, attempt, brief_summary(summary))
+
+
+def brief_summary(summary: dict[str, Any]) -> dict[str, Any]:
+    """The fields of ``result.json`` the job record keeps, as plain JSON values."""
     brief = {
         k: summary[k] for k in ("occluder_position", "occluder_localized", "lambda", "timings")
     }
-    return ("done", job_id, attempt, json.loads(json.dumps(brief, default=_plain)))
+    return json.loads(json.dumps(brief, default=_plain))
 
 
 def _plain(obj: Any) -> Any:

@@ -265,20 +265,13 @@ class WorkerPool:
             self._drop_inputs(record.id)
 
     def _drop_inputs(self, job_id: str) -> None:
-        """Delete a final job's uploads (its results stay)."""
-        record = self.store.get(job_id)
-        if record is None or record.final:
-            shutil.rmtree(self._job_dir(job_id) / "inputs", ignore_errors=True)
+        drop_inputs(self.config, self.store, job_id)
 
     def _job_dir(self, job_id: str) -> Path:
         return self.config.jobs_dir / job_id
 
     def _publish(self, job_id: str, attempt: int) -> None:
-        """Move an attempt's files to ``out`` (replacing any earlier attempt's)."""
-        job_dir = self._job_dir(job_id)
-        out = job_dir / "out"
-        shutil.rmtree(out, ignore_errors=True)
-        os.replace(job_dir / f"attempt-{attempt}", out)
+        publish(self.config, job_id, attempt)
 
     def _kill(self, worker: _Worker) -> None:
         worker.process.kill()
@@ -382,14 +375,39 @@ class WorkerPool:
         now = time.monotonic()
         if now < self._next_janitor:
             return
-        self._next_janitor = now + min(60.0, max(0.5, self.config.retention / 4))
-        for job_id in self.store.expired(time.time() - self.config.retention):
-            shutil.rmtree(self._job_dir(job_id), ignore_errors=True)
-            self.store.delete(job_id)
-        remove_orphans(self.config.jobs_dir, self.store, self.validating)
-        for job_id in self.store.final_ids():
-            if (self._job_dir(job_id) / "inputs").exists():
-                self._drop_inputs(job_id)
+        self._next_janitor = now + janitor_interval(self.config)
+        clean_up(self.config, self.store, self.validating)
+
+
+def janitor_interval(config: ServiceConfig) -> float:
+    """Seconds between two runs of :func:`clean_up`."""
+    return min(60.0, max(0.5, config.retention / 4))
+
+
+def drop_inputs(config: ServiceConfig, store: JobStore, job_id: str) -> None:
+    """Delete a final job's uploads (its results stay)."""
+    record = store.get(job_id)
+    if record is None or record.final:
+        shutil.rmtree(config.jobs_dir / job_id / "inputs", ignore_errors=True)
+
+
+def publish(config: ServiceConfig, job_id: str, attempt: int) -> None:
+    """Move an attempt's files to ``out`` (replacing any earlier attempt's)."""
+    job_dir = config.jobs_dir / job_id
+    out = job_dir / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    os.replace(job_dir / f"attempt-{attempt}", out)
+
+
+def clean_up(config: ServiceConfig, store: JobStore, validating: Validating) -> None:
+    """Delete expired jobs with their folders, orphan folders, and final jobs' uploads."""
+    for job_id in store.expired(time.time() - config.retention):
+        shutil.rmtree(config.jobs_dir / job_id, ignore_errors=True)
+        store.delete(job_id)
+    remove_orphans(config.jobs_dir, store, validating)
+    for job_id in store.final_ids():
+        if (config.jobs_dir / job_id / "inputs").exists():
+            drop_inputs(config, store, job_id)
 
 
 def remove_orphans(jobs_dir: Path, store: JobStore, validating: Validating) -> None:

@@ -32,6 +32,7 @@ LAYERS = [
     {"inverse"},
     {"localize"},
     {"pipeline", "report"},
+    {"distributed"},
     {"sim"},
     {"bench"},
 ]

@@ -71,12 +71,13 @@ def _reporter(tag: str | None) -> ProgressFn | None:
     from distributed import get_worker
 
     worker = get_worker()
-    last = {"time": 0.0, "stage": ""}
+    last_time, last_stage = 0.0, ""
 
     def report(stage: str, fraction: float) -> None:
+        nonlocal last_time, last_stage
         now = time.monotonic()
-        if stage != last["stage"] or now - last["time"] >= PROGRESS_INTERVAL or fraction >= 1:
-            last["time"], last["stage"] = now, stage
+        if stage != last_stage or now - last_time >= PROGRESS_INTERVAL or fraction >= 1:
+            last_time, last_stage = now, stage
             worker.log_event(PROGRESS_TOPIC, [tag, stage, float(fraction)])
 
     return report

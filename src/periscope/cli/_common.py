@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
 
 from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError
@@ -29,6 +32,42 @@ def add_device_argument(parser: argparse.ArgumentParser) -> None:
         help="OpenCL device: 'P:D' indices or a name substring such as 'nvidia' "
         "(default: PERISCOPE_DEVICE, PYOPENCL_CTX, else PoCL's CPU device)",
     )
+
+
+def add_scheduler_argument(parser: argparse.ArgumentParser) -> None:
+    """``--scheduler ADDRESS``: run on a Dask cluster."""
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on the Dask cluster of this scheduler (tcp://HOST:8786); --device then "
+        "names the workers' OpenCL device",
+    )
+
+
+#: Seconds ``--scheduler`` waits for a first worker.
+WORKER_WAIT = 60.0
+
+
+@contextmanager
+def cluster_client(args: argparse.Namespace) -> Iterator[Any]:
+    """A client of ``--scheduler`` with at least one worker; closed afterwards.
+
+    InputError (one line, exit status 2) when the scheduler does not answer,
+    has no worker within :data:`WORKER_WAIT` s, or dask is not installed.
+    """
+    import importlib.util
+
+    if importlib.util.find_spec("distributed") is None:
+        raise InputError("--scheduler needs dask's distributed: pip install 'periscope[cluster]'")
+    from periscope.engine.distributed.cluster import connect, quiet_dask_logs, wait_for_workers
+
+    quiet_dask_logs()
+    client = connect(args.scheduler, device=getattr(args, "device", None))
+    try:
+        wait_for_workers(client, 1, timeout=WORKER_WAIT)
+        yield client
+    finally:
+        client.close()
 
 
 def apply_device(args: argparse.Namespace) -> None:

@@ -8,8 +8,10 @@ from pathlib import Path
 from periscope.cli._common import (
     add_capture_argument,
     add_device_argument,
+    add_scheduler_argument,
     add_setup_argument,
     apply_device,
+    cluster_client,
     load_capture_from_args,
     parse_xyz,
     setup_from_args,
@@ -41,6 +43,7 @@ def _common(p: argparse.ArgumentParser) -> None:
         metavar="L",
         help="TV weight (dimensionless); chosen automatically when omitted",
     )
+    add_scheduler_argument(p)
     add_device_argument(p)
 
 
@@ -92,12 +95,22 @@ def _execute(args: argparse.Namespace, *, localize: bool) -> int:
         lam=args.lam,
         schedule=schedule,
     )
-    apply_device(args)
-    update, close = progress_bar("run" if localize else "reconstruct")
-    try:
-        result = run_job(setup, measurement, options, progress=update)
-    finally:
-        close()
+    if args.scheduler:
+        from periscope.engine.distributed.job import run_on_cluster
+
+        with cluster_client(args) as client:
+            update, close = progress_bar("run" if localize else "reconstruct")
+            try:
+                result = run_on_cluster(client, setup, measurement, options, progress=update)
+            finally:
+                close()
+    else:
+        apply_device(args)
+        update, close = progress_bar("run" if localize else "reconstruct")
+        try:
+            result = run_job(setup, measurement, options, progress=update)
+        finally:
+            close()
     summary = write_result(result, args.out)
     x, y, z = result.position
     print(

@@ -67,6 +67,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="accepted API keys, one a line (also PERISCOPE_API_KEYS, comma-separated)",
     )
     p.add_argument("--device", metavar="SPEC", help="OpenCL device of the workers")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run jobs on the Dask cluster of this scheduler (tcp://HOST:8786; also "
+        "PERISCOPE_SCHEDULER) instead of --workers local processes",
+    )
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.set_defaults(func=run)
 
@@ -101,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
         job_timeout=args.job_timeout,
         retention=args.retention,
         device=args.device,
+        scheduler=args.scheduler,
     )
     host = args.host or ("0.0.0.0" if config.all_keys else "127.0.0.1")
     if not config.all_keys and not is_loopback(host):
@@ -115,11 +122,28 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     config = dataclasses.replace(config, host=host)
+    if config.scheduler:
+        _check_cluster_extra()
+    backend = (
+        f"jobs on the Dask cluster of {config.scheduler}"
+        if config.scheduler
+        else f"{config.workers} worker(s)"
+    )
     print(
         f"periscope serve: http://{host}:{args.port}/ (API /v1, docs /docs), "
-        f"{config.workers} worker(s), data in {config.data_dir}",
+        f"{backend}, data in {config.data_dir}",
         file=sys.stderr,
         flush=True,
     )
     uvicorn.run(create_app(config), host=host, port=args.port, log_level=args.log_level)
     return 0
+
+
+def _check_cluster_extra() -> None:
+    """InputError when dask's ``distributed`` is not installed."""
+    import importlib.util
+
+    from periscope.engine.errors import InputError
+
+    if importlib.util.find_spec("distributed") is None:
+        raise InputError("--scheduler needs dask's distributed: pip install 'periscope[cluster]'")

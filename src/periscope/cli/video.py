@@ -7,18 +7,28 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
 from periscope.cli._common import (
     add_device_argument,
+    add_scheduler_argument,
     add_setup_argument,
     apply_device,
+    cluster_client,
     occluder_position,
     setup_from_args,
 )
 from periscope.engine.errors import InputError
+
+if TYPE_CHECKING:
+    from periscope.engine.inverse.video import VideoResult
+    from periscope.engine.model.setup import Setup
+
+#: Frames per batch on a cluster unless --batch-frames is given.
+CLUSTER_BATCH = 16
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -47,6 +57,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="L",
         help="TV weight for every frame (default: chosen automatically on the first frame)",
     )
+    p.add_argument(
+        "--batch-frames",
+        type=int,
+        metavar="N",
+        help="cut the sequence into batches of N frames, each starting cold (default: one "
+        f"batch; {CLUSTER_BATCH} with --scheduler, whose workers take batches side by side)",
+    )
+    add_scheduler_argument(p)
     add_device_argument(p)
     p.set_defaults(func=run)
 
@@ -54,10 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from periscope import __version__
     from periscope.engine.capture.ingest import load_capture
-    from periscope.engine.inverse.normal import NormalSystem
     from periscope.engine.inverse.reconstruct import to_display
-    from periscope.engine.inverse.video import reconstruct_frames
-    from periscope.engine.model.transport import TransportModel
     from periscope.engine.report import save_png
 
     setup = setup_from_args(args)
@@ -67,7 +82,10 @@ def run(args: argparse.Namespace) -> int:
     missing = [str(p) for p in args.frames if not p.is_file()]
     if missing:
         raise InputError(f"{missing[0]}: no such file")
-    apply_device(args)
+    if args.batch_frames is not None and args.batch_frames < 1:
+        raise InputError("--batch-frames must be at least 1")
+    if not args.scheduler:
+        apply_device(args)
 
     # every frame is read and checked before any work: a bad one costs nothing
     load_s: list[float] = []
@@ -77,21 +95,14 @@ def run(args: argparse.Namespace) -> int:
         frames.append(load_capture(path, setup).data)
         load_s.append(time.perf_counter() - t)
 
-    t0 = time.perf_counter()
-    system = NormalSystem.build(TransportModel(setup).matrix(position), setup.wall.shape)
-    setup_s = time.perf_counter() - t0
     bar = tqdm(
         total=len(frames), desc="video", unit="frame", file=sys.stderr, leave=False, disable=None
     )
     try:
-        result = reconstruct_frames(
-            system,
-            frames,
-            scene_shape=setup.scene.shape,
-            lam=args.lam,
-            setup_s=setup_s,
-            progress=lambda done: bar.update(done - bar.n),
-        )
+        if args.scheduler:
+            result = _on_cluster(args, setup, position, frames, bar)
+        else:
+            result = _here(args, setup, position, frames, bar)
     finally:
         bar.close()
 
@@ -128,6 +139,65 @@ def run(args: argparse.Namespace) -> int:
         f"reading {sum(load_s):.1f} s) -> {args.out}"
     )
     return 0
+
+
+def _here(
+    args: argparse.Namespace,
+    setup: Setup,
+    position: tuple[float, float, float],
+    frames: list[np.ndarray],
+    bar: tqdm,
+) -> VideoResult:
+    """The frames in this process (in batches with --batch-frames)."""
+    from periscope.engine.distributed.video import reconstruct_in_batches
+    from periscope.engine.inverse.normal import NormalSystem
+    from periscope.engine.inverse.video import reconstruct_frames
+    from periscope.engine.model.transport import TransportModel
+
+    t0 = time.perf_counter()
+    system = NormalSystem.build(TransportModel(setup).matrix(position), setup.wall.shape)
+    setup_s = time.perf_counter() - t0
+    progress = lambda done: bar.update(done - bar.n)  # noqa: E731
+    if args.batch_frames is None:
+        return reconstruct_frames(
+            system,
+            frames,
+            scene_shape=setup.scene.shape,
+            lam=args.lam,
+            setup_s=setup_s,
+            progress=progress,
+        )
+    return reconstruct_in_batches(
+        system,
+        frames,
+        scene_shape=setup.scene.shape,
+        lam=args.lam,
+        batch=args.batch_frames,
+        setup_s=setup_s,
+        progress=progress,
+    )
+
+
+def _on_cluster(
+    args: argparse.Namespace,
+    setup: Setup,
+    position: tuple[float, float, float],
+    frames: list[np.ndarray],
+    bar: tqdm,
+) -> VideoResult:
+    """The frames in batches on the Dask cluster of ``--scheduler``."""
+    from periscope.engine.distributed.video import reconstruct_on_cluster
+
+    with cluster_client(args) as client:
+        return reconstruct_on_cluster(
+            client,
+            setup,
+            position,
+            frames,
+            lam=args.lam,
+            batch=args.batch_frames or CLUSTER_BATCH,
+            progress=lambda done: bar.update(done - bar.n),
+        )
 
 
 def _contact_sheet(display: np.ndarray, *, columns: int = 8, zoom: int = 4) -> np.ndarray:
