@@ -10,9 +10,10 @@ workers rendered into ``attempt-<n>`` and moves the job's state. An attempt
 ends in one of these ways —
 
 * the files arrive: the job succeeds;
-* a worker dies mid-task: Dask runs the task again on another worker; a
-  task that keeps killing workers (:class:`distributed.KilledWorker`) fails
-  the job with ``worker_died``;
+* a worker dies mid-task: Dask runs the task again on another worker (and
+  the driver scatters the inputs again when that worker held their only
+  copy); a task that keeps killing workers (:class:`distributed.KilledWorker`)
+  fails the job with ``worker_died``;
 * the scheduler stops answering: ``/readyz`` answers ``503`` and the job
   goes back to the queue (not counted as a failure); it is submitted again
   once a scheduler answers at the address, so a job that got ``202`` is
@@ -55,6 +56,8 @@ TICK = 0.25
 RECONNECT_EVERY = 1.0
 #: Seconds a connection attempt (and a question to the scheduler) may take.
 ASK_TIMEOUT = 3.0
+#: Times a job is submitted again in one attempt when a dying worker took its inputs.
+LOST_INPUT_RESUBMITS = 3
 
 
 @dataclass
@@ -255,15 +258,17 @@ class ClusterPool:
         try:
             self._attempt(driver, client, router)
         except Exception:
-            log.exception("job %s: driver error", record.id)
-            self._fail(record, "internal_error", "internal error while running the job")
+            if driver.epoch != self._epoch or client.status != "running":
+                self._give_back(record)  # the scheduler went away while talking to it
+            else:
+                log.exception("job %s: driver error", record.id)
+                self._fail(record, "internal_error", "internal error while running the job")
         finally:
             with self._lock:
                 self._drivers.pop(record.id, None)
             drop_inputs(self.config, self.store, record.id)
 
     def _attempt(self, driver: _Driver, client: Any, router: Any) -> None:
-        from distributed import KilledWorker
         from periscope.engine.distributed.job import submit_job
 
         record = driver.record
@@ -275,45 +280,62 @@ class ClusterPool:
         except InputError as exc:
             self._fail(record, "invalid_input", _public(str(exc), spec))
             return
-        tag = f"{job_id}-{attempt}"
-        router.add(tag, lambda stage, f: self.store.progress(job_id, attempt, stage, f))
-        job = submit_job(client, setup, measurement, options, tag=tag, render=True)
-        try:
-            while not job.rendered.done():
-                if driver.cancelled.is_set():
-                    return
-                if self._stop.is_set():
-                    return  # stop() puts it back in the queue
-                if driver.epoch != self._epoch:
-                    self._give_back(record)
-                    return
-                if time.monotonic() - started > self.config.job_timeout:
-                    limit = f"{self.config.job_timeout:g} s"
-                    self._fail(record, "timeout", f"the job ran past the time limit of {limit}")
-                    return
-                time.sleep(0.05)
+        for round_ in range(1 + LOST_INPUT_RESUBMITS):
+            tag = f"{job_id}-{attempt}-{round_}"
+            router.add(tag, lambda stage, f: self.store.progress(job_id, attempt, stage, f))
+            job = submit_job(client, setup, measurement, options, tag=tag, render=True)
             try:
-                rendered = job.rendered.result()
-            except CancelledError:
-                self._give_back(record)  # the scheduler went away under it
+                outcome = self._wait(driver, job, started)
+            finally:
+                router.remove(tag)
+                job.cancel(client)
+            if outcome != "inputs lost":
                 return
-            except KilledWorker as exc:
-                self._fail(record, "worker_died", f"Dask workers died running the job ({exc})")
-                return
-            except InputError as exc:
-                self._fail(record, "invalid_input", _public(str(exc), spec))
-                return
-            work = self._job_dir(job_id) / f"attempt-{attempt}"
-            shutil.rmtree(work, ignore_errors=True)
-            rendered.write(work)
-            publish(self.config, job_id, attempt)
-            if not self.store.finish(
-                job_id, attempt, "succeeded", summary=brief_summary(rendered.summary)
-            ):
-                shutil.rmtree(self._job_dir(job_id) / "out", ignore_errors=True)
-        finally:
-            router.remove(tag)
-            job.cancel(client)
+            # the only worker holding the scattered inputs died: scatter them again
+            log.warning("job %s: its inputs were lost with a worker; submitted again", job_id)
+        self._fail(record, "worker_died", "Dask workers holding the job's inputs kept dying")
+
+    def _wait(self, driver: _Driver, job: Any, started: float) -> str:
+        """Wait for one submission of the job and record its end; what happened."""
+        from distributed import KilledWorker
+
+        record = driver.record
+        job_id, attempt, spec = record.id, record.attempts, record.spec
+        while not job.rendered.done():
+            if driver.cancelled.is_set():
+                return "cancelled"
+            if self._stop.is_set():
+                return "stopped"  # stop() puts it back in the queue
+            if driver.epoch != self._epoch:
+                self._give_back(record)
+                return "cluster lost"
+            if time.monotonic() - started > self.config.job_timeout:
+                limit = f"{self.config.job_timeout:g} s"
+                self._fail(record, "timeout", f"the job ran past the time limit of {limit}")
+                return "timeout"
+            time.sleep(0.05)
+        try:
+            rendered = job.rendered.result()
+        except CancelledError:
+            if driver.epoch == self._epoch and self._client is not None:
+                return "inputs lost"
+            self._give_back(record)  # the scheduler went away under it
+            return "cluster lost"
+        except KilledWorker as exc:
+            self._fail(record, "worker_died", f"Dask workers died running the job ({exc})")
+            return "failed"
+        except InputError as exc:
+            self._fail(record, "invalid_input", _public(str(exc), spec))
+            return "failed"
+        work = self._job_dir(job_id) / f"attempt-{attempt}"
+        shutil.rmtree(work, ignore_errors=True)
+        rendered.write(work)
+        publish(self.config, job_id, attempt)
+        if not self.store.finish(
+            job_id, attempt, "succeeded", summary=brief_summary(rendered.summary)
+        ):
+            shutil.rmtree(self._job_dir(job_id) / "out", ignore_errors=True)
+        return "succeeded"
 
     def _inputs(self, record: JobRecord) -> tuple[Any, Any, Any]:
         """The job's setup, measurement and options, read from its uploads."""

@@ -154,8 +154,6 @@ def reconstruct_on_cluster(
     The first batch chooses λ (unless given); the others start when it is
     known, each on whichever worker is free.
     """
-    from distributed import as_completed
-
     bounds = batch_bounds(len(frames), batch)
     if not bounds:
         raise InputError("no frames to reconstruct")
@@ -167,11 +165,9 @@ def reconstruct_on_cluster(
         client.submit(video_batch_task, setup_f, position, s, shared, pure=False)
         for s in stacks[1:]
     ]
-    futures = [first, *rest]
-    done = 0
-    for future in as_completed(futures):
-        done += len(future.result().timings)
+    results: list[BatchResult] = []
+    for future in [first, *rest]:
+        results.append(future.result())
         if progress is not None:
-            progress(done)
-    results: list[BatchResult] = client.gather(futures)
+            progress(sum(len(r.timings) for r in results))
     return merge(results, results[0].setup_s)
