@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 PKG_DIRS := src engine kernels server client tests
 
-.PHONY: install browser demo test lint typecheck unit bench docs-tables clean
+.PHONY: install browser compose demo test lint typecheck unit bench docs-tables clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,18 @@ browser:
 		echo "make: $(CHROMIUM) missing and not root: the browser test will skip"; \
 	fi
 
+# Debian's docker-compose, which validates docker-compose.yml without a Docker
+# engine (tests/test_deployment.py), installed the same way: once, when
+# missing, as root. Without it that test skips (and fails under CI=true).
+DOCKER_COMPOSE ?= /usr/bin/docker-compose
+compose:
+	@if [ -x $(DOCKER_COMPOSE) ]; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends docker-compose; \
+	else \
+		echo "make: $(DOCKER_COMPOSE) missing and not root: the compose test will skip"; \
+	fi
+
 demo: install
 	$(VENV)/bin/periscope demo
 
@@ -45,7 +57,7 @@ lint: $(VENV)/.deps
 typecheck: install
 	cd tests && ../$(VENV)/bin/mypy -p periscope
 
-unit: install browser
+unit: install browser compose
 	$(VENV)/bin/pytest -q
 
 test: lint typecheck unit

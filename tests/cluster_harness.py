@@ -2,9 +2,9 @@
 
 The scheduler and each worker are the installed ``dask`` console command in
 processes of their own sessions, on 127.0.0.1 and free ports, without
-dashboards. :data:`SCHEDULER_COMMAND` and :func:`worker_command` are the
-invocations docker-compose.yml runs (its test compares them), less the
-loopback address and port the tests add.
+dashboards. :data:`SCHEDULER_COMMAND`, :func:`worker_command` and
+:func:`api_arguments` are the invocations docker-compose.yml runs (its test
+compares them), less the loopback address and port the tests add.
 """
 
 from __future__ import annotations
@@ -22,6 +22,11 @@ from service_harness import free_port
 
 #: ``dask scheduler`` as the compose file runs it (the tests add --host and --port).
 SCHEDULER_COMMAND = ("dask", "scheduler", "--no-dashboard")
+
+
+def api_arguments(address: str) -> tuple[str, ...]:
+    """What ``periscope serve`` adds to run on the cluster of ``address``."""
+    return ("--scheduler", address)
 
 
 def worker_command(address: str) -> tuple[str, ...]:

@@ -23,7 +23,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from cluster_harness import Cluster, cluster  # noqa: F401  (fixture)
+from cluster_harness import Cluster, api_arguments, cluster  # noqa: F401  (fixture)
 from conftest import run_cli
 from service_harness import (  # noqa: F401  (fixtures)
     OCCLUDER,
@@ -44,7 +44,7 @@ def cluster_server(cluster: Cluster, tmp_path_factory) -> Server:  # noqa: F811
     """``periscope serve --scheduler`` on the module's cluster."""
     folder = tmp_path_factory.mktemp("cluster-service")
     server = Server(
-        folder / "data", args=("--scheduler", cluster.address, "--max-validations", "10")
+        folder / "data", args=(*api_arguments(cluster.address), "--max-validations", "10")
     )
     server.start(timeout=120)
     yield server
