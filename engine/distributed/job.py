@@ -150,6 +150,7 @@ def submit_job(
     *,
     tag: str | None = None,
     render: bool = False,
+    workers: list[str] | None = None,
 ) -> SubmittedJob:
     """Scatter the job's inputs and submit its tasks; returns at once.
 
@@ -162,12 +163,18 @@ def submit_job(
         A name unique to this job (and attempt); made up when None.
     render : bool
         Also make the result files on a worker (:func:`render_task`).
+    workers : list of str, optional
+        Run only on these workers (addresses); any worker when None.
     """
     options = options or JobOptions()
     tag = tag or uuid.uuid4().hex
-    setup_f, measurement_f = client.scatter([setup, measurement], hash=False)
+    where: dict[str, Any] = {}
+    if workers is not None:
+        where = {"workers": list(workers), "allow_other_workers": False}
+    scatter_to = {"workers": list(workers)} if workers is not None else {}
+    setup_f, measurement_f = client.scatter([setup, measurement], hash=False, **scatter_to)
     located = client.submit(
-        locate_task, setup_f, measurement_f, options, tag, key=f"periscope-locate-{tag}"
+        locate_task, setup_f, measurement_f, options, tag, key=f"periscope-locate-{tag}", **where
     )
     result = client.submit(
         complete_task,
@@ -177,11 +184,12 @@ def submit_job(
         options,
         tag,
         key=f"periscope-complete-{tag}",
+        **where,
     )
     futures = [setup_f, measurement_f, located, result]
     rendered = None
     if render:
-        rendered = client.submit(render_task, result, key=f"periscope-render-{tag}")
+        rendered = client.submit(render_task, result, key=f"periscope-render-{tag}", **where)
         futures.append(rendered)
     return SubmittedJob(tag, result, rendered, futures)
 

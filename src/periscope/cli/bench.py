@@ -4,7 +4,8 @@ Each benchmark is a sub-subcommand registered in :data:`BENCHMARKS`:
 ``bench transport`` (kernel against oracle), ``bench scaling``, ``bench
 pipeline`` (accuracy, time and memory of the whole job), ``bench mismatch``
 (how far simulated model mismatch moves the occluder estimate), ``bench
-video`` and ``bench markdown`` (the tables of ``docs/`` from saved JSON).
+video``, ``bench throughput`` (jobs per minute on a Dask cluster) and
+``bench markdown`` (the tables of ``docs/`` from saved JSON).
 The measuring lives in :mod:`periscope.engine.bench`, the tables in
 :mod:`periscope.engine.bench.tables`; this module parses the options and
 :mod:`periscope.cli.bench_run` runs them.
@@ -16,7 +17,7 @@ import argparse
 from collections.abc import Callable
 from pathlib import Path
 
-from periscope.cli._common import add_device_argument
+from periscope.cli._common import add_device_argument, add_scheduler_argument
 from periscope.cli.bench_run import (
     run_compare,
     run_markdown,
@@ -24,6 +25,7 @@ from periscope.cli.bench_run import (
     run_pipeline,
     run_real,
     run_scaling,
+    run_throughput,
     run_transport,
     run_video,
 )
@@ -334,6 +336,41 @@ def _add_scaling(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_scaling)
 
 
+def _add_throughput(sub: argparse._SubParsersAction) -> None:
+    from periscope.engine.bench.throughput import DEFAULT_SCENE, DEFAULT_WALL
+
+    wall, scene = "x".join(map(str, DEFAULT_WALL)), "x".join(map(str, DEFAULT_SCENE))
+    p = sub.add_parser(
+        "throughput",
+        help="jobs per minute on a Dask cluster with 1, 2, ... workers, and the speed-up",
+        description="Run jobs (localize, reconstruct, the result files) on the Dask cluster "
+        "of --scheduler, pinned to the first k of its workers for each k of --workers: one "
+        "job alone (its wall time), then --jobs jobs at once (jobs per minute); print the "
+        "speed-up over one worker and the ratio to one job run in this process, each task's "
+        "compute time, the scheduler's overhead per task and the bytes a job moves, and "
+        "where one scheduler and one 1 Gbit/s link would stop the growth. Without "
+        "--scheduler a cluster of max(--workers) single-threaded worker processes is "
+        f"started on loopback. Default job: the setup on a {wall} wall, {scene} scene.",
+    )
+    p.add_argument("--setup", default="nature2019", metavar="S", help="default: nature2019")
+    p.add_argument("--wall", metavar="ROWS,COLS", help=f"wall grid (default {wall})")
+    p.add_argument("--scene", metavar="ROWS,COLS", help=f"scene grid (default {scene})")
+    p.add_argument("--jobs", type=int, default=8, help="jobs at once per count (default 8)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        nargs="+",
+        default=[1, 2],
+        metavar="K",
+        help="counts of workers to measure (default: 1 2)",
+    )
+    add_scheduler_argument(p)
+    p.add_argument("--photons", type=float, default=1e6, help="default 1e6")
+    _add_output_options(p)
+    add_device_argument(p)
+    p.set_defaults(func=run_throughput)
+
+
 #: name -> function adding that benchmark's parser.
 BENCHMARKS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
     "transport": _add_transport,
@@ -344,6 +381,7 @@ BENCHMARKS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
     "markdown": _add_markdown,
     "compare": _add_compare,
     "real": _add_real,
+    "throughput": _add_throughput,
 }
 
 

@@ -14,7 +14,8 @@ import os
 import platform
 import re
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -360,6 +361,78 @@ def run_scaling(args: argparse.Namespace) -> int:
     print(f"bench scaling: {r.setup}")
     _finish(args, r.to_dict())
     return 0
+
+
+def run_throughput(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from periscope.engine.bench.throughput import DEFAULT_SCENE, DEFAULT_WALL, bench_throughput
+    from periscope.engine.capture.measurement import Measurement
+    from periscope.engine.sim.scenes import builtin_scene
+    from periscope.engine.sim.simulate import CaptureModel, simulate_capture
+
+    setup = setup_from_args(args)
+    wall = parse_shape(args.wall, name="--wall") if args.wall else DEFAULT_WALL
+    scene = parse_shape(args.scene, name="--scene") if args.scene else DEFAULT_SCENE
+    if args.jobs < 1 or min(args.workers) < 1:
+        raise InputError("--jobs and every --workers count must be at least 1")
+    truth = setup.occluder.position
+    if truth is None:
+        raise InputError("the setup needs an [occluder] position (the capture's truth)")
+    setup = setup.with_wall_shape(wall).with_scene_shape(scene)
+    y = simulate_capture(
+        setup,
+        builtin_scene("mushroom", setup.scene.shape),
+        truth,
+        model=CaptureModel(photons=args.photons, ambient=0.2),
+        seed=0,
+    )
+    apply_device(args)
+    bar, update = _progress("throughput")
+    try:
+        with _throughput_cluster(args) as client:
+            r = bench_throughput(
+                client,
+                setup,
+                Measurement(y.astype(np.float64)),
+                jobs=args.jobs,
+                worker_counts=sorted(set(args.workers)),
+                truth=truth,
+                progress=update,
+            )
+    finally:
+        bar.close()
+    print(f"bench throughput: {r.setup}, {args.jobs} jobs per count of workers")
+    _finish(args, r.to_dict())
+    return 0
+
+
+@contextmanager
+def _throughput_cluster(args: argparse.Namespace) -> Iterator[Any]:
+    """A client of ``--scheduler``, else of a loopback cluster of max(--workers) processes."""
+    from periscope.cli._common import cluster_client
+
+    if args.scheduler:
+        with cluster_client(args) as client:
+            client.wait_for_workers(max(args.workers), timeout=120)
+            yield client
+        return
+    from distributed import Client, LocalCluster
+
+    from periscope.engine.distributed.plugin import OpenCLPlugin
+
+    with (
+        LocalCluster(
+            n_workers=max(args.workers),
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        client.register_plugin(OpenCLPlugin(getattr(args, "device", None)))
+        yield client
 
 
 def _read_results(paths: list[Path], *, benchmark: str | None = None) -> list[dict[str, Any]]:
