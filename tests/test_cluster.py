@@ -177,15 +177,43 @@ def test_video_on_the_cluster_equals_the_local_batches(
     assert h["lambda"] == t["lambda"] and len(t["per_frame"]) == 5
 
 
-def test_an_unreachable_scheduler_is_one_line_and_exit_2(job_files: JobFiles, tmp_path) -> None:  # noqa: F811
+def test_an_unreachable_scheduler_is_one_line_and_exit_2(
+    job_files: JobFiles,
+    tmp_path: Path,
+    capsys,  # noqa: F811
+) -> None:
+    from periscope.cli import main
+
     address = f"tcp://127.0.0.1:{free_port()}"
     argv = [str(job_files.capture), "--setup", str(job_files.setup), "--out", str(tmp_path)]
     for extra in (["--scheduler", address], ["--scheduler", "not-an-address"]):
-        proc = run_cli("run", *argv, *extra, timeout=60)
-        assert proc.returncode == 2, proc.stderr
-        lines = proc.stderr.strip().splitlines()
-        assert len(lines) == 1 and "--scheduler" in lines[0], proc.stderr
-        assert "Traceback" not in proc.stderr
+        assert main(["run", *argv, *extra]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and "--scheduler" in lines[0], lines
+        assert "Traceback" not in lines[0]
+
+
+def test_bench_throughput_measures_one_and_two_workers(
+    cluster: Cluster,
+    job_files: JobFiles,
+    tmp_path: Path,  # noqa: F811
+) -> None:
+    out, page = tmp_path / "throughput.json", tmp_path / "performance.md"
+    argv = ["--setup", str(job_files.setup), "--wall", "16,20", "--scene", "6,7"]
+    argv += ["--jobs", "1", "--workers", "1", "2"]
+    proc = run_cli("bench", "throughput", "--scheduler", cluster.address, *argv, "--json", str(out))
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert [p["workers"] for p in data["points"]] == [1, 2]
+    assert all(p["jobs_per_minute"] > 0 and p["job_s"] > 0 for p in data["points"])
+    assert data["points"][0]["speedup"] == 1.0
+    assert {"locate", "complete", "render"} <= set(data["task_s"])
+    assert min(data["bytes_inputs"], data["bytes_result"], data["bytes_files"]) > 0
+    assert data["error_mm"] < 5.0
+    proc = run_cli("bench", "markdown", str(out), "--out", str(page), "--part", "performance")
+    assert proc.returncode == 0, proc.stderr
+    text = page.read_text()
+    assert "throughput past one machine" in text and "| 2 | 1 |" in text
 
 
 def _localizing(body: dict) -> bool:
