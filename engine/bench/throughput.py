@@ -6,7 +6,7 @@ as the service sends them, result files included. For each count of
 workers k, the jobs are pinned to the first k workers of the cluster: one
 job alone gives a job's wall time, then ``jobs`` jobs submitted at once give
 jobs per minute. The baseline is one job run in this process
-(:func:`periscope.engine.pipeline.run_job`). Dask's task stream gives each
+(:func:`periscope.engine.pipeline.run_job` and the same result files). Dask's task stream gives each
 task's compute time; the scheduler's overhead per task is timed on empty
 tasks, and the bytes a job moves are its pickled inputs, result and files.
 From those the table states where one scheduler and a network link would
@@ -15,6 +15,7 @@ stop the jobs per minute growing with more workers on more machines.
 
 from __future__ import annotations
 
+import os
 import pickle
 import statistics
 import time
@@ -71,6 +72,7 @@ class ThroughputResult:
     bytes_result: int = 0
     bytes_files: int = 0
     peak_rss_bytes: int = 0
+    load_average: list[float] = field(default_factory=list)
 
     @property
     def bytes_per_job(self) -> int:
@@ -121,7 +123,7 @@ def bench_throughput(
         ``progress(label, fraction)``.
     """
     from distributed import get_task_stream
-    from periscope.engine.distributed.job import submit_job
+    from periscope.engine.distributed.job import render_task, submit_job
     from periscope.engine.distributed.plugin import device_description
 
     report = progress or (lambda label, fraction: None)
@@ -131,10 +133,11 @@ def bench_throughput(
             f"the cluster has {len(addresses)} worker(s); --workers asks for {max(worker_counts)}"
         )
     options = JobOptions(schedule=default_schedule(True))
+    load_before = os.getloadavg()[0]
     report("baseline", 0.0)
-    run_job(setup, measurement, options)  # warm-up: kernels built, imports done
+    render_task(run_job(setup, measurement, options))  # warm-up: kernels built, imports done
     t0 = time.perf_counter()
-    local = run_job(setup, measurement, options)
+    render_task(run_job(setup, measurement, options))
     baseline_s = time.perf_counter() - t0
     report("warm-up", 0.0)
     warm = [
@@ -155,7 +158,6 @@ def bench_throughput(
         bytes_result=len(pickle.dumps(probe)),
         bytes_files=sum(len(v) for v in warm[0].rendered.result().files.values()),
     )
-    del local
     stream: list[dict[str, Any]] = []
     for i, k in enumerate(worker_counts):
         pinned = addresses[:k]
@@ -183,6 +185,7 @@ def bench_throughput(
     client.gather([client.submit(_noop, i, pure=False) for i in range(OVERHEAD_TASKS)])
     result.task_overhead_s = (time.perf_counter() - t0) / OVERHEAD_TASKS
     result.peak_rss_bytes = peak_rss_bytes()
+    result.load_average = [load_before, os.getloadavg()[0]]
     return result
 
 
