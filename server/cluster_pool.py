@@ -154,9 +154,13 @@ class ClusterPool:
     def _tick(self) -> None:
         from periscope.engine.distributed.cluster import cluster_state
 
+        now = time.monotonic()
+        if now >= self._next_janitor:  # expiry runs whether or not a scheduler answers
+            self._next_janitor = now + janitor_interval(self.config)
+            clean_up(self.config, self.store, self.validating)
         if self._client is None and not self._connect():
             return
-        state = cluster_state(self._client)
+        state = cluster_state(self._client, timeout=ASK_TIMEOUT)
         if not state.reachable:
             self._lost()
             return
@@ -166,10 +170,6 @@ class ClusterPool:
         if state.workers and self._device is None:
             self._ask_device()
         self._dispatch()
-        now = time.monotonic()
-        if now >= self._next_janitor:
-            self._next_janitor = now + janitor_interval(self.config)
-            clean_up(self.config, self.store, self.validating)
 
     def _connect(self) -> bool:
         from periscope.engine.distributed.cluster import connect

@@ -85,12 +85,19 @@ class ClusterState:
     threads: int
 
 
-def cluster_state(client: Any) -> ClusterState:
-    """Ask the scheduler for its workers (a round trip); unreachable if it does not answer."""
+def cluster_state(client: Any, *, timeout: float = CONNECT_TIMEOUT) -> ClusterState:
+    """Ask the scheduler for its workers (a round trip); unreachable if it does not answer.
+
+    Parameters
+    ----------
+    client : distributed.Client or None
+    timeout : float
+        Seconds to wait for the answer.
+    """
     if client is None or client.status != "running":
         return ClusterState(False, 0, 0)
     try:
-        nthreads = client.nthreads()
+        nthreads = client.nthreads(callback_timeout=timeout)
     except Exception:
         return ClusterState(False, 0, 0)
     return ClusterState(True, len(nthreads), int(sum(nthreads.values())))
