@@ -53,12 +53,17 @@ def cluster_client(args: argparse.Namespace) -> Iterator[Any]:
     """A client of ``--scheduler`` with at least one worker; closed afterwards.
 
     InputError (one line, exit status 2) when the scheduler does not answer,
-    has no worker within :data:`WORKER_WAIT` s, or dask is not installed.
+    has no worker within :data:`WORKER_WAIT` s, goes away mid-run or has its
+    workers keep dying, or when dask is not installed.
     """
     import importlib.util
 
     if importlib.util.find_spec("distributed") is None:
         raise InputError("--scheduler needs dask's distributed: pip install 'periscope[cluster]'")
+    from concurrent.futures import CancelledError
+
+    from distributed import KilledWorker
+
     from periscope.engine.distributed.cluster import connect, quiet_dask_logs, wait_for_workers
 
     quiet_dask_logs()
@@ -66,6 +71,10 @@ def cluster_client(args: argparse.Namespace) -> Iterator[Any]:
     try:
         wait_for_workers(client, 1, timeout=WORKER_WAIT)
         yield client
+    except CancelledError:
+        raise InputError(f"--scheduler {args.scheduler}: the scheduler went away") from None
+    except KilledWorker as exc:
+        raise InputError(f"--scheduler {args.scheduler}: workers kept dying ({exc})") from None
     finally:
         client.close()
 
