@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError
-from periscope.engine.inverse.ensemble import reconstruct_ensemble
+from periscope.engine.inverse.ensemble import Mapper, reconstruct_ensemble
 from periscope.engine.inverse.normal import NormalSystem
 from periscope.engine.inverse.reconstruct import Reconstruction, reconstruct_scene
 from periscope.engine.localize import OccluderEstimate, SearchSchedule, localize_occluder
@@ -167,6 +167,7 @@ def complete_job(
     options: JobOptions | None = None,
     *,
     progress: ProgressFn | None = None,
+    mapper: Mapper | None = None,
 ) -> JobResult:
     """The second part of :func:`run_job`: the reconstruction at ``located.position``.
 
@@ -179,6 +180,9 @@ def complete_job(
     options : JobOptions, optional
     progress : callable, optional
         ``progress(stage, fraction)``; stage "reconstruct".
+    mapper : callable, optional
+        Computes the ensemble's members elsewhere (see
+        :func:`~periscope.engine.inverse.ensemble.reconstruct_ensemble`).
     """
     options = options or JobOptions()
     report = progress or (lambda stage, fraction: None)
@@ -198,6 +202,7 @@ def complete_job(
             position,
             lam=options.lam,
             progress=lambda f: report("reconstruct", f),
+            mapper=mapper,
         )
     else:
         system = NormalSystem.build(a, setup.wall.shape)

@@ -7,8 +7,10 @@
 * the scheduler stopped mid-job: ``/readyz`` answers 503; once a scheduler
   answers at the address again (and its workers rejoin) the job is
   submitted again and succeeds;
-* ``periscope run --scheduler`` equals the local run; an address where no
-  scheduler answers is one line and exit status 2.
+* ``periscope run --ensemble --scheduler`` (its members tasks of their own)
+  equals the local run; an address where no scheduler answers is one line
+  and exit status 2;
+* ``periscope bench throughput`` measures one and two workers.
 """
 
 from __future__ import annotations
@@ -132,22 +134,31 @@ def test_kill_9_of_the_worker_mid_localization_the_job_succeeds(
     assert address not in cluster.worker_pids() or cluster.worker_pids()[address] != pids[address]
 
 
-def test_run_on_the_cluster_equals_the_local_run(
+def test_run_with_the_ensemble_on_the_cluster_equals_the_local_run(
     cluster: Cluster,
     job_files: JobFiles,
     tmp_path: Path,  # noqa: F811
 ) -> None:
-    out = tmp_path / "job"
-    argv = [str(job_files.capture), "--setup", str(job_files.setup), "--out", str(out)]
-    proc = run_cli("run", *argv, "--scheduler", cluster.address, timeout=300)
+    argv = [str(job_files.capture), "--setup", str(job_files.setup), "--ensemble"]
+    here, there = tmp_path / "here", tmp_path / "there"
+    proc = run_cli("run", *argv, "--out", str(here), timeout=300)
     assert proc.returncode == 0, proc.stderr
-    local = json.loads((job_files.run_out / "result.json").read_text())
-    remote = json.loads((out / "result.json").read_text())
+    with cluster.client() as c:
+        c.get_task_stream()  # the scheduler records tasks from now on
+        start = time.time()
+        proc = run_cli("run", *argv, "--out", str(there), "--scheduler", cluster.address)
+        assert proc.returncode == 0, proc.stderr
+        members = [t for t in c.get_task_stream(start=start) if "member_task" in str(t["key"])]
+    assert len(members) == 48  # the 7 x 7 shifts but the centre, each a task
+    assert len({t["worker"] for t in members}) == 2  # on both workers
+    local = json.loads((here / "result.json").read_text())
+    remote = json.loads((there / "result.json").read_text())
     error = np.subtract(remote["occluder_position"], local["occluder_position"])
     assert np.abs(error).max() < 5e-4
-    expected = np.load(job_files.run_out / "scene.npy")
+    assert remote["lambda"] == local["lambda"]
+    expected = np.load(here / "scene.npy")
     np.testing.assert_allclose(
-        np.load(out / "scene.npy"), expected, rtol=1e-5, atol=1e-6 * float(expected.max())
+        np.load(there / "scene.npy"), expected, rtol=1e-5, atol=1e-6 * float(expected.max())
     )
 
 
@@ -200,7 +211,7 @@ def test_bench_throughput_measures_one_and_two_workers(
 ) -> None:
     out, page = tmp_path / "throughput.json", tmp_path / "performance.md"
     argv = ["--setup", str(job_files.setup), "--wall", "16,20", "--scene", "6,7"]
-    argv += ["--jobs", "1", "--workers", "1", "2"]
+    argv += ["--jobs", "1", "--workers", "1", "2", "--known-position"]
     proc = run_cli("bench", "throughput", "--scheduler", cluster.address, *argv, "--json", str(out))
     assert proc.returncode == 0, proc.stderr
     data = json.loads(out.read_text())

@@ -73,6 +73,7 @@ class ThroughputResult:
     bytes_files: int = 0
     peak_rss_bytes: int = 0
     load_average: list[float] = field(default_factory=list)
+    localize: bool = True
 
     @property
     def bytes_per_job(self) -> int:
@@ -104,6 +105,7 @@ def bench_throughput(
     jobs: int,
     worker_counts: list[int],
     truth: tuple[float, float, float],
+    localize: bool = True,
     progress: Callable[[str, float], None] | None = None,
 ) -> ThroughputResult:
     """Measure jobs per minute and a job's wall time on 1, 2, … workers of ``client``'s cluster.
@@ -119,6 +121,8 @@ def bench_throughput(
         Counts of workers to measure (each at most the cluster's).
     truth : (x, y, z)
         The occluder's true position (the cluster job's error is reported).
+    localize : bool
+        Localize (else reconstruct at ``truth``).
     progress : callable, optional
         ``progress(label, fraction)``.
     """
@@ -132,7 +136,7 @@ def bench_throughput(
         raise InputError(
             f"the cluster has {len(addresses)} worker(s); --workers asks for {max(worker_counts)}"
         )
-    options = JobOptions(schedule=default_schedule(True))
+    options = JobOptions(schedule=default_schedule(True), occluder=None if localize else truth)
     load_before = os.getloadavg()[0]
     report("baseline", 0.0)
     render_task(run_job(setup, measurement, options))  # warm-up: kernels built, imports done
@@ -157,6 +161,7 @@ def bench_throughput(
         bytes_inputs=len(pickle.dumps(setup)) + len(pickle.dumps(measurement)),
         bytes_result=len(pickle.dumps(probe)),
         bytes_files=sum(len(v) for v in warm[0].rendered.result().files.values()),
+        localize=localize,
     )
     stream: list[dict[str, Any]] = []
     for i, k in enumerate(worker_counts):

@@ -24,7 +24,7 @@ def throughput_tables(data: dict[str, Any]) -> list[Table]:
     (wr, wc), (sr, sc) = data["wall_shape"], data["scene_shape"]
     title = (
         f"throughput: jobs on a Dask cluster, {data['setup']} wall {wr}x{wc}, scene {sr}x{sc}, "
-        f"device {data['device']}"
+        f"device {data['device']}" + ("" if data.get("localize", True) else ", position known")
     )
     jobs = Table(
         title,

@@ -8,7 +8,8 @@ waiting on the one before (the stages are sequential)::
 ``locate`` and ``complete_job`` are :func:`periscope.engine.pipeline.locate`
 and :func:`~periscope.engine.pipeline.complete_job`, the two halves of
 :func:`~periscope.engine.pipeline.run_job`, so a job on the cluster computes
-exactly what a local run computes. ``render`` writes the result files on the
+exactly what a local run computes; with the ensemble, ``complete_job`` runs
+its 48 shifted members as tasks of their own, in parallel. ``render`` writes the result files on the
 worker and returns their bytes, so the caller needs no shared folder. A
 worker that dies mid-task has the task run again on another one (Dask's
 ``allowed-failures``, then :class:`distributed.KilledWorker`).
@@ -30,7 +31,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from numpy.typing import NDArray
 from periscope.engine.capture.measurement import Measurement
+from periscope.engine.inverse.ensemble import Mapper
 from periscope.engine.model.setup import Setup
 from periscope.engine.pipeline import JobOptions, JobResult, Located, ProgressFn
 
@@ -95,10 +98,62 @@ def locate_task(
 def complete_task(
     setup: Setup, measurement: Measurement, located: Located, options: JobOptions, tag: str | None
 ) -> JobResult:
-    """Task: :func:`periscope.engine.pipeline.complete_job`."""
+    """Task: :func:`periscope.engine.pipeline.complete_job`.
+
+    With the ensemble, its 48 shifted members run as tasks of their own
+    (:func:`member_task`) on any worker while this one waits outside the
+    worker's thread pool.
+    """
     from periscope.engine.pipeline import complete_job
 
-    return complete_job(setup, measurement, located, options, progress=_reporter(tag))
+    report = _reporter(tag)
+    mapper = _member_mapper(setup, measurement, located.position, report)
+    return complete_job(setup, measurement, located, options, progress=report, mapper=mapper)
+
+
+def member_task(
+    setup: Setup,
+    measurement: Measurement,
+    position: tuple[float, float, float],
+    shift: tuple[int, int],
+    lam: list[float],
+) -> NDArray:
+    """Task: one member of the ensemble.
+
+    :func:`~periscope.engine.inverse.ensemble.ensemble_member` on a worker.
+    """
+    from periscope.engine.inverse.ensemble import ensemble_member
+
+    return ensemble_member(setup, measurement.data, position, shift, lam)
+
+
+def _member_mapper(
+    setup: Setup,
+    measurement: Measurement,
+    position: tuple[float, float, float],
+    report: ProgressFn | None,
+) -> Mapper:
+    """Run the ensemble's members as tasks from inside a task."""
+
+    def mapper(shifts: list[tuple[int, int]], lam: list[float]) -> list[NDArray]:
+        from distributed import wait, worker_client
+
+        with worker_client() as client:
+            setup_f, measurement_f = client.scatter([setup, measurement], hash=False)
+            futures = [
+                client.submit(member_task, setup_f, measurement_f, position, s, lam, pure=False)
+                for s in shifts
+            ]
+            done = 0
+            pending = set(futures)
+            while pending:
+                finished, pending = wait(list(pending), return_when="FIRST_COMPLETED")
+                done += len(finished)
+                if report is not None:
+                    report("reconstruct", done / (len(shifts) + 1))
+            return client.gather(futures)
+
+    return mapper
 
 
 def render_task(result: JobResult) -> Rendered:

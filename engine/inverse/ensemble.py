@@ -99,6 +99,33 @@ def trimmed_mean(stack: NDArray, theta: float) -> NDArray:
     return np.where(count > 0, total / np.maximum(count, 1), med)
 
 
+#: ``mapper(shifts, lam)``: the :func:`ensemble_member` image of each shift (h, v)
+#: with the centre's λ, computed anywhere (the setup, measurement and position
+#: are the mapper's own).
+Mapper = Callable[[list[tuple[int, int]], list[float]], list[NDArray]]
+
+
+def ensemble_member(
+    setup: Setup,
+    measurement: NDArray,
+    position: Sequence[float],
+    shift: tuple[int, int],
+    lam: Sequence[float],
+    *,
+    difference: bool = True,
+    model: TransportModel | None = None,
+) -> NDArray:
+    """One member: the reconstruction at the position shifting the image by ``shift``
+    (h, v), registered back; λ the centre's (``model``: the setup's, if made already)."""
+    h, v = shift
+    y = np.asarray(measurement, dtype=np.float64)
+    model = model or TransportModel(setup)
+    a = model.matrix(shifted_position(setup, position, h, v))
+    system = NormalSystem.build(a, setup.wall.shape, difference=difference)
+    rec = reconstruct_scene(system, y, scene_shape=setup.scene.shape, lam=lam)
+    return shift_image(rec.image, v, h)
+
+
 def reconstruct_ensemble(
     setup: Setup,
     measurement: NDArray,
@@ -109,33 +136,39 @@ def reconstruct_ensemble(
     theta: float = 0.25,
     difference: bool = True,
     progress: Callable[[float], None] | None = None,
+    mapper: Mapper | None = None,
 ) -> Reconstruction:
     """Equation 8: the trimmed mean of reconstructions at shifted positions.
 
     λ is chosen automatically at the central position (unless given) and
-    reused for every member, so that members differ only by position.
+    reused for every member, so that members differ only by position. The
+    members other than the centre are independent: ``mapper`` (for example
+    one that runs them as tasks on a cluster, with ``difference`` True)
+    computes them, else they run here one after another.
     """
     y = np.asarray(measurement, dtype=np.float64)
     model = TransportModel(setup)
     centre = reconstruct_scene(
         model.matrix(position), y, scene_shape=setup.scene.shape, lam=lam, difference=difference
     )
-    members = []
-    total = len(shifts) ** 2
-    done = 0
-    for v in shifts:
-        for h in shifts:
-            if h == 0 and v == 0:
-                rec = centre
-            else:
-                p = shifted_position(setup, position, h, v)
-                a = model.matrix(p)
-                system = NormalSystem.build(a, setup.wall.shape, difference=difference)
-                rec = reconstruct_scene(system, y, scene_shape=setup.scene.shape, lam=centre.lam)
-            members.append(shift_image(rec.image, v, h))
-            done += 1
+    grid = [(h, v) for v in shifts for h in shifts]
+    others = [s for s in grid if s != (0, 0)]
+    total = len(grid)
+
+    if mapper is not None:
+        images = dict(zip(others, mapper(others, list(centre.lam)), strict=True))
+    else:
+        images = {}
+        for i, shift in enumerate(others):
+            images[shift] = ensemble_member(
+                setup, y, position, shift, centre.lam, difference=difference, model=model
+            )
             if progress is not None:
-                progress(done / total)
+                progress((i + 1) / total)
+    images[(0, 0)] = shift_image(centre.image, 0, 0)
+    members = [images[s] for s in grid if s in images]
+    if progress is not None:
+        progress(1.0)
     stack = np.stack(members)
     top = float(np.nanmax(stack)) or 1.0
     combined = trimmed_mean(stack / top, theta) * top

@@ -366,6 +366,11 @@ def _add_throughput(sub: argparse._SubParsersAction) -> None:
     )
     add_scheduler_argument(p)
     p.add_argument("--photons", type=float, default=1e6, help="default 1e6")
+    p.add_argument(
+        "--known-position",
+        action="store_true",
+        help="reconstruct at the setup's [occluder] position instead of localizing",
+    )
     _add_output_options(p)
     add_device_argument(p)
     p.set_defaults(func=run_throughput)

@@ -398,6 +398,7 @@ def run_throughput(args: argparse.Namespace) -> int:
                 jobs=args.jobs,
                 worker_counts=sorted(set(args.workers)),
                 truth=truth,
+                localize=not args.known_position,
                 progress=update,
             )
     finally:
