@@ -202,6 +202,8 @@ def test_an_unreachable_scheduler_is_one_line_and_exit_2(
         lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and "--scheduler" in lines[0], lines
         assert "Traceback" not in lines[0]
+    assert main(["serve", "--scheduler", "tcp://nowhere", "--data-dir", str(tmp_path)]) == 2
+    assert "expected tcp://HOST:PORT" in capsys.readouterr().err
 
 
 def test_bench_throughput_measures_one_and_two_workers(
