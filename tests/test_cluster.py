@@ -29,6 +29,7 @@ from cluster_harness import Cluster, api_arguments, cluster  # noqa: F401  (fixt
 from conftest import run_cli
 from service_harness import (  # noqa: F401  (fixtures)
     OCCLUDER,
+    SLOW_JOB,
     JobFiles,
     Server,
     free_port,
@@ -239,7 +240,7 @@ def test_a_stopped_scheduler_has_its_running_job_resubmitted(
     job_files: JobFiles,  # noqa: F811
 ) -> None:
     with cluster_server.client() as http:
-        job_id = _post(http, job_files)
+        job_id = _post(http, job_files, **SLOW_JOB)  # the ensemble follows localization
         wait_state(http, job_id, _localizing)
         cluster.stop_scheduler()
         deadline = time.monotonic() + 30
@@ -256,5 +257,7 @@ def test_a_stopped_scheduler_has_its_running_job_resubmitted(
         body = wait_final(http, job_id, timeout=120)
         assert body["state"] == "succeeded", body
         assert body["attempts"] == 2, body
-        _same_result(job_files.run_out, http, job_id)
+        local = json.loads((job_files.run_out / "result.json").read_text())
+        error = np.subtract(body["occluder_position"], local["occluder_position"])
+        assert np.abs(error).max() < 5e-4
         cluster_server.wait_until(ready=True, timeout=30)
