@@ -11,28 +11,16 @@ from __future__ import annotations
 
 import statistics
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Any
+
+from periscope.engine.bench.table import TEXT_COLUMNS, Table
+from periscope.engine.bench.throughput_table import throughput_tables
 
 #: Seconds of the published MATLAB code for one job (18 min to localize,
 #: 48 s to reconstruct; a constant from the paper, not run here).
 PUBLISHED_JOB_S = 18 * 60 + 48
 
 PARTS = ("accuracy", "performance")
-
-#: Columns of words, left-aligned in text (numbers are right-aligned).
-TEXT_COLUMNS = ("note", "verdict", "unit")
-
-
-@dataclass(frozen=True)
-class Table:
-    """One table: a title, column headers, rows of formatted cells and notes below it."""
-
-    title: str
-    headers: list[str]
-    rows: list[list[str]]
-    part: str = "accuracy"
-    notes: list[str] = field(default_factory=list)
 
 
 def _mib(n: float) -> str:
@@ -416,6 +404,7 @@ BUILDERS: dict[str, Callable[[dict[str, Any]], list[Table]]] = {
     "scaling": scaling_tables,
     "video": video_tables,
     "real": real_tables,
+    "throughput": throughput_tables,
 }
 
 
