@@ -23,7 +23,7 @@ def tiny_setup():
     return base.with_wall_shape(WALL).with_scene_shape(SCENE).with_subsamples(SUBSAMPLES)
 
 
-@pytest.mark.parametrize("visibility", ["rays", "area"])
+@pytest.mark.parametrize("visibility", ["rays", "area", "coverage"])
 def test_bench_transport_structure_and_agreement(tiny_setup, visibility):
     calls: list[tuple[int, int]] = []
     r = bench_transport(
@@ -127,3 +127,23 @@ def test_cli_bench_transport_writes_json(tmp_path, capsys):
 def test_cli_bench_transport_rejects_bad_sizes(extra, capsys):
     assert main(["bench", "transport", *extra]) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_cli_bench_meshes_times_closed_spheres_and_their_soups(tmp_path, capsys):
+    out, page = tmp_path / "meshes.json", tmp_path / "meshes.md"
+    argv = ["bench", "meshes", "--triangles", "12,100", "--walls", "10", "--repeats", "1"]
+    assert main([*argv, "--json", str(out), "--markdown", str(page)]) == 0
+    assert "ns/pair" in capsys.readouterr().out
+    data = json.loads(out.read_text())
+    assert data["benchmark"] == "meshes"
+    assert [p["triangles"] for p in data["points"]] == [12, 100]
+    for p in data["points"]:
+        assert p["wall_shape"] == [10, 10] and p["kernel_s"] > 0 and p["open_kernel_s"] > 0
+        assert 0.005 < p["shadowed_fraction"] < 0.5  # the sphere casts a shadow
+    assert "mesh transport (coverage)" in page.read_text()
+
+
+@pytest.mark.parametrize("extra", [["--triangles", "12,x"], ["--walls", "0"]])
+def test_cli_bench_meshes_rejects_bad_lists(extra, capsys):
+    assert main(["bench", "meshes", *extra]) == 2
+    assert "expected comma-separated positive integers" in capsys.readouterr().err

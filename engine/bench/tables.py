@@ -13,6 +13,7 @@ import statistics
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from periscope.engine.bench.meshes_table import mesh_tables
 from periscope.engine.bench.table import TEXT_COLUMNS, Table
 from periscope.engine.bench.throughput_table import throughput_tables
 
@@ -405,6 +406,7 @@ BUILDERS: dict[str, Callable[[dict[str, Any]], list[Table]]] = {
     "video": video_tables,
     "real": real_tables,
     "throughput": throughput_tables,
+    "meshes": mesh_tables,
 }
 
 

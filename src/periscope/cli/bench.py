@@ -21,6 +21,7 @@ from periscope.cli._common import add_device_argument, add_scheduler_argument
 from periscope.cli.bench_run import (
     run_compare,
     run_markdown,
+    run_meshes,
     run_mismatch,
     run_pipeline,
     run_real,
@@ -376,6 +377,30 @@ def _add_throughput(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_throughput)
 
 
+def _add_meshes(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "meshes",
+        help="how the mesh kernel's time grows with the triangles and the wall",
+        description="Time one A(p_o) of the exact-coverage mesh kernel for a closed sphere "
+        "of the preset plate's size, at the setup's occluder position, with 12, 100, 336, "
+        "1000 and 5000 triangles on 63x63, 126x126 and 252x252 walls, and the same sphere as "
+        "an open triangle soup.",
+    )
+    p.add_argument("--setup", default="nature2019", metavar="S", help="default: nature2019")
+    p.add_argument(
+        "--triangles",
+        default="12,100,336,1000,5000",
+        help="comma-separated triangle counts (default 12,100,336,1000,5000)",
+    )
+    p.add_argument(
+        "--walls", default="63,126,252", help="comma-separated wall sizes (default 63,126,252)"
+    )
+    p.add_argument("--repeats", type=int, default=2, help="timed runs per point (default 2)")
+    _add_output_options(p)
+    add_device_argument(p)
+    p.set_defaults(func=run_meshes)
+
+
 #: name -> function adding that benchmark's parser.
 BENCHMARKS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
     "transport": _add_transport,
@@ -383,6 +408,7 @@ BENCHMARKS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
     "mismatch": _add_mismatch,
     "video": _add_video,
     "scaling": _add_scaling,
+    "meshes": _add_meshes,
     "markdown": _add_markdown,
     "compare": _add_compare,
     "real": _add_real,

@@ -436,6 +436,38 @@ def _throughput_cluster(args: argparse.Namespace) -> Iterator[Any]:
         yield client
 
 
+def _positive_ints(text: str, option: str) -> list[int]:
+    """``text`` as comma-separated positive integers, else InputError naming ``option``."""
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        values = []
+    if not values or min(values) < 1:
+        raise InputError(f"{option}: expected comma-separated positive integers, got {text!r}")
+    return values
+
+
+def run_meshes(args: argparse.Namespace) -> int:
+    from periscope.engine.bench.meshes import bench_meshes
+
+    setup = setup_from_args(args)
+    triangles = _positive_ints(args.triangles, "--triangles")
+    walls = [(w, w) for w in _positive_ints(args.walls, "--walls")]
+    if args.repeats < 1:
+        raise InputError(f"--repeats: expected at least 1, got {args.repeats}")
+    apply_device(args)
+    bar, progress = _count_bar("points")
+    try:
+        r = bench_meshes(
+            setup, triangles=triangles, walls=walls, repeats=args.repeats, progress=progress
+        )
+    finally:
+        bar.close()
+    print(f"bench meshes: {r.setup}")
+    _finish(args, r.to_dict())
+    return 0
+
+
 def _read_results(paths: list[Path], *, benchmark: str | None = None) -> list[dict[str, Any]]:
     """Finished benchmark results from JSON files (``benchmark``: only that kind)."""
     results = []
