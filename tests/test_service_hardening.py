@@ -233,7 +233,7 @@ def test_validations_past_the_slots_are_429_busy_and_reads_go_on(
 def test_a_validation_past_its_deadline_is_422_and_its_decoder_killed(
     server_factory, raw_files: RawFiles
 ) -> None:
-    server = server_factory(args=("--validation-timeout", "0.2")).start()
+    server = server_factory(args=("--validation-timeout", "0.02")).start()
     workers = server.worker_pids()
     with server.client() as http:
         t0 = time.monotonic()
@@ -241,7 +241,7 @@ def test_a_validation_past_its_deadline_is_422_and_its_decoder_killed(
         took = time.monotonic() - t0
     assert r.status_code == 422, r.text
     body = r.json()
-    assert body["code"] == "validation_timeout" and "0.2 s" in body["message"], body
+    assert body["code"] == "validation_timeout" and "0.02 s" in body["message"], body
     assert took < 15, took
     deadline = time.monotonic() + 10
     while _decoders(server, workers):

@@ -9,7 +9,7 @@ import pytest
 from conftest import SMALL_TOML, assert_one_line_error, free_transport, relative_error, run_cli
 from periscope.engine.errors import InputError, SetupError
 from periscope.engine.model.geometry import load_obj
-from periscope.engine.model.oracle import oracle_transport
+from periscope.engine.model.oracle import oracle_coverage_transport
 from periscope.engine.model.setup import list_presets, load_setup, load_setup_text
 from periscope.engine.model.transport import TransportModel
 
@@ -310,9 +310,9 @@ def test_chair_obj_loads_relative_to_the_setup_file(tmp_path, monkeypatch) -> No
         pts.max(0), np.array([0.46, 0.52, 0.16]) + [0.06, 0.05, 0.11], atol=1e-9
     )
     # the chair shadows, and kernel and oracle agree on it
-    a = TransportModel(s).matrix(s.occluder.position)
-    b = oracle_transport(s, s.occluder.position)
-    assert relative_error(a, b) <= 1e-4
+    a = TransportModel(s).matrix(s.occluder.position)  # the mesh's exact coverage
+    b = oracle_coverage_transport(s, s.occluder.position)
+    assert relative_error(a, b) <= 1e-5
     assert np.mean(b < free_transport(s) * 0.999) > 0.02
 
 
@@ -368,8 +368,8 @@ offset = [-0.05, 0.0, 0.09]
     np.testing.assert_allclose(bar.min(0), anchor + [-0.05, 0.0, 0.09])
     assert s.occluder.triangles(anchor).shape == (4 + 12 + 12, 3, 3)
     # each part shadows: the whole occluder darkens more than the plate alone
-    a = TransportModel(s).matrix(anchor)
-    b = oracle_transport(s, anchor)
-    assert relative_error(a, b) <= 1e-4
+    a = TransportModel(s).matrix(anchor)  # several parts: the mesh's exact coverage
+    b = oracle_coverage_transport(s, anchor)
+    assert relative_error(a, b) <= 1e-5
     plate_only = load_setup_text(SMALL_TOML)
-    assert np.sum(b) < 0.999 * np.sum(oracle_transport(plate_only, anchor))
+    assert np.sum(b) < 0.999 * np.sum(oracle_coverage_transport(plate_only, anchor))
