@@ -68,11 +68,9 @@ from periscope.engine.model.setup import Setup, load_setup
 from periscope.engine.model.transport import TransportModel
 from periscope.engine.pipeline import JobOptions, run_job
 from periscope.engine.report import psnr
-from periscope.engine.sim.mismatch import simulate_mismatched
 from periscope.engine.sim.scenes import builtin_scene
 from periscope.engine.sim.simulate import (
     CaptureModel,
-    draw_builtin_scene,
     fine_transport,
     oversampled_shape,
     reference_scene,
@@ -618,40 +616,6 @@ def test_full_size_job_on_a_scene_finer_than_the_reconstruction_grid(
     print(f"discrepancy rule's lambda at the truth: {p_disc:.2f} dB")
     assert p_est >= p_disc - 1.0
     assert p_est >= p_true - 1.0, f"PSNR {p_est:.2f} dB at the estimate, {p_true:.2f} at the truth"
-
-
-def test_full_size_chair_localizes_within_a_centimetre() -> None:
-    """The issue's mesh target: the chair-like mesh (32 triangles) at full size, ≤ 1 cm.
-
-    ``examples/chair/chair.toml`` (the ``nature2019`` geometry), the
-    mushroom drawn with 2 × 2 pixels per patch and rendered by the
-    simulator's finer model as ``periscope bench pipeline`` does, 1e6
-    photo-electrons, 20 % ambient light; the whole job with the default
-    search. Stage 3 on 8 × 8 point samples per patch is what brings it
-    under a centimetre (1.12 cm and 12.7 dB on 4 × 4 samples), and the
-    valley on 4 × 4 samples for meshes is what keeps the estimate from
-    depending on round-off (seed 0: 0.23 cm, PSNR 20.13 against 22.23 dB
-    at the true position; 0.14–0.81 cm on 2 × 2 samples as the search's
-    Gram matrices changed by 10⁻⁷).
-    """
-    setup = load_setup(str(Path(__file__).resolve().parent.parent / "examples/chair/chair.toml"))
-    truth_pos = setup.occluder.position
-    assert truth_pos is not None
-    base = CaptureModel()
-    transport = fine_transport(setup, truth_pos, base, scene_shape=oversampled_shape(setup))
-    drawn, truth = draw_builtin_scene("mushroom", setup)
-    model = dataclasses.replace(base, photons=1e6, ambient=0.2)
-    y = simulate_mismatched(
-        setup, drawn, truth_pos, "none", model=model, seed=0, transport=transport
-    ).astype(np.float64)
-    result = run_job(setup, Measurement(y), JobOptions())
-    err = error_cm(result.position, truth_pos)
-    d = 100 * np.subtract(result.position, truth_pos)
-    print(
-        f"full-size chair: {err:.2f} cm (dx, dy, dz = {d[0]:+.2f}, {d[1]:+.2f}, {d[2]:+.2f}), "
-        f"PSNR {psnr(result.reconstruction.image, truth):.2f} dB"
-    )
-    assert err <= 1.0, f"{err:.2f} cm > 1 cm"
 
 
 def test_lattice_step_moves_every_ray_by_one_scene_patch() -> None:

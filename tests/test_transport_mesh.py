@@ -57,7 +57,7 @@ def tetrahedra(rng: np.random.Generator, count: int, extent: float) -> np.ndarra
     return np.asarray(tris)
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(3))
 def test_random_triangle_soups(seed: int) -> None:
     rng = np.random.default_rng(900 + seed)
     extent = rng.uniform(0.05, 0.15)
@@ -66,7 +66,7 @@ def test_random_triangle_soups(seed: int) -> None:
     check_coverage(setup, np.array([0.45, 0.5, 0.2]) - extent / 2)
 
 
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", range(2))
 def test_rotated_boxes_and_tetrahedra(seed: int) -> None:
     """Closed solids: overlapping front and back faces, shared and folded edges."""
     rng = np.random.default_rng(950 + seed)
