@@ -337,6 +337,10 @@ def test_estimate_structure_progress_and_search_box() -> None:
     assert len(depths) >= 3 and depths == sorted(depths)
     assert len(est.landscape["rounds"]) == 3 * 1 * 3  # channels × rounds × axes
     assert est.evaluations > 27
+    timed = est.landscape["stages"]  # each stage's time and evaluations, in order
+    assert list(timed) == ["subspace", "valley", "tv_fit", "evidence"]
+    assert sum(t["evaluations"] for t in timed.values()) == est.evaluations
+    assert all(t["seconds"] > 0 for t in timed.values())
     stages = [s for s, _ in calls]
     assert stages[0] == "coarse" and "refine" in stages and stages[-1] == "evidence"
     assert stages.index("valley") > max(i for i, s in enumerate(stages) if s == "refine")
