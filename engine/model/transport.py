@@ -275,17 +275,12 @@ class TransportModel:
             upload(mu_h, np.float32),
             upload(mu_v, np.float32),
         ]
-        self._n_prims = (
-            len(setup.occluder.rectangles((0.0, 0.5, 0.1)))
-            if visibility == "area"
-            else setup.occluder.triangle_count
-        )
         if visibility == "coverage":
             tris = setup.occluder.triangles((0.0, 0.5, 0.1))
             kept = distinct_triangles(tris)
             order, cluster_start, group_start = cluster_triangles(tris[kept])
             self._order = kept[order]
-            self._n_prims = len(self._order)
+            self._n_prims = len(self._order)  # the distinct triangles, clustered
             self._cluster_start, self._group_start = cluster_start, group_start
             facing = setup.occluder.facing_signs()[self._order]
             self._clusters = [
@@ -293,6 +288,10 @@ class TransportModel:
                 upload(group_start, np.int32),
                 upload(facing, np.int8),
             ]
+        elif visibility == "area":
+            self._n_prims = len(setup.occluder.rectangles((0.0, 0.5, 0.1)))
+        else:
+            self._n_prims = setup.occluder.triangle_count
         patch_area = setup.scene.patch_width * setup.scene.patch_height
         self._scale = np.float32(setup.wall.distance**2 * patch_area / s**2)
         self._unoccluded = self._unoccluded_sums(s)
