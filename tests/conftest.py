@@ -52,6 +52,17 @@ y = [0.1, 0.6]
 z = [0.0, 0.3]
 """
 
+#: A chair of boxes, ((x, y, z) offset, (x, y, z) size) in metres: seat, back
+#: and four legs.
+CHAIR_BOXES = (
+    ((0.0, 0.0, 0.045), (0.06, 0.05, 0.006)),  # seat
+    ((0.0, 0.045, 0.045), (0.06, 0.005, 0.06)),  # back
+    ((0.0, 0.0, 0.0), (0.005, 0.005, 0.045)),  # legs
+    ((0.055, 0.0, 0.0), (0.005, 0.005, 0.045)),
+    ((0.0, 0.045, 0.0), (0.005, 0.005, 0.045)),
+    ((0.055, 0.045, 0.0), (0.005, 0.005, 0.045)),
+)
+
 #: The preset's occluder position (plate lower-left corner), metres.
 TRUE_POSITION = (0.470, 0.570, 0.204)
 

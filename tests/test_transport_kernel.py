@@ -15,6 +15,7 @@ import dataclasses
 import numpy as np
 import pytest
 from conftest import (
+    CHAIR_BOXES,
     TRUE_POSITION,
     free_transport,
     relative_error,
@@ -242,15 +243,7 @@ def test_grazing_thin_tilted_triangles(seed: int) -> None:
 
 def test_chair_like_mesh_across_grids() -> None:
     """A 3-D occluder (seat, back, legs, cross bar) on a non-square wall and scene."""
-    boxes = [
-        ((0.0, 0.0, 0.045), (0.06, 0.05, 0.006)),  # seat
-        ((0.0, 0.045, 0.045), (0.06, 0.005, 0.06)),  # back
-        ((0.0, 0.0, 0.0), (0.005, 0.005, 0.045)),  # legs
-        ((0.055, 0.0, 0.0), (0.005, 0.005, 0.045)),
-        ((0.0, 0.045, 0.0), (0.005, 0.005, 0.045)),
-        ((0.055, 0.045, 0.0), (0.005, 0.005, 0.045)),
-        ((0.0, 0.02, 0.02), (0.06, 0.004, 0.004)),  # cross bar
-    ]
+    boxes = [*CHAIR_BOXES, ((0.0, 0.02, 0.02), (0.06, 0.004, 0.004))]  # and a cross bar
     parts = [OccluderPart.box(size, offset=off) for off, size in boxes]
     setup = small_setup(wall=(18, 12), scene=(6, 4), subsamples=2, parts=parts)
     check_against_oracle(setup, (0.46, 0.55, 0.17))

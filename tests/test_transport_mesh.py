@@ -17,7 +17,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import TRUE_POSITION, free_transport, relative_error, small_setup
+from conftest import CHAIR_BOXES, TRUE_POSITION, free_transport, relative_error, small_setup
 from periscope.engine.model import transport as transport_module
 from periscope.engine.model.geometry import OccluderPart, rectangle_xz
 from periscope.engine.model.oracle import oracle_coverage_transport
@@ -80,15 +80,7 @@ def test_rotated_boxes_and_tetrahedra(seed: int) -> None:
 
 
 def test_chair_of_boxes_with_a_stand_on_a_non_square_grid() -> None:
-    boxes = [
-        ((0.0, 0.0, 0.045), (0.06, 0.05, 0.006)),  # seat
-        ((0.0, 0.045, 0.045), (0.06, 0.005, 0.06)),  # back
-        ((0.0, 0.0, 0.0), (0.005, 0.005, 0.045)),  # legs
-        ((0.055, 0.0, 0.0), (0.005, 0.005, 0.045)),
-        ((0.0, 0.045, 0.0), (0.005, 0.005, 0.045)),
-        ((0.055, 0.045, 0.0), (0.005, 0.005, 0.045)),
-    ]
-    parts = [OccluderPart.box(size, offset=off) for off, size in boxes]
+    parts = [OccluderPart.box(size, offset=off) for off, size in CHAIR_BOXES]
     parts.append(OccluderPart.plate(0.03, 0.02, stand_width=0.01, offset=(0.08, 0.02, 0.05)))
     setup = small_setup(wall=(18, 12), scene=(6, 4), subsamples=3, parts=parts)
     check_coverage(setup, (0.46, 0.55, 0.17))
