@@ -79,12 +79,23 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
+from periscope.engine.inverse.cross_validation import (
+    build_folds,
+    cross_validation_errors,
+    descend_cross_validation,
+    estimate_model_error,
+    noise_replica,
+)
+from periscope.engine.inverse.noise import estimate_noise_sigma
 from periscope.engine.inverse.normal import ChannelData, NormalSystem
 from periscope.engine.inverse.risk import RISK_PROBES, descend_risk, noise_probes
 from periscope.engine.inverse.tv import solve_tv_normal
 
 #: λ values of the automatic sweep (dimensionless, see module docstring).
 LAMBDA_GRID = np.logspace(-6, -0.5, 23)
+
+#: The automatic λ's criteria (``lambda_rule``), see the module docstring.
+LAMBDA_RULES = ("cross_validation", "risk")
 
 
 @dataclass(frozen=True)
@@ -166,6 +177,74 @@ def choose_lambda(
         }
     out = np.stack([g.reshape(shape) for g in solutions], axis=-1)
     return [float(grid_arr[i]) for i in picks], out, infos
+
+
+def cross_validate_lambda(
+    system: NormalSystem,
+    y: NDArray,
+    data: Sequence[ChannelData],
+    shape: tuple[int, int],
+    start: Sequence[float],
+    *,
+    x0: NDArray,
+    grid: Sequence[float] = tuple(LAMBDA_GRID),
+    nonneg: bool = True,
+) -> tuple[list[float], dict]:
+    """λ per channel by blocked cross-validation (:mod:`.cross_validation`), and the model error.
+
+    The shared descent starts at the grid value nearest the geometric mean
+    of ``start`` (the risk's picks), from the images ``x0`` (N, C); each
+    channel then takes the larger of its CV pick and its ``start``: the
+    risk assumes that the misfit is noise, and an error the model makes
+    on top of the noise only ever calls for more regularization, so a CV
+    pick below the risk's is its own estimation noise. At the CV picks the
+    same folds measure a noise-only replica of the capture made from
+    ``x0`` (:func:`~periscope.engine.inverse.cross_validation.noise_replica`),
+    the baseline of the model error's estimate.
+
+    Returns
+    -------
+    lams : list of float, one per channel
+    info : dict
+        ``lambda`` (the grid values evaluated), ``error`` (CV per channel
+        at each, normalized units), ``cross_validation_lambda`` (the CV
+        picks) and ``model_error`` (at those picks:
+        :class:`~periscope.engine.inverse.cross_validation.ModelError`'s fields).
+    """
+    grid_arr = np.asarray(sorted(grid), dtype=np.float64)
+    nch = len(data)
+    first = int(np.argmin(np.abs(np.log(grid_arr) - np.mean(np.log(np.asarray(start))))))
+    sigma = estimate_noise_sigma(y)
+    replica = noise_replica(system, x0, data, sigma)
+    replica_data = [system.channel_at_scale(replica[:, :, c], d.scale) for c, d in enumerate(data)]
+    both = build_folds(system, np.concatenate([y, replica], axis=2), [*data, *replica_data])
+    folds = [f.channels(slice(0, nch)) for f in both]
+    picks, errors, at_picks = descend_cross_validation(
+        system, folds, data, shape, first, grid_arr, x0=x0, nonneg=nonneg
+    )
+    replica_folds = [f.channels(slice(nch, 2 * nch)) for f in both]
+    chosen = [float(grid_arr[i]) for i in picks]
+    distinct = sorted(set(chosen))
+    per_lambda = cross_validation_errors(
+        system, replica_folds, replica_data, shape, distinct, x0=x0, nonneg=nonneg
+    )
+    baseline = np.stack([per_lambda[:, distinct.index(chosen[c]), c] for c in range(nch)], axis=1)
+    order = sorted(errors[0])
+    info = {
+        "lambda": [float(grid_arr[k]) for k in order],
+        "error": [[errors[c][k] for k in order] for c in range(nch)],
+        "model_error": estimate_model_error(
+            at_picks,
+            baseline,
+            folds,
+            data,
+            system,
+            sigma,
+        ).to_dict(),
+    }
+    info["cross_validation_lambda"] = chosen
+    # model error only ever calls for more regularization than the noise does
+    return [max(c, float(r)) for c, r in zip(chosen, start, strict=True)], info
 
 
 def discrepancy_lambda(
@@ -286,6 +365,7 @@ def reconstruct_scene(
     nonneg: bool = True,
     channel_gains: Sequence[float] | None = None,
     max_iter: int = 500,
+    lambda_rule: str = "cross_validation",
 ) -> Reconstruction:
     """Reconstruct the hidden scene from a measurement (equations 3–7).
 
@@ -307,7 +387,12 @@ def reconstruct_scene(
         Constrain f ≥ 0.
     channel_gains : three floats, optional
         White-balance gains applied to the result (e.g. from raw metadata).
+    lambda_rule : {"cross_validation", "risk"}
+        The automatic λ's criterion (module docstring): the risk's descent
+        alone, or followed by the blocked cross-validation's.
     """
+    if lambda_rule not in LAMBDA_RULES:
+        raise InputError(f"lambda_rule must be one of {', '.join(LAMBDA_RULES)}")
     y = np.asarray(y, dtype=np.float64)
     if y.ndim != 3 or y.shape[2] != 3:
         raise InputError(f"measurement must be (rows, cols, 3), got {y.shape}")
@@ -324,6 +409,18 @@ def reconstruct_scene(
         probes = noise_probes(system, y, data, count=RISK_PROBES)
         lams, g0, infos = choose_lambda(system, data, scene_shape, probes, nonneg=nonneg)
         x0 = g0.reshape(-1, 3)
+        for info, value in zip(infos, lams, strict=True):
+            info["risk_lambda"] = value
+        if lambda_rule == "cross_validation":
+            lams, cv_info = cross_validate_lambda(
+                system, y, data, scene_shape, lams, x0=x0, nonneg=nonneg
+            )
+            for c, info in enumerate(infos):
+                info["cross_validation"] = {
+                    "lambda": cv_info["lambda"],
+                    "error": cv_info["error"][c],
+                    "pick": cv_info["cross_validation_lambda"][c],
+                }
     else:
         lams = channel_lambdas(lam)
         x0 = np.maximum(np.stack([system.least_squares(d)[0] for d in data], axis=1), 0.0)
@@ -358,6 +455,8 @@ def reconstruct_scene(
     if channel_gains is not None:
         image *= np.asarray(channel_gains, dtype=np.float64)[None, None, :]
     diag = {"channels": channels, "iterations": result.iterations, "converged": result.converged}
+    if lam is None and lambda_rule == "cross_validation":
+        diag["model_error"] = cv_info["model_error"]
     return Reconstruction(np.maximum(image, 0.0), lams, diag)
 
 
