@@ -82,6 +82,7 @@ def result_summary(result: JobResult) -> dict[str, Any]:
                 for ch in rec.diagnostics.get("channels", [])
             ],
             "ensemble": rec.diagnostics.get("ensemble"),
+            "model_error": rec.diagnostics.get("model_error"),
         },
         "measurement": {
             "sources": result.measurement.sources,
@@ -153,7 +154,12 @@ def plot_report(result: JobResult, path: Path) -> None:
     rel = float(np.linalg.norm(y - fit)) / max(
         float(np.linalg.norm(y - y.mean(axis=(0, 1)))), 1e-30
     )
-    axes[2].set_title(f"residual ({100 * rel:.1f} % of contrast)")
+    title = f"residual ({100 * rel:.1f} % of contrast)"
+    model_error = result.reconstruction.diagnostics.get("model_error")
+    if model_error:
+        chi2 = " / ".join(f"{v:.2f}" for v in model_error["heldout_chi2"])
+        title += f"\nheld-out χ²/ν R/G/B {chi2}"
+    axes[2].set_title(title, fontsize=9)
     fig.colorbar(im, ax=axes[2], shrink=0.7)
     _plot_landscape(axes[3], result)
     k = 4

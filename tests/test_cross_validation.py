@@ -131,6 +131,8 @@ def test_injected_correlated_error_is_measured_up_to_what_the_scene_absorbs(seed
         assert tau2 <= injected[c] + 3.0 * err
         assert tau2 >= 0.6 * injected[c]
         assert me["heldout_chi2"][c] > 1.1
+        # the model error shows, so λ was cross-validated
+        assert rec.diagnostics["channels"][c]["sweep"]["cross_validation"]["pick"] is not None
 
 
 def test_albedo_pattern_shows_as_model_error_no_larger_than_injected(
@@ -160,7 +162,10 @@ def test_lambda_rules(transport: np.ndarray) -> None:
         sweep = cv.diagnostics["channels"][c]["sweep"]
         assert sweep["risk_lambda"] == risk.lam[c]
         pick = sweep["cross_validation"]["pick"]
-        assert pick in sweep["cross_validation"]["lambda"]
-        assert cv.lam[c] == max(pick, risk.lam[c])
+        if pick is None:  # no channel showed model error: the risk's λ stands
+            assert cv.lam[c] == risk.lam[c]
+        else:  # cross-validated, and never below the risk's λ
+            assert pick in sweep["cross_validation"]["lambda"]
+            assert cv.lam[c] == max(pick, risk.lam[c])
     with pytest.raises(InputError, match="lambda_rule"):
         reconstruct_scene(system, y, scene_shape=SCENE, lambda_rule="gcv")

@@ -30,6 +30,10 @@ the reconstruction alone at the manifest's position) and reports:
   variance of a vertical difference of two pixels and ν = M_d − N − 3 (M_d
   differenced rows, N scene unknowns, 3 for the room-light plane). On data
   the model explains χ²/ν ≈ 1; far above 1, the misfit is model error.
+- the held-out χ²/ν and the model error's variance τ̂² per channel, with
+  its standard error, from the automatic λ's blocked cross-validation
+  (:class:`~periscope.engine.inverse.cross_validation.ModelError`): the
+  misfit on bands of wall columns that the fit to the rest cannot predict.
 - the seconds of each stage.
 """
 
@@ -94,6 +98,9 @@ class RealCase:
     noise_sigma: list[float]
     timings: dict[str, float]
     published_correlation: float | None = None
+    heldout_chi2: list[float] | None = None
+    model_error_variance: list[float] | None = None
+    model_error_variance_error: list[float] | None = None
 
 
 @dataclass
@@ -290,6 +297,7 @@ def bench_real(
                 (float(delta[0]), float(delta[1]), float(delta[2])),
             )
         ref = f.notes.get("reference", {})
+        model_error = rec.diagnostics.get("model_error") or {}
         case = RealCase(
             name=f.name,
             directory=str(f.directory),
@@ -308,6 +316,9 @@ def bench_real(
             noise_sigma=sigma,
             timings={"load": load_s, **result.timings},
             published_correlation=ref.get("published_correlation"),
+            heldout_chi2=model_error.get("heldout_chi2"),
+            model_error_variance=model_error.get("variance"),
+            model_error_variance_error=model_error.get("variance_error"),
         )
         bench.cases.append(case)
         if on_case is not None:

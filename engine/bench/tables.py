@@ -349,6 +349,7 @@ def real_tables(data: dict[str, Any]) -> list[Table]:
             "published corr",
             "lambda R/G/B",
             "chi2/nu R/G/B",
+            "held-out chi2/nu R/G/B",
             "rel. resid R/G/B",
         ],
         [
@@ -363,6 +364,7 @@ def real_tables(data: dict[str, Any]) -> list[Table]:
                 opt(c.get("published_correlation"), ".2f"),
                 triple(c["lambdas"], ".0e"),
                 triple(c["chi2_nu"], ".1f"),
+                triple(c.get("heldout_chi2"), ".2f"),
                 triple(c["relative_residual"], ".2f"),
             ]
             for c in cases
@@ -372,7 +374,9 @@ def real_tables(data: dict[str, Any]) -> list[Table]:
             "corr: Pearson correlation with the displayed image over all pixels and channels; "
             "PSNR after one least-squares gain for all channels; chi2/nu: the differenced "
             "data's misfit in units of the pixel noise estimated from the capture (1: the "
-            "model explains the photo to its noise)"
+            "model explains the photo to its noise); held-out chi2/nu: the same for bands of "
+            "wall columns predicted by a fit to the rest (the automatic lambda's "
+            "cross-validation)"
         ],
     )
     seconds = Table(

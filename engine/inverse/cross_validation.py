@@ -57,7 +57,6 @@ from periscope.engine.inverse.normal import (
     gram_matrix,
 )
 from periscope.engine.inverse.operators import BackgroundProjector, VerticalDifference
-from periscope.engine.inverse.risk import channel_picks, descent_step
 from periscope.engine.inverse.tv import solve_tv_normal
 
 #: Folds of the cross-validation.
@@ -65,6 +64,9 @@ FOLDS = 4
 
 #: Bands of wall columns per fold (the wall is cut into FOLDS × BANDS_PER_FOLD bands).
 BANDS_PER_FOLD = 4
+
+#: Standard errors by which τ̂² must exceed zero before λ is cross-validated.
+MODEL_ERROR_SIGNIFICANCE = 2.0
 
 #: Relative standard error of Immerkær's σ̂² times √n (n pixels): 2.9 % in σ̂
 #: on 46 × 46 pixels of Gaussian noise (200 draws), 2 × 0.029 × 46 ≈ 2.7.
@@ -310,7 +312,7 @@ def estimate_model_error(
     return ModelError(chi2, tau2, tau2_err, noise)
 
 
-def descend_cross_validation(
+def ascend_cross_validation(
     system: NormalSystem,
     folds: Sequence[Fold],
     data: Sequence[ChannelData],
@@ -318,44 +320,56 @@ def descend_cross_validation(
     start: int,
     grid: NDArray,
     *,
+    known: NDArray | None = None,
     x0: NDArray | None = None,
     nonneg: bool = True,
+    reach_up: int = 2,
     band: int = 1,
-) -> tuple[list[int], list[dict[int, float]], NDArray[np.float64]]:
-    """Grid indices of λ per channel by CV: a shared descent, then each channel's band.
+) -> tuple[list[int], list[dict[int, float]]]:
+    """Grid indices of λ per channel by CV, at or above ``start``: a shared ascent, then bands.
 
-    The same search as the risk's
-    (:func:`~periscope.engine.inverse.risk.descend_risk`): from grid index
-    ``start`` it moves to the lowest Σ_c CV_c among the current λ, one step
-    below and two above, until none is lower; each channel then takes its
-    lowest CV_c within ``band`` steps of that shared λ.
+    From grid index ``start`` the shared λ moves to the lowest Σ_c CV_c
+    among the current index and the ``reach_up`` above it, until the
+    current one is lowest; each channel then takes its lowest CV_c within
+    ``band`` steps of the shared index (never below ``start``). Only λ at or
+    above ``start`` are evaluated: below the risk's choice CV is not used
+    (:func:`~periscope.engine.inverse.reconstruct.cross_validate_lambda`).
+    ``known`` (folds, C): the folds' errors at ``start``, if measured.
 
     Returns
     -------
     picks : grid index per channel
     errors : per channel, CV at each grid index evaluated
-    at_picks : ndarray (folds, C), each fold's e_k at each channel's pick
     """
     nch, nl = len(data), len(grid)
     errors: list[dict[int, float]] = [{} for _ in range(nch)]
-    by_fold: dict[int, NDArray] = {}
     total: dict[int, float] = {}
-    current, window = descent_step(total, int(start), nl)
-    while True:
-        band_span = {i for i in range(current - band, current + band + 1) if 0 <= i < nl}
-        todo = sorted((set(window) | band_span) - set(total))
-        if not todo:
-            break
-        per_fold = cross_validation_errors(
-            system, folds, data, shape, [float(grid[i]) for i in todo], x0=x0, nonneg=nonneg
-        )
+
+    def record(i: int, per_fold: NDArray) -> None:
         cv = per_fold.sum(axis=0)
-        for j, i in enumerate(todo):
-            by_fold[i] = per_fold[:, j, :]
-            for c in range(nch):
-                errors[c][i] = float(cv[j, c])
-            total[i] = float(cv[j].sum())
-        current, window = descent_step(total, current, nl)
-    picks = channel_picks(errors, current, band=band)
-    at_picks = np.stack([by_fold[i][:, c] for c, i in enumerate(picks)], axis=1)
-    return picks, errors, at_picks
+        for c in range(nch):
+            errors[c][i] = float(cv[c])
+        total[i] = float(cv.sum())
+
+    if known is not None:
+        record(int(start), np.asarray(known))
+    current = int(start)
+    while True:
+        near = range(current - band, current + max(band, reach_up) + 1)
+        todo = [i for i in near if start <= i < nl and i not in total]
+        if todo:
+            per_fold = cross_validation_errors(
+                system, folds, data, shape, [float(grid[i]) for i in todo], x0=x0, nonneg=nonneg
+            )
+            for j, i in enumerate(todo):
+                record(i, per_fold[:, j, :])
+        ahead = [i for i in range(current, current + reach_up + 1) if i in total]
+        best = min(ahead, key=total.__getitem__)
+        if best == current:
+            break
+        current = best
+    picks = []
+    for c in range(nch):
+        near_band = [i for i in range(current - band, current + band + 1) if i in errors[c]]
+        picks.append(min(near_band, key=errors[c].__getitem__))
+    return picks, errors

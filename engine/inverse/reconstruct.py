@@ -80,9 +80,10 @@ import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
 from periscope.engine.inverse.cross_validation import (
+    MODEL_ERROR_SIGNIFICANCE,
+    ascend_cross_validation,
     build_folds,
     cross_validation_errors,
-    descend_cross_validation,
     estimate_model_error,
     noise_replica,
 )
@@ -190,17 +191,21 @@ def cross_validate_lambda(
     grid: Sequence[float] = tuple(LAMBDA_GRID),
     nonneg: bool = True,
 ) -> tuple[list[float], dict]:
-    """λ per channel by blocked cross-validation (:mod:`.cross_validation`), and the model error.
+    """λ per channel, raised by blocked cross-validation where the data show model error.
 
-    The shared descent starts at the grid value nearest the geometric mean
-    of ``start`` (the risk's picks), from the images ``x0`` (N, C); each
-    channel then takes the larger of its CV pick and its ``start``: the
-    risk assumes that the misfit is noise, and an error the model makes
-    on top of the noise only ever calls for more regularization, so a CV
-    pick below the risk's is its own estimation noise. At the CV picks the
-    same folds measure a noise-only replica of the capture made from
-    ``x0`` (:func:`~periscope.engine.inverse.cross_validation.noise_replica`),
-    the baseline of the model error's estimate.
+    At the grid value nearest the geometric mean of ``start`` (the risk's
+    picks), the folds measure the capture and a noise-only replica of it
+    made from the images ``x0`` (N, C;
+    :func:`~periscope.engine.inverse.cross_validation.noise_replica`): the
+    model error τ̂² of
+    :class:`~periscope.engine.inverse.cross_validation.ModelError`. Where
+    no channel's τ̂² exceeds ``MODEL_ERROR_SIGNIFICANCE`` standard errors
+    (:mod:`.cross_validation`), the misfit is the noise the risk assumes and ``start``
+    is returned. Otherwise the shared λ ascends on CV from there
+    (:func:`~periscope.engine.inverse.cross_validation.ascend_cross_validation`)
+    and each channel takes the larger of its CV pick and its ``start``: an
+    error the model makes on top of the noise only ever calls for more
+    regularization than the noise alone.
 
     Returns
     -------
@@ -208,8 +213,8 @@ def cross_validate_lambda(
     info : dict
         ``lambda`` (the grid values evaluated), ``error`` (CV per channel
         at each, normalized units), ``cross_validation_lambda`` (the CV
-        picks) and ``model_error`` (at those picks:
-        :class:`~periscope.engine.inverse.cross_validation.ModelError`'s fields).
+        picks, or None where CV was not needed) and ``model_error`` (at the
+        start: :class:`~periscope.engine.inverse.cross_validation.ModelError`'s fields).
     """
     grid_arr = np.asarray(sorted(grid), dtype=np.float64)
     nch = len(data)
@@ -218,32 +223,33 @@ def cross_validate_lambda(
     replica = noise_replica(system, x0, data, sigma)
     replica_data = [system.channel_at_scale(replica[:, :, c], d.scale) for c, d in enumerate(data)]
     both = build_folds(system, np.concatenate([y, replica], axis=2), [*data, *replica_data])
+    # the capture and its replica in one batch per fold, at the start
+    lam0 = [float(grid_arr[first])]
+    twice = np.hstack([x0, x0])
+    at_start = cross_validation_errors(
+        system, both, [*data, *replica_data], shape, lam0, x0=twice, nonneg=nonneg
+    )[:, 0, :]
+    model_error = estimate_model_error(
+        at_start[:, :nch], at_start[:, nch:], both, data, system, sigma
+    )
+    info: dict = {"model_error": model_error.to_dict(), "cross_validation_lambda": None}
+    significant = [
+        tau2 > MODEL_ERROR_SIGNIFICANCE * err
+        for tau2, err in zip(model_error.variance, model_error.variance_error, strict=True)
+    ]
+    if not any(significant):
+        info["lambda"] = [float(grid_arr[first])]
+        info["error"] = [[float(at_start[:, c].sum())] for c in range(nch)]
+        return [float(v) for v in start], info
     folds = [f.channels(slice(0, nch)) for f in both]
-    picks, errors, at_picks = descend_cross_validation(
-        system, folds, data, shape, first, grid_arr, x0=x0, nonneg=nonneg
+    picks, errors = ascend_cross_validation(
+        system, folds, data, shape, first, grid_arr, known=at_start[:, :nch], x0=x0, nonneg=nonneg
     )
-    replica_folds = [f.channels(slice(nch, 2 * nch)) for f in both]
     chosen = [float(grid_arr[i]) for i in picks]
-    distinct = sorted(set(chosen))
-    per_lambda = cross_validation_errors(
-        system, replica_folds, replica_data, shape, distinct, x0=x0, nonneg=nonneg
-    )
-    baseline = np.stack([per_lambda[:, distinct.index(chosen[c]), c] for c in range(nch)], axis=1)
     order = sorted(errors[0])
-    info = {
-        "lambda": [float(grid_arr[k]) for k in order],
-        "error": [[errors[c][k] for k in order] for c in range(nch)],
-        "model_error": estimate_model_error(
-            at_picks,
-            baseline,
-            folds,
-            data,
-            system,
-            sigma,
-        ).to_dict(),
-    }
+    info["lambda"] = [float(grid_arr[k]) for k in order]
+    info["error"] = [[errors[c][k] for k in order] for c in range(nch)]
     info["cross_validation_lambda"] = chosen
-    # model error only ever calls for more regularization than the noise does
     return [max(c, float(r)) for c, r in zip(chosen, start, strict=True)], info
 
 
@@ -415,11 +421,12 @@ def reconstruct_scene(
             lams, cv_info = cross_validate_lambda(
                 system, y, data, scene_shape, lams, x0=x0, nonneg=nonneg
             )
+            picks = cv_info["cross_validation_lambda"]
             for c, info in enumerate(infos):
                 info["cross_validation"] = {
                     "lambda": cv_info["lambda"],
                     "error": cv_info["error"][c],
-                    "pick": cv_info["cross_validation_lambda"][c],
+                    "pick": None if picks is None else picks[c],
                 }
     else:
         lams = channel_lambdas(lam)

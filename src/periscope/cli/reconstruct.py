@@ -117,6 +117,13 @@ def _execute(args: argparse.Namespace, *, localize: bool) -> int:
         f"occluder at ({x:.4f}, {y:.4f}, {z:.4f}) m; lambda {summary['lambda']}; "
         f"wrote {args.out}/result.json, scene.npy, scene.png, report.png"
     )
+    model_error = summary["reconstruction"].get("model_error")
+    if model_error:
+        chi2 = "/".join(f"{v:.2f}" for v in model_error["heldout_chi2"])
+        print(
+            f"held-out misfit chi2/nu R/G/B {chi2} "
+            "(1: the model explains the photo to its noise; above: model error)"
+        )
     return 0
 
 
