@@ -14,7 +14,8 @@ STAGE_SHARES: dict[str, tuple[float, float]] = {
     "localize:valley": (0.08, 0.34),
     "localize:polish": (0.34, 0.35),
     "localize:tv": (0.35, 0.51),
-    "localize:evidence": (0.51, 0.95),
+    "localize:evidence": (0.51, 0.9),
+    "localize:uncertainty": (0.9, 0.95),
     "reconstruct": (0.95, 1.0),
 }
 

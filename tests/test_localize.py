@@ -338,15 +338,16 @@ def test_estimate_structure_progress_and_search_box() -> None:
     assert len(est.landscape["rounds"]) == 3 * 1 * 3  # channels × rounds × axes
     assert est.evaluations > 27
     timed = est.landscape["stages"]  # each stage's time and evaluations, in order
-    assert list(timed) == ["subspace", "valley", "tv_fit", "evidence"]
+    assert list(timed) == ["subspace", "valley", "tv_fit", "evidence", "uncertainty"]
+    assert timed["uncertainty"]["evaluations"] == 13  # the curvature's stencil
     assert sum(t["evaluations"] for t in timed.values()) == est.evaluations
     assert all(t["seconds"] > 0 for t in timed.values())
     stages = [s for s, _ in calls]
-    assert stages[0] == "coarse" and "refine" in stages and stages[-1] == "evidence"
+    assert stages[0] == "coarse" and "refine" in stages and stages[-1] == "uncertainty"
     assert stages.index("valley") > max(i for i, s in enumerate(stages) if s == "refine")
     assert stages.index("tv") > max(i for i, s in enumerate(stages) if s == "polish")
     assert stages.index("evidence") > max(i for i, s in enumerate(stages) if s == "tv")
-    for stage in ("coarse", "refine", "valley", "polish", "tv", "evidence"):
+    for stage in ("coarse", "refine", "valley", "polish", "tv", "evidence", "uncertainty"):
         fractions = [f for s, f in calls if s == stage]
         assert fractions == sorted(fractions) and fractions[-1] == pytest.approx(1.0)
     # stage 3 reports each starting point's fit, not only its coordinate rounds
@@ -360,6 +361,10 @@ def test_estimate_structure_progress_and_search_box() -> None:
     assert ev["path"][0][0] == pytest.approx(ev["start"])
     assert ev["start_value"] == values[0] and ev["end_value"] == pytest.approx(np.nanmin(values))
     assert len(ev["alpha"]) == 3 and min(ev["alpha"]) > 0
+    # the position's uncertainty, from the evidence's curvature at the end
+    assert est.uncertainty is not None and est.uncertainty.method == "evidence-curvature"
+    assert est.uncertainty.sigma is not None and np.all(est.uncertainty.sigma > 0)
+    np.testing.assert_allclose(est.landscape["uncertainty"]["points"][0], est.position)
 
 
 def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_far() -> None:

@@ -14,6 +14,7 @@ ORDER = [
     "localize:polish",
     "localize:tv",
     "localize:evidence",
+    "localize:uncertainty",
     "reconstruct",
 ]
 

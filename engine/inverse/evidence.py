@@ -206,6 +206,12 @@ class SceneEvidence:
         assert misfit is not None
         return misfit
 
+    def value_and_misfit(self, a: NDArray) -> tuple[float, NDArray[np.float64]]:
+        """:meth:`value` and :meth:`misfit` at A from one factorization per channel."""
+        value, misfit = self._evaluate(a, misfit=True)
+        assert misfit is not None
+        return value, misfit
+
     def _evaluate(self, a: NDArray, *, misfit: bool) -> tuple[float, NDArray[np.float64] | None]:
         if self.alpha is None:
             self.calibrate(a)

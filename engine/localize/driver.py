@@ -11,6 +11,8 @@ The stages, each a module with its own configuration:
 4. :mod:`~periscope.engine.localize.evidence_fit` — Nelder–Mead on the
    evidence −2 log p(y | p), the scene integrated out.
 
+Then :mod:`~periscope.engine.localize.curvature` estimates the position's
+uncertainty from the evidence's curvature at the estimate.
 :class:`SearchSchedule` composes the stages' configurations; a stage set
 to ``None`` is skipped (stage 1 always runs).
 """
@@ -23,10 +25,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
+from periscope.engine.localize.curvature import UncertaintyConfig, estimate_uncertainty
 from periscope.engine.localize.evidence_fit import EvidenceConfig, refine_by_evidence
 from periscope.engine.localize.search import ProgressFn, as_xyz
 from periscope.engine.localize.subspace import SubspaceConfig, search_subspace
 from periscope.engine.localize.tv_fit import TVFitConfig, refine_by_tv_fit
+from periscope.engine.localize.uncertainty import PositionUncertainty, unknown_uncertainty
 from periscope.engine.localize.valley import ValleyConfig, follow_valley
 from periscope.engine.model.setup import Setup
 from threadpoolctl import threadpool_limits
@@ -42,6 +46,8 @@ class SearchSchedule:
         Stage 1 (always run).
     valley, tv_fit, evidence : config or None
         Stages 2, 3 and 4; ``None`` skips the stage.
+    uncertainty : UncertaintyConfig or None
+        The position's uncertainty after stage 4; ``None`` skips it.
     difference : bool
         Apply the vertical difference (background cancellation, equation 7)
         in stages 1–3 (stage 4's evidence always does).
@@ -51,6 +57,7 @@ class SearchSchedule:
     valley: ValleyConfig | None = field(default_factory=ValleyConfig)
     tv_fit: TVFitConfig | None = field(default_factory=TVFitConfig)
     evidence: EvidenceConfig | None = field(default_factory=EvidenceConfig)
+    uncertainty: UncertaintyConfig | None = field(default_factory=UncertaintyConfig)
     difference: bool = True
 
     def subspace_only(self) -> SearchSchedule:
@@ -74,10 +81,14 @@ class OccluderEstimate:
         What each stage saw: ``coarse`` (grid axes and scores per channel)
         and ``rounds`` (the score along each refined axis) of stage 1;
         ``valley``, ``valley_rescan`` (and ``polish``) of stage 2; ``tv`` of
-        stage 3; ``evidence`` of stage 4; ``stages``: per stage that ran,
-        its wall time (``seconds``) and ``evaluations``.
+        stage 3; ``evidence`` of stage 4; ``uncertainty``, the stencil's
+        points and values; ``stages``: per stage that ran, its wall time
+        (``seconds``) and ``evaluations``.
     evaluations : int
         Transport matrices evaluated over all stages.
+    uncertainty : PositionUncertainty or None
+        The position's covariance and whether to trust it
+        (:func:`~periscope.engine.localize.curvature.estimate_uncertainty`).
     """
 
     position: tuple[float, float, float]
@@ -85,6 +96,7 @@ class OccluderEstimate:
     subspace_position: tuple[float, float, float]
     landscape: dict = field(default_factory=dict)
     evaluations: int = 0
+    uncertainty: PositionUncertainty | None = None
 
 
 def localize_occluder(
@@ -106,7 +118,7 @@ def localize_occluder(
     schedule : SearchSchedule, optional
     progress : callable, optional
         ``progress(stage, fraction)`` with stage "coarse", "refine", "valley",
-        "polish", "tv", "evidence".
+        "polish", "tv", "evidence", "uncertainty".
 
     Returns
     -------
@@ -175,6 +187,21 @@ def _localize(
         )
         evaluations += n_eval
         finished("evidence", n_eval)
+    if schedule.uncertainty is None:
+        uncertainty = unknown_uncertainty(setup, position, "not estimated (switched off)")
+    else:
+        uncertainty, landscape["uncertainty"], n_eval = estimate_uncertainty(
+            setup,
+            y,
+            position,
+            landscape.get("evidence"),
+            config=schedule.uncertainty,
+            evidence=schedule.evidence,
+            progress=report,
+        )
+        if n_eval:
+            evaluations += n_eval
+            finished("uncertainty", n_eval)
     landscape["stages"] = stages
     return OccluderEstimate(
         position=as_xyz(position),
@@ -182,4 +209,5 @@ def _localize(
         subspace_position=as_xyz(first.position),
         landscape=landscape,
         evaluations=evaluations,
+        uncertainty=uncertainty,
     )

@@ -98,11 +98,16 @@ def refine_by_evidence(
 
     ``setup`` is the full setup and ``y`` the measurement (rows, cols, C).
     """
-    sub = config.subsamples
-    wall = at_most(config.wall_shape, y.shape[:2])
     return polish_by_evidence(
-        stage_setup(setup, wall, None, sub), y, start, config=config, progress=progress
+        evidence_setup(setup, y.shape[:2], config), y, start, config=config, progress=progress
     )
+
+
+def evidence_setup(setup: Setup, measured: tuple[int, int], config: EvidenceConfig) -> Setup:
+    """Stage 4's grids: ``config.wall_shape`` capped at the ``measured`` wall grid and
+    at the setup's, the setup's scene grid, ``config.subsamples``."""
+    wall = at_most(config.wall_shape, (int(measured[0]), int(measured[1])))
+    return stage_setup(setup, wall, None, config.subsamples)
 
 
 def polish_by_evidence(
