@@ -5,7 +5,10 @@
 stage (s), ``version``, ``setup`` and ``capture`` (what ingestion found:
 format, camera make and model, black and white levels, exposure times and
 ISO, the saturated fraction per channel with warnings above 0.1 %, the wall
-region used, the burst's frames used and rejected); ``scene.npy`` is float32 (rows, cols, 3),
+region used, the burst's frames used and rejected), ``uncertainty`` (the
+position's covariance, σ and the scene patch's shadow per axis, whether the
+estimate is trusted: :meth:`PositionUncertainty.to_dict`) and ``warnings``
+(the capture's and the position's, one line each); ``scene.npy`` is float32 (rows, cols, 3),
 linear and non-negative; ``scene.png`` is the 8-bit display image;
 ``report.png`` shows measurement, model fit, residual, score landscape and
 reconstruction side by side.
@@ -21,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.capture.measurement import Measurement
 from periscope.engine.inverse.reconstruct import to_display
+from periscope.engine.localize.uncertainty import PositionUncertainty, unknown_uncertainty
 from periscope.engine.pipeline import JobResult
 
 from periscope import __version__
@@ -64,10 +68,21 @@ def ssim(image: NDArray, truth: NDArray) -> float:
     )
 
 
+def position_uncertainty(result: JobResult) -> PositionUncertainty:
+    """The estimate's uncertainty, or an unknown one where the position was given."""
+    est = result.estimate
+    if est is not None and est.uncertainty is not None:
+        return est.uncertainty
+    reason = "the occluder position was given, not estimated"
+    return unknown_uncertainty(result.setup, result.position, reason)
+
+
 def result_summary(result: JobResult) -> dict[str, Any]:
     """The JSON-friendly content of ``result.json``."""
     est = result.estimate
     rec = result.reconstruction
+    uncertainty = position_uncertainty(result)
+    warning = uncertainty.warning()
     out: dict[str, Any] = {
         "version": __version__,
         "occluder_position": list(result.position),
@@ -89,6 +104,11 @@ def result_summary(result: JobResult) -> dict[str, Any]:
         },
         "capture": result.measurement.metadata,
         "setup": result.setup.to_dict(),
+        "uncertainty": uncertainty.to_dict(),
+        "warnings": [
+            *[str(w) for w in result.measurement.metadata.get("warnings", [])],
+            *([warning] if warning else []),
+        ],
     }
     if est is not None:
         out["localization"] = {"evaluations": est.evaluations, "landscape": est.landscape}
@@ -161,8 +181,7 @@ def plot_report(result: JobResult, path: Path) -> None:
         _plot_valley(axes[k], valley, result.position)
         k += 1
     axes[k].imshow(to_display(result.reconstruction.image))
-    x, yy, z = result.position
-    axes[k].set_title(f"reconstruction\noccluder ({x:.3f}, {yy:.3f}, {z:.3f}) m", fontsize=9)
+    _title_position(axes[k], result)
     if truth is not None:
         axes[k + 1].imshow(to_display(truth))
         axes[k + 1].set_title("ground truth")
@@ -171,6 +190,23 @@ def plot_report(result: JobResult, path: Path) -> None:
         ax.set_yticks([])
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def _title_position(ax: Any, result: JobResult) -> None:
+    """The reconstruction's title: the position, its σ and, if untrusted, why."""
+    x, yy, z = result.position
+    lines = ["reconstruction", f"occluder ({x:.3f}, {yy:.3f}, {z:.3f}) m"]
+    uncertainty = position_uncertainty(result)
+    sigma = uncertainty.sigma
+    if sigma is not None:
+        sx, sy, sz = 100.0 * sigma
+        lines.append(f"σ ({sx:.2f}, {sy:.2f}, {sz:.2f}) cm")
+    colour = "black"
+    if uncertainty.trusted is False:
+        sh = ", ".join(f"{100.0 * v:.2f}" for v in uncertainty.shadow)
+        lines.append(f"NOT TRUSTED to a patch's shadow ({sh}) cm")
+        colour = "tab:red"
+    ax.set_title("\n".join(lines), fontsize=9, color=colour)
 
 
 def _plot_valley(ax: Any, valley: list[dict], position: tuple[float, float, float]) -> None:

@@ -228,6 +228,7 @@ def run_output(workdir: Path) -> Path:
     )
     assert proc.returncode == 0, proc.stderr
     assert "occluder at" in proc.stdout
+    (workdir / "run.stderr").write_text(proc.stderr)
     return out
 
 
@@ -258,6 +259,39 @@ def test_run_writes_result_json(run_output: Path) -> None:
     # the estimate lies in the search box of the setup
     box = [result["setup"]["search"][k] for k in "xyz"]
     assert all(lo <= v <= hi for v, (lo, hi) in zip(pos, box, strict=True))
+    # its uncertainty, within the scene patch's shadow: trusted, and no warning
+    u = result["uncertainty"]
+    assert u["method"] == "evidence-curvature" and u["trusted"] is True, u["reason"]
+    assert np.array(u["covariance_m2"]).shape == (3, 3)
+    assert all(0 < s < h for s, h in zip(u["sigma_cm"], u["shadow_scale_cm"], strict=True))
+    assert u["warning"] is None and result["warnings"] == []
+    assert "warning" not in (run_output.parent / "run.stderr").read_text()
+
+
+def test_run_warns_when_the_position_is_not_trusted(tmp_path: Path, workdir: Path, capsys) -> None:
+    """A bare wall (photon noise, no shadow): the job still succeeds (status 0), and
+    one line on stderr, result.json and the report say not to trust the position."""
+    wall = np.random.default_rng(0).poisson(1e4, (*WALL, 3)).astype(np.float32)
+    np.save(tmp_path / "bare.npy", wall)
+    out = tmp_path / "o"
+    status, err = _in_process(
+        capsys,
+        "run",
+        str(tmp_path / "bare.npy"),
+        "--setup",
+        str(workdir / "small.toml"),
+        "--out",
+        str(out),
+    )
+    assert status == 0, err
+    lines = [line for line in err.splitlines() if "warning" in line]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("periscope run: warning: the occluder position is not trusted")
+    result = json.loads((out / "result.json").read_text())
+    assert result["uncertainty"]["trusted"] is False
+    assert result["warnings"] == [result["uncertainty"]["warning"]]
+    assert lines[0].endswith(result["uncertainty"]["warning"])
+    assert (out / "report.png").stat().st_size > 0
 
 
 def test_run_writes_scene_npy(run_output: Path) -> None:
@@ -307,6 +341,9 @@ def test_reconstruct_uses_the_given_occluder_position(
     assert result["occluder_localized"] is False
     assert result["occluder_position_per_channel"] is None
     assert "localize" not in result["timings"]
+    # a given position has no uncertainty, and no warning
+    assert result["uncertainty"]["method"] == "none" and result["uncertainty"]["trusted"] is None
+    assert result["uncertainty"]["sigma_cm"] is None and result["warnings"] == []
     # the same as a setup whose own position is the given one, not as the setup's position
     moved = write_setup(
         tmp_path,

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any
 
 from tqdm import tqdm
 
@@ -55,3 +55,14 @@ def progress_bar(desc: str) -> tuple[Callable[[str, float], None], Callable[[], 
         bar.refresh()
 
     return update, bar.close
+
+
+def warn_if_untrusted(command: str, uncertainty: Mapping[str, Any] | None) -> None:
+    """One line on stderr when the position's uncertainty exceeds the patch's shadow.
+
+    ``uncertainty`` is ``result.json``'s section of that name; the exit
+    status does not change.
+    """
+    warning = (uncertainty or {}).get("warning")
+    if warning:
+        print(f"periscope {command}: warning: {warning}", file=sys.stderr)

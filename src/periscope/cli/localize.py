@@ -15,7 +15,12 @@ from periscope.cli._common import (
     load_capture_from_args,
     setup_from_args,
 )
-from periscope.cli._job import add_search_arguments, progress_bar, schedule_from_args
+from periscope.cli._job import (
+    add_search_arguments,
+    progress_bar,
+    schedule_from_args,
+    warn_if_untrusted,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -51,11 +56,13 @@ def run(args: argparse.Namespace) -> int:
         )
     finally:
         close()
+    uncertainty = est.uncertainty.to_dict() if est.uncertainty is not None else None
     out = {
         "occluder_position": list(est.position),
         "occluder_position_per_channel": [list(p) for p in est.per_channel],
         "occluder_position_subspace": list(est.subspace_position),
         "evaluations": est.evaluations,
+        "uncertainty": uncertainty,
         "capture": measurement.metadata,
         "schedule": dataclasses.asdict(schedule),
         "landscape": est.landscape,
@@ -63,4 +70,5 @@ def run(args: argparse.Namespace) -> int:
     args.json.write_text(json.dumps(out, indent=2))
     x, y, z = est.position
     print(f"occluder at x = {x:.4f} m, y = {y:.4f} m, z = {z:.4f} m -> {args.json}")
+    warn_if_untrusted(args.command, uncertainty)
     return 0

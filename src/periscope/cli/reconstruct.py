@@ -16,7 +16,12 @@ from periscope.cli._common import (
     parse_xyz,
     setup_from_args,
 )
-from periscope.cli._job import add_search_arguments, progress_bar, schedule_from_args
+from periscope.cli._job import (
+    add_search_arguments,
+    progress_bar,
+    schedule_from_args,
+    warn_if_untrusted,
+)
 from periscope.engine.errors import InputError
 
 
@@ -117,6 +122,7 @@ def _execute(args: argparse.Namespace, *, localize: bool) -> int:
         f"occluder at ({x:.4f}, {y:.4f}, {z:.4f}) m; lambda {summary['lambda']}; "
         f"wrote {args.out}/result.json, scene.npy, scene.png, report.png"
     )
+    warn_if_untrusted(args.command, summary.get("uncertainty"))
     return 0
 
 

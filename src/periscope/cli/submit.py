@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from periscope.cli._common import parse_xyz
+from periscope.cli._job import warn_if_untrusted
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -78,4 +79,5 @@ def run(args: argparse.Namespace) -> int:
         f"occluder at ({x:.4f}, {y:.4f}, {z:.4f}) m; lambda {result.raw.get('lambda')}; "
         f"job {job.id}; wrote {args.out}/result.json, scene.npy, scene.png, report.png"
     )
+    warn_if_untrusted("submit", result.raw.get("uncertainty"))
     return 0
