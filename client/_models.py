@@ -30,6 +30,12 @@ class JobStatus:
         Why it failed.
     occluder_position : (x, y, z) or None
         Once succeeded.
+    occluder_sigma_cm : (x, y, z) or None
+        The position's standard deviation, cm, once succeeded and estimated.
+    occluder_trusted : bool or None
+        Whether every σ is within the scene patch's shadow (None: not estimated).
+    warnings : tuple of str
+        One line each (the capture's and the position's).
     raw : dict
         The whole JSON.
     """
@@ -43,6 +49,9 @@ class JobStatus:
     error_message: str | None
     occluder_position: tuple[float, float, float] | None
     raw: dict[str, Any] = field(repr=False)
+    occluder_sigma_cm: tuple[float, float, float] | None = None
+    occluder_trusted: bool | None = None
+    warnings: tuple[str, ...] = ()
 
     @property
     def done(self) -> bool:
@@ -55,6 +64,7 @@ class JobStatus:
         progress = body.get("progress") or {}
         error = body.get("error") or {}
         pos = body.get("occluder_position")
+        sigma = body.get("occluder_sigma_cm")
         return cls(
             id=body["id"],
             state=body["state"],
@@ -65,6 +75,11 @@ class JobStatus:
             error_message=error.get("message"),
             occluder_position=(float(pos[0]), float(pos[1]), float(pos[2])) if pos else None,
             raw=body,
+            occluder_sigma_cm=(float(sigma[0]), float(sigma[1]), float(sigma[2]))
+            if sigma
+            else None,
+            occluder_trusted=body.get("occluder_trusted"),
+            warnings=tuple(str(w) for w in body.get("warnings") or ()),
         )
 
 
@@ -116,6 +131,16 @@ class Result:
             raw=raw,
             result_json=result_json,
         )
+
+    @property
+    def uncertainty(self) -> dict[str, Any] | None:
+        """``result.json``'s ``uncertainty``: covariance (m²), σ and shadow scale (cm), trusted."""
+        return self.raw.get("uncertainty")
+
+    @property
+    def warnings(self) -> list[str]:
+        """``result.json``'s ``warnings``, one line each."""
+        return [str(w) for w in self.raw.get("warnings") or []]
 
     def save(self, out_dir: str | Path) -> Path:
         """Write result.json, scene.npy, scene.png and report.png (as ``periscope run``)."""

@@ -204,7 +204,7 @@ def _title_position(ax: Any, result: JobResult) -> None:
     colour = "black"
     if uncertainty.trusted is False:
         sh = ", ".join(f"{100.0 * v:.2f}" for v in uncertainty.shadow)
-        lines.append(f"NOT TRUSTED to a patch's shadow ({sh}) cm")
+        lines += ["NOT TRUSTED to a patch's shadow", f"({sh}) cm"]
         colour = "tab:red"
     ax.set_title("\n".join(lines), fontsize=9, color=colour)
 

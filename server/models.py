@@ -53,6 +53,19 @@ class Job(BaseModel):
     captures: list[str] = Field(description="the capture files' names as uploaded")
     options: dict[str, object]
     occluder_position: list[float] | None = Field(None, description="[x, y, z] in metres")
+    occluder_sigma_cm: list[float] | None = Field(
+        None, description="the position's standard deviation [x, y, z] in cm, when estimated"
+    )
+    occluder_trusted: bool | None = Field(
+        None,
+        description="whether every sigma is within the scene patch's shadow "
+        "(null when the position was given or its uncertainty is unknown)",
+    )
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="one line each: the capture's (e.g. saturation) and the position's "
+        "(its uncertainty exceeds the scene patch's shadow)",
+    )
     links: dict[str, str] = Field(default_factory=dict)
 
 

@@ -45,13 +45,15 @@ def percent(record: JobRecord) -> float:
 def job_view(record: JobRecord, *, base: str = "/v1/jobs") -> Job:
     """The public view of one job."""
     path = f"{base}/{record.id}"
+    summary = record.summary or {}
+    uncertainty = summary.get("uncertainty") or {}
     setup = record.spec["setup"]
     timings = Timings(
         queued=None if record.started is None else record.started - record.created,
         running=None
         if record.started is None or record.finished is None
         else record.finished - record.started,
-        stages=(record.summary or {}).get("timings", {}),
+        stages=summary.get("timings", {}),
     )
     error = (
         JobError(code=record.error_code, message=record.error_message or "")
@@ -75,6 +77,9 @@ def job_view(record: JobRecord, *, base: str = "/v1/jobs") -> Job:
         setup=setup.get("preset") or setup.get("name", "setup.toml"),
         captures=[c["name"] for c in record.spec["captures"]],
         options=record.spec["options"],
-        occluder_position=(record.summary or {}).get("occluder_position"),
+        occluder_position=summary.get("occluder_position"),
+        occluder_sigma_cm=uncertainty.get("sigma_cm"),
+        occluder_trusted=uncertainty.get("trusted"),
+        warnings=[str(w) for w in summary.get("warnings", [])],
         links=links,
     )

@@ -157,6 +157,9 @@ def brief_summary(summary: dict[str, Any]) -> dict[str, Any]:
     brief = {
         k: summary[k] for k in ("occluder_position", "occluder_localized", "lambda", "timings")
     }
+    uncertainty = summary.get("uncertainty") or {}
+    brief["uncertainty"] = {k: uncertainty.get(k) for k in ("sigma_cm", "trusted")}
+    brief["warnings"] = list(summary.get("warnings", []))
     return json.loads(json.dumps(brief, default=_plain))
 
 

@@ -100,6 +100,12 @@ def small_setup(
     return dataclasses.replace(s, emitter=em)
 
 
+def bare_wall(shape: tuple[int, int], *, seed: int = 0) -> np.ndarray:
+    """A capture (rows, cols, 3), float32, of a wall without a shadow: Poisson noise
+    about 10⁴ photo-electrons per pixel. Its occluder position is not determined."""
+    return np.random.default_rng(seed).poisson(1e4, (*shape, 3)).astype(np.float32)
+
+
 def relative_error(a: np.ndarray, reference: np.ndarray) -> float:
     """max |a − reference| / max |reference| (the issue's kernel-vs-oracle metric)."""
     ref = np.asarray(reference, dtype=np.float64)

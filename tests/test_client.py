@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TRUE_POSITION
+from conftest import TRUE_POSITION, bare_wall
 from periscope.client import (
     AsyncClient,
     AuthenticationError,
@@ -57,6 +57,9 @@ def test_submit_wait_result(shared_server: Server, job_files: JobFiles, tmp_path
         job = client.submit([job_files.capture], job_files.setup, occluder=TRUE_POSITION)
         result = job.wait(progress=seen.append, timeout=120)
         assert seen and seen[-1].state == "succeeded" and seen[-1].percent == 100.0
+        # a given position: no uncertainty, no warning
+        assert seen[-1].warnings == () and seen[-1].occluder_trusted is None
+        assert result.warnings == [] and result.uncertainty is not None
         assert result.occluder_position == pytest.approx(TRUE_POSITION)
         ref = job_files.reconstruct_out
         np.testing.assert_allclose(result.scene, np.load(ref / "scene.npy"), rtol=1e-5)
@@ -77,6 +80,22 @@ def test_submit_wait_result(shared_server: Server, job_files: JobFiles, tmp_path
         with pytest.raises(NotFoundError) as info:
             job.status()
         assert info.value.code == "not_found" and info.value.status == 404
+
+
+def test_status_and_result_carry_the_positions_warning(
+    shared_server: Server, job_files: JobFiles, tmp_path: Path
+) -> None:
+    """A bare wall (noise, no shadow), localized: not trusted, in the job and the result."""
+    capture = tmp_path / "bare.npy"
+    np.save(capture, bare_wall((16, 20)))
+    with Client(shared_server.url) as client:
+        job = client.submit([capture], job_files.setup)
+        result = job.wait(timeout=120)
+        status = job.status()
+    assert status.occluder_trusted is False and len(status.warnings) == 1
+    assert "not trusted" in status.warnings[0]
+    assert result.warnings == list(status.warnings)
+    assert result.uncertainty is not None and result.uncertainty["trusted"] is False
 
 
 def test_typed_errors(shared_server: Server, job_files: JobFiles) -> None:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SMALL_TOML, TRUE_POSITION, assert_one_line_error, run_cli
+from conftest import SMALL_TOML, TRUE_POSITION, assert_one_line_error, bare_wall, run_cli
 from periscope.engine.model.setup import load_setup
 from periscope.engine.sim.scenes import builtin_scene
 from periscope.engine.sim.simulate import CaptureModel, oversampled_shape, simulate_capture
@@ -271,8 +271,7 @@ def test_run_writes_result_json(run_output: Path) -> None:
 def test_run_warns_when_the_position_is_not_trusted(tmp_path: Path, workdir: Path, capsys) -> None:
     """A bare wall (photon noise, no shadow): the job still succeeds (status 0), and
     one line on stderr, result.json and the report say not to trust the position."""
-    wall = np.random.default_rng(0).poisson(1e4, (*WALL, 3)).astype(np.float32)
-    np.save(tmp_path / "bare.npy", wall)
+    np.save(tmp_path / "bare.npy", bare_wall(WALL))
     out = tmp_path / "o"
     status, err = _in_process(
         capsys,

@@ -18,7 +18,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from conftest import SMALL_TOML, run_cli
+from conftest import SMALL_TOML, bare_wall, run_cli
 from PIL import Image
 from rawfiles import write_dng
 from service_harness import (  # noqa: F401  (fixtures)
@@ -81,6 +81,9 @@ def test_job_localizes_like_periscope_run(shared_server: Server, job_files: JobF
         assert body["progress"]["percent"] == 100.0 and body["attempts"] == 1
         assert body["timings"]["queued"] >= 0 and body["timings"]["running"] > 0
         assert {"localize", "reconstruct", "total"} <= set(body["timings"]["stages"])
+        # its uncertainty is within the scene patch's shadow: no warning
+        assert body["occluder_trusted"] is True and body["warnings"] == []
+        assert len(body["occluder_sigma_cm"]) == 3 and min(body["occluder_sigma_cm"]) > 0
         _same_as_cli(http, job["id"], job_files.run_out)
         for name in ("scene.png", "report.png", "measurement.png"):
             r = http.get(f"/v1/jobs/{job['id']}/{name}")
@@ -125,7 +128,41 @@ def test_known_occluder_like_periscope_reconstruct(
         body = wait_final(http, response.json()["id"])
         assert body["state"] == "succeeded", body
         assert "localize" not in body["timings"]["stages"]
+        assert body["occluder_sigma_cm"] is None and body["occluder_trusted"] is None
+        assert body["warnings"] == []
         _same_as_cli(http, body["id"], job_files.reconstruct_out)
+
+
+def test_untrusted_position_warns_in_the_job_and_from_submit(
+    shared_server: Server, job_files: JobFiles, tmp_path: Path
+) -> None:
+    """A bare wall (noise, no shadow) localized through ``periscope submit``: the job
+    succeeds, its resource carries the warning, and submit prints it on one line."""
+    capture = tmp_path / "bare.npy"
+    np.save(capture, bare_wall((16, 20)))
+    proc = run_cli(
+        "submit",
+        str(capture),
+        "--setup",
+        str(job_files.setup),
+        "--server",
+        shared_server.url,
+        "--out",
+        str(tmp_path / "out"),
+        "--quiet",
+        timeout=180,
+    )
+    assert proc.returncode == 0, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if "warning" in line]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("periscope submit: warning: the occluder position is not trusted")
+    job_id = proc.stdout.split("; job ")[1].split(";")[0]
+    with shared_server.client() as http:
+        body = http.get(f"/v1/jobs/{job_id}").json()
+    assert body["state"] == "succeeded" and body["occluder_trusted"] is False
+    assert len(body["warnings"]) == 1 and lines[0].endswith(body["warnings"][0])
+    result = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert result["warnings"] == body["warnings"]
 
 
 def test_periscope_submit_writes_what_run_writes(

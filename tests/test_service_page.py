@@ -13,11 +13,13 @@ CI (``CI`` set) a missing browser is a failure, elsewhere a skip.
 from __future__ import annotations
 
 import base64
+import io
 import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import bare_wall
 from service_harness import (  # noqa: F401  (fixtures)
     OCCLUDER,
     JobFiles,
@@ -116,9 +118,32 @@ def test_page_submits_a_job_and_shows_the_result(
     assert _natural_width(page, "#report-img") > 400
     assert page.is_visible("#scene-img") and page.is_visible("#measurement-img")
     assert page.inner_text("#occluder-position") == "0.4700, 0.5700, 0.2040"
+    assert not page.is_visible("#job-warnings")  # a given position: nothing to warn of
     page.wait_for_selector("#jobs-body tr.job-row")
     assert "wall.npy" in page.inner_text("#jobs-body")
     page.screenshot(path=str(tmp_path / "page.png"), full_page=True)
+    assert not errors, errors
+
+
+def test_page_warns_when_the_position_is_not_trusted(
+    page, shared_server: Server, job_files: JobFiles, tmp_path: Path
+) -> None:
+    """A bare wall (noise, no shadow), localized: the result shows a visible warning."""
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(shared_server.url + "/")
+    page.wait_for_selector("#preset option[value=nature2019]", state="attached")
+    page.check("input[name=setup-kind][value=file]")
+    page.set_input_files("#setup-file", str(job_files.setup))
+    buffer = io.BytesIO()
+    np.save(buffer, bare_wall((16, 20)))
+    _drop(page, "#drop-zone", "bare.npy", buffer.getvalue())
+    page.click("#submit")
+    _wait_for_success_and_images(page)
+    assert page.is_visible("#job-warnings")
+    text = page.inner_text("#job-warnings")
+    assert text.startswith("Warning: the occluder position is not trusted"), text
+    page.screenshot(path=str(tmp_path / "warned.png"), full_page=True)
     assert not errors, errors
 
 

@@ -126,6 +126,7 @@ function follow(id) {
   $("job-panel").hidden = false;
   $("job-result").hidden = true;
   $("job-error").textContent = "";
+  showWarnings([]);
   $("job-id").textContent = id;
   poll();
 }
@@ -158,6 +159,9 @@ async function poll() {
 async function showResult(job) {
   const base = `/v1/jobs/${job.id}`;
   $("occluder-position").textContent = job.occluder_position.map((v) => v.toFixed(4)).join(", ");
+  const sigma = job.occluder_sigma_cm;
+  $("occluder-sigma").textContent = sigma ? `(σ ${sigma.map((v) => v.toFixed(2)).join(", ")} cm)` : "";
+  showWarnings(job.warnings || []);
   $("link-result").href = base + "/result";
   $("link-npy").href = base + "/scene.npy";
   $("link-report").href = base + "/report.png";
@@ -167,6 +171,16 @@ async function showResult(job) {
     showImage($("scene-img"), base + "/scene.png"),
     showImage($("report-img"), base + "/report.png"),
   ]);
+}
+
+// Whatever the job warns of (an uncertain position, a saturated capture), one item each.
+function showWarnings(warnings) {
+  $("job-warnings").replaceChildren(...warnings.map((text) => {
+    const li = document.createElement("li");
+    li.textContent = "Warning: " + text;
+    return li;
+  }));
+  $("job-warnings").hidden = warnings.length === 0;
 }
 
 async function refreshJobs() {
