@@ -16,7 +16,12 @@ from periscope.cli._common import (
     parse_xyz,
     setup_from_args,
 )
-from periscope.cli._job import add_search_arguments, progress_bar, schedule_from_args
+from periscope.cli._job import (
+    add_search_arguments,
+    progress_bar,
+    schedule_from_args,
+    warn_if_untrusted,
+)
 from periscope.engine.errors import InputError
 
 
@@ -124,6 +129,7 @@ def _execute(args: argparse.Namespace, *, localize: bool) -> int:
             f"held-out misfit chi2/nu R/G/B {chi2} "
             "(1: the model explains the photo to its noise; above: model error)"
         )
+    warn_if_untrusted(args.command, summary.get("uncertainty"))
     return 0
 
 
