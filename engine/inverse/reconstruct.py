@@ -40,6 +40,22 @@ missed by 2.9–3.3 dB on two of eight captures (a spurious minimum on the
 plateau below the discrepancy λ, where ĝ is barely regularized), hence the
 descent from the discrepancy λ and four probes.
 
+Model error (``lambda_rule="cross_validation"``, the default;
+:func:`cross_validate_lambda`). The risk reads the whole misfit as noise of
+Immerkær's level. At the risk's λ the fit from three of four folds of wall
+column bands predicts the fourth (:mod:`periscope.engine.inverse.cross_validation`),
+and a noise-only replica of the capture through the same folds gives the
+held-out error that noise and estimation alone leave; the excess is the
+model error τ̂² per channel, reported with its standard error. Where no
+channel's τ̂² exceeds two standard errors the risk's λ stands; otherwise λ
+ascends on the held-out error, and each channel keeps the larger of that
+pick and the risk's. On the real capture ``shared/real/snlls`` at its
+recorded position the risk picked 3·10⁻³ (correlation with the displayed
+image 0.635); cross-validation picks 3·10⁻² (0.792; the best λ of a sweep
+0.80). On the simulations the held-out misfit is the noise on most
+channels, and where the scene's detail is finer than the patches (letters
+at 1e6, red: held-out χ²/ν 1.29) the ascent kept the risk's λ.
+
 The discrepancy principle (``discrepancy_lambda``), the start: a
 discrepancy principle with the noise measured
 from the data. Model mismatch on real photos keeps the residual far above
