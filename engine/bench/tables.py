@@ -13,6 +13,7 @@ import statistics
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from periscope.engine.bench.honest_table import describe_honest, honest_tables
 from periscope.engine.bench.meshes_table import mesh_tables
 from periscope.engine.bench.table import TEXT_COLUMNS, Table
 from periscope.engine.bench.throughput_table import throughput_tables
@@ -407,6 +408,7 @@ BUILDERS: dict[str, Callable[[dict[str, Any]], list[Table]]] = {
     "real": real_tables,
     "throughput": throughput_tables,
     "meshes": mesh_tables,
+    "honest": honest_tables,
 }
 
 
@@ -478,6 +480,8 @@ def describe_run(data: dict[str, Any]) -> str:
     elif what == "real":
         mode = "known position" if data.get("known_position") else "whole job"
         detail = f" ({mode}), " + ", ".join(f"{c['name']} ({c['directory']})" for c in cases)
+    elif what == "honest":
+        detail = describe_honest(data)
     elif what == "mismatch":
         detail = f", {data.get('setup')}, scene {data.get('scene')}, {data.get('photons'):.0e}"
     return (

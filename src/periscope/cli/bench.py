@@ -5,7 +5,8 @@ Each benchmark is a sub-subcommand registered in :data:`BENCHMARKS`:
 pipeline`` (accuracy, time and memory of the whole job), ``bench mismatch``
 (how far simulated model mismatch moves the occluder estimate), ``bench
 video``, ``bench throughput`` (jobs per minute on a Dask cluster) and
-``bench markdown`` (the tables of ``docs/`` from saved JSON).
+``bench honest`` (the whole job on simulated captures with what the model
+leaves out) and ``bench markdown`` (the tables of ``docs/`` from saved JSON).
 The measuring lives in :mod:`periscope.engine.bench`, the tables in
 :mod:`periscope.engine.bench.tables`; this module parses the options and
 :mod:`periscope.cli.bench_run` runs them.
@@ -18,6 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from periscope.cli._common import add_device_argument, add_scheduler_argument
+from periscope.cli.bench_honest import run_honest
 from periscope.cli.bench_run import (
     run_compare,
     run_markdown,
@@ -284,6 +286,69 @@ def _add_mismatch(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_mismatch)
 
 
+def _add_honest(sub: argparse._SubParsersAction) -> None:
+    from periscope.engine.bench.honest import GEOMETRIES, PHOTONS, SCENES, SPLITS
+
+    p = sub.add_parser(
+        "honest",
+        help="the whole job on simulated captures with what the model leaves out",
+        description="Simulate captures the inversion's model does not make (the scene at 3 x 3 "
+        "pixels per patch and a random sub-patch offset, light from 20 %% beyond the "
+        "reconstruction window, a curved, coloured room light, RGGB sites, shot and read "
+        "noise, 12- or 14-bit data numbers, the pipeline's demosaicing), run the whole job on "
+        "each and print the localization error (cm), PSNR and correlation of the image at the "
+        "estimate and at the true position against the truth, lambda, chi2/nu and the "
+        "seconds. Every case (geometry, occluder position, scene, photo-electrons, seed) is "
+        "fixed in the benchmark's code; the tune split (for setting thresholds) and the report "
+        "split (for the figures) share none. Default: the whole split, "
+        f"{len(GEOMETRIES)} geometries x {len(PHOTONS)} photon levels x scenes x 3 positions "
+        "(about a minute per capture on two CPU cores).",
+    )
+    p.add_argument(
+        "--split", choices=SPLITS, default="report", help="which captures (default: report)"
+    )
+    p.add_argument(
+        "--geometry",
+        nargs="+",
+        choices=GEOMETRIES,
+        metavar="NAME",
+        help=f"only these geometries ({', '.join(GEOMETRIES)}; default: both)",
+    )
+    scenes = sorted({s for names in SCENES.values() for s in names})
+    p.add_argument(
+        "--scenes",
+        nargs="+",
+        choices=scenes,
+        metavar="NAME",
+        help="only these scenes of the split (tune: "
+        + ", ".join(SCENES["tune"])
+        + "; report: "
+        + ", ".join(SCENES["report"])
+        + ")",
+    )
+    p.add_argument(
+        "--photons",
+        nargs="+",
+        type=float,
+        metavar="P",
+        help="only these photo-electron levels (of " + ", ".join(f"{v:.0e}" for v in PHOTONS) + ")",
+    )
+    p.add_argument(
+        "--cases",
+        type=int,
+        metavar="N",
+        help="only the first N captures left (positions vary fastest)",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="small grids and a tiny search: the mechanics, not the figures (for tests)",
+    )
+    _add_output_options(p)
+    add_device_argument(p)
+    p.set_defaults(func=run_honest)
+
+
 def _add_video(sub: argparse._SubParsersAction) -> None:
     from periscope.engine.sim.scenes import BUILTIN_SCENES
 
@@ -412,6 +477,7 @@ BENCHMARKS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
     "markdown": _add_markdown,
     "compare": _add_compare,
     "real": _add_real,
+    "honest": _add_honest,
     "throughput": _add_throughput,
 }
 
