@@ -19,10 +19,13 @@ Geometries
 Positions
     Three per geometry and split, spread over the part of the search box
     from which the plate's shadow edges cross the wall for most of the
-    scene (at least 80 % of the patches on a 32 × 32 wall): the rest of
-    the box hides most of the scene (for ``nature2019``, anchors with
-    y < 0.44 m or z < 0.15 m leave under 60 % of the patches seen), and a
-    benchmark there would measure the missing view, not the method. Each
+    scene (a patch is seen when its visibility over a 32 × 32 wall has a
+    standard deviation above 0.1; at least 80 % are seen): the rest of
+    the box hides most of the scene, and a benchmark there would measure
+    the missing view, not the method. For ``nature2019`` on a 6 × 6 × 6
+    grid over its box only anchors with y ≥ 0.4 m, x 0.4–0.5 m and
+    z ≥ 0.18 m reach 80 %; at the box's centre (0.35, 0.35, 0.15) 44 % of
+    the patches are seen, at its corners almost none. Each position
     lies at least 2 cm inside the box; the tune split holds the preset's
     own position (where the localization's thresholds were first read off).
 Split
