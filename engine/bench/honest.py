@@ -27,7 +27,7 @@ Positions
     z ≥ 0.18 m reach 80 %; at the box's centre (0.35, 0.35, 0.15) 44 % of
     the patches are seen, at its corners almost none. Each position
     lies at least 2 cm inside the box; the tune split holds the preset's
-    own position (where the localization's thresholds were first read off).
+    own position, the one ``periscope bench pipeline`` simulates.
 Split
     ``tune`` (seeds from 1000) and ``report`` (seeds from 2000) share no
     seed, no position and no scene: thresholds may be set on the first;

@@ -460,7 +460,7 @@ def simulate_honest(
     Deterministic in ``seed`` (:func:`case_streams`). For many scenes at one
     position, draw them with :func:`draw_offset_scene`, render them together
     with :func:`render_sites` and finish each with :func:`finish_capture`
-    (what the benchmark does; the result is the same).
+    (what the benchmark does; the same capture, up to rounding).
     """
     sensor = sensor or Sensor()
     render = render or RenderModel()
