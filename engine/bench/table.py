@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 #: Columns of words, left-aligned in text (numbers are right-aligned).
-TEXT_COLUMNS = ("note", "verdict", "unit")
+TEXT_COLUMNS = ("note", "verdict", "unit", "split", "geometry")
 
 
 @dataclass(frozen=True)
