@@ -78,8 +78,25 @@ def test_known_position_reports_correlation_and_a_misfit_that_sees_model_error(
     # the clean capture's misfit is near the noise; the unmodelled albedo's far above it
     assert max(a["chi2_nu"]) < 2.0
     assert min(b["chi2_nu"]) > 3.0 * max(a["chi2_nu"])
+    # held out, the albedo's misfit is model error beyond its standard error
+    assert min(b["heldout_chi2"]) > max(a["heldout_chi2"])
+    assert all(
+        v > 3.0 * e
+        for v, e in zip(b["model_error_variance"], b["model_error_variance_error"], strict=True)
+    )
+    assert a["sigma_cm"] is None and a["trusted"] is None  # the position was given
     page = md.read_text()
     assert "| clean |" in page and "| albedo |" in page
+
+
+def test_whole_job_reports_the_estimates_own_uncertainty(folders, tmp_path) -> None:
+    clean, _ = folders
+    out = tmp_path / "job.json"
+    assert main(["bench", "real", str(clean), "--json", str(out)]) == 0
+    (case,) = json.loads(out.read_text())["cases"]
+    assert case["error_cm"] is not None and case["error_cm"] < 5.0
+    assert len(case["sigma_cm"]) == 3 and all(v > 0 for v in case["sigma_cm"])
+    assert isinstance(case["trusted"], bool)
 
 
 def test_compare_with_truth_is_invariant_to_scale_and_sees_a_wrong_image() -> None:

@@ -18,7 +18,8 @@ For each folder the benchmark runs the job (or, with ``known_position``,
 the reconstruction alone at the manifest's position) and reports:
 
 - the estimate's error against the manifest's position, with the
-  manifest's uncertainty beside it;
+  manifest's uncertainty beside it, and the estimate's own σ per axis and
+  whether it is trusted (:mod:`~periscope.engine.localize.uncertainty`);
 - the reconstruction's Pearson correlation with the displayed image over
   all pixels and channels together, and per channel, and its PSNR after one
   least-squares gain for all channels (colour ratios kept; clipped to
@@ -99,6 +100,8 @@ class RealCase:
     timings: dict[str, float]
     published_correlation: float | None = None
     heldout_chi2: list[float] | None = None
+    sigma_cm: Vec3 | None = None
+    trusted: bool | None = None
     model_error_variance: list[float] | None = None
     model_error_variance_error: list[float] | None = None
 
@@ -298,6 +301,13 @@ def bench_real(
             )
         ref = f.notes.get("reference", {})
         model_error = rec.diagnostics.get("model_error") or {}
+        uncertainty = result.estimate.uncertainty if result.estimate is not None else None
+        sigma_m = None if uncertainty is None else uncertainty.sigma
+        sigma_cm = (
+            None
+            if sigma_m is None
+            else (float(100 * sigma_m[0]), float(100 * sigma_m[1]), float(100 * sigma_m[2]))
+        )
         case = RealCase(
             name=f.name,
             directory=str(f.directory),
@@ -317,6 +327,8 @@ def bench_real(
             timings={"load": load_s, **result.timings},
             published_correlation=ref.get("published_correlation"),
             heldout_chi2=model_error.get("heldout_chi2"),
+            sigma_cm=sigma_cm,
+            trusted=None if uncertainty is None else uncertainty.trusted,
             model_error_variance=model_error.get("variance"),
             model_error_variance_error=model_error.get("variance_error"),
         )

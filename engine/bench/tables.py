@@ -29,6 +29,14 @@ def _mib(n: float) -> str:
     return f"{n / 1024**2:.0f}"
 
 
+def _sigma_cell(sigma: list[float] | None, trusted: bool | None) -> str:
+    """σ per axis (cm), marked where the estimate is not trusted."""
+    if sigma is None:
+        return "-"
+    cell = " ".join(f"{v:.2f}" for v in sigma)
+    return cell if trusted else f"{cell} (not trusted)"
+
+
 def _xyz_cm(v: Sequence[float]) -> str:
     return f"{v[0]:+.2f} {v[1]:+.2f} {v[2]:+.2f}"
 
@@ -344,6 +352,7 @@ def real_tables(data: dict[str, Any]) -> list[Table]:
             "err cm",
             "± cm",
             "dx dy dz cm",
+            "σ x y z cm",
             "corr",
             "corr R/G/B",
             "PSNR dB",
@@ -359,6 +368,7 @@ def real_tables(data: dict[str, Any]) -> list[Table]:
                 opt(c.get("error_cm"), ".2f"),
                 opt(c.get("uncertainty_cm"), ".1f"),
                 "-" if c.get("error_axes_cm") is None else _xyz_cm(c["error_axes_cm"]),
+                _sigma_cell(c.get("sigma_cm"), c.get("trusted")),
                 opt(c.get("correlation"), ".3f"),
                 triple(c.get("correlation_channels"), ".2f"),
                 opt(c.get("psnr_db"), ".2f"),
