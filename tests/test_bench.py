@@ -51,11 +51,14 @@ def test_bench_transport_structure_and_agreement(tiny_setup, visibility):
     assert 0 <= r.comparison.worst_entry[0] < m and 0 <= r.comparison.worst_entry[1] < n
     assert r.peak_rss_bytes >= r.peak_rss_kernel_bytes > 0
     assert r.visibility == visibility
-    prims = 4 * len(tiny_setup.occluder.rectangles(r.position)) if visibility == "area" else 0
-    expected_flop = 5 + (prims if visibility == "area" else 6 * r.triangles)
-    assert r.flop_per_ray == expected_flop
-    assert r.gflops == pytest.approx(r.rays_per_s * expected_flop / 1e9)
-    assert r.peak_fraction == pytest.approx(r.gflops / 160.0)
+    if visibility == "coverage":  # the sweep's work follows its events: no flop model
+        assert r.flop_per_ray is None and r.gflops is None and r.peak_fraction is None
+    else:
+        prims = 4 * len(tiny_setup.occluder.rectangles(r.position)) if visibility == "area" else 0
+        expected_flop = 5 + (prims if visibility == "area" else 6 * r.triangles)
+        assert r.flop_per_ray == expected_flop
+        assert r.gflops == pytest.approx(r.rays_per_s * expected_flop / 1e9)
+        assert r.peak_fraction == pytest.approx(r.gflops / 160.0)
     if visibility == "rays":  # the ray oracle reports per patch, the area oracle per 64 rows
         assert calls == [(k, n) for k in range(1, n + 1)]
     else:

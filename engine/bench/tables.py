@@ -226,14 +226,19 @@ def transport_tables(data: dict[str, Any]) -> list[Table]:
             f"median of {len(data.get('kernel_runs_s', []))} ({runs})",
         ],
         ["throughput", f"{data['rays_per_s']:.3g}", "rays/s", "M*N*L / kernel time"],
-        [
-            "arithmetic",
-            f"{data['gflops']:.1f}",
-            "GFLOP/s",
-            f"{data['flop_per_ray']:.0f} flop/ray of the direct evaluation; "
-            f"{100 * data['peak_fraction']:.0f} % of {data['peak_gflops']:.0f} GFLOP/s peak",
-        ],
     ]
+    if data.get("gflops") is not None:
+        rows.append(
+            [
+                "arithmetic",
+                f"{data['gflops']:.1f}",
+                "GFLOP/s",
+                f"{data['flop_per_ray']:.0f} flop/ray of the direct evaluation; "
+                f"{100 * data['peak_fraction']:.0f} % of {data['peak_gflops']:.0f} GFLOP/s peak",
+            ]
+        )
+    else:
+        rows.append(["arithmetic", "-", "GFLOP/s", "no flop model for the coverage sweep"])
     c = data.get("comparison")
     if data.get("oracle_s") is not None and data.get("ratio") is not None and c is not None:
         rows += [

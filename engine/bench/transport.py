@@ -115,20 +115,22 @@ class TransportBench:
         Median of ``kernel_runs_s``.
     rays_per_s : float
         M·N·L / ``kernel_s``.
-    flop_per_ray : float
+    flop_per_ray : float or None
         Floating-point operations per ray of the direct evaluation: 5 for the
         radiometric weight (add, multiply-add, square, divide, accumulate) plus
         6 per triangle (three edge functions of two multiply-adds) for ray
         casting, or 4 per rectangle (two interval overlaps and a product) for
-        the exact cell coverage.
-    gflops : float
+        the exact cell coverage of plates. None for the meshes' coverage
+        sweep, whose work follows its events, not the rays: it has no such
+        count, and no rate or fraction of peak is reported for it.
+    gflops : float or None
         ``rays_per_s · flop_per_ray`` / 1e9: the arithmetic rate the direct
         evaluation would need to match the kernel (the kernel itself skips
         most of it where nothing is shadowed).
     peak_gflops : float
         The device's peak single-precision rate assumed for ``peak_fraction``
         (default 160: two AVX2/FMA cores at ~2.5 GHz).
-    peak_fraction : float
+    peak_fraction : float or None
         ``gflops / peak_gflops``.
     oracle_s, ratio : float or None
         Oracle time and oracle_s / kernel_s (None when the oracle was skipped).
@@ -156,10 +158,10 @@ class TransportBench:
     kernel_runs_s: list[float] = field(default_factory=list)
     kernel_s: float = 0.0
     rays_per_s: float = 0.0
-    flop_per_ray: float = 0.0
-    gflops: float = 0.0
+    flop_per_ray: float | None = 0.0
+    gflops: float | None = 0.0
     peak_gflops: float = 160.0
-    peak_fraction: float = 0.0
+    peak_fraction: float | None = 0.0
     oracle_s: float | None = None
     ratio: float | None = None
     comparison: Comparison | None = None
@@ -265,14 +267,17 @@ def bench_transport(
         rays_per_s=m * n * l_samples / kernel_s if kernel_s > 0 else float("inf"),
         peak_rss_kernel_bytes=peak_rss_bytes(),
     )
-    if model.visibility == "area":
-        prims = len(setup.occluder.rectangles(pos))
-        result.flop_per_ray = 5.0 + 4.0 * prims
-    else:
-        result.flop_per_ray = 5.0 + 6.0 * setup.occluder.triangle_count
-    result.gflops = result.rays_per_s * result.flop_per_ray / 1e9
     result.peak_gflops = float(peak_gflops)
-    result.peak_fraction = result.gflops / result.peak_gflops
+    if model.visibility == "coverage":
+        result.flop_per_ray = result.gflops = result.peak_fraction = None
+    else:
+        if model.visibility == "area":
+            flop = 5.0 + 4.0 * len(setup.occluder.rectangles(pos))
+        else:
+            flop = 5.0 + 6.0 * setup.occluder.triangle_count
+        result.flop_per_ray = flop
+        result.gflops = result.rays_per_s * flop / 1e9
+        result.peak_fraction = result.gflops / result.peak_gflops
 
     if oracle:
         t0 = time.perf_counter()
