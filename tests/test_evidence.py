@@ -55,7 +55,9 @@ def test_value_equals_the_dense_gaussian_likelihood() -> None:
     m, n = WALL[0] * WALL[1], SCENE[0] * SCENE[1]
     a = rng.uniform(0.0, 1.0, size=(m, n))
     y = rng.normal(size=(*WALL, 2)) + 3.0
-    ev = SceneEvidence(y, SCENE, smoothness=0.2, noise=np.array([0.5, 0.8]))
+    ev = SceneEvidence(
+        y, SCENE, smoothness=0.2, noise=np.array([0.5, 0.8]), single_precision_gram=False
+    )
     ev.alpha = np.array([0.3, 2.0])
     k = room_light_basis(WALL).shape[1]
     expected = sum(
@@ -63,6 +65,43 @@ def test_value_equals_the_dense_gaussian_likelihood() -> None:
         for c, (s, al) in enumerate(zip(ev.noise, ev.alpha, strict=True))
     )
     assert ev.value(a) == pytest.approx(expected, rel=1e-10)
+
+
+def test_a_single_precision_gram_changes_the_value_by_far_less_than_a_unit() -> None:
+    """At a million photo-electrons ‖d‖²/σ² is above 10⁹: with a single-precision
+    Gram the minimum form used agrees with the double-precision value to 10⁻²
+    (the simplex's tolerance is 0.5), more than a hundred times closer than the
+    difference form ‖r‖² − (Bᵀr)ᵀH⁻¹Bᵀr from the same Gram (0.06 here; it grows
+    with ‖d‖²/σ²)."""
+    rng = np.random.default_rng(7)
+    wall, scene = (60, 60), (8, 10)
+    m, n = wall[0] * wall[1], scene[0] * scene[1]
+    a = rng.uniform(0.0, 1.0, size=(m, n)).astype(np.float32).astype(np.float64)
+    g = rng.uniform(0.5, 1.5, size=(n, 3)) * 1e4
+    sigma = np.sqrt((a @ g).mean(axis=0))  # shot noise at about 10⁶ photo-electrons
+    y = (a @ g + sigma * rng.normal(size=(m, 3))).reshape(*wall, 3)
+    double = SceneEvidence(y, scene, noise=sigma, single_precision_gram=False)
+    single = SceneEvidence(y, scene, noise=sigma)
+    single.alpha = double.calibrate(a)
+    assert float(np.min((y.reshape(m, 3) ** 2).sum(axis=0) / sigma**2)) > 1e9
+    exact = double.value(a)
+    assert abs(single.value(a) - exact) < 1e-2
+    # the difference form with the single-precision Gram, for comparison
+    b = single._project(a)
+    gram = b.astype(np.float32).T @ b.astype(np.float32)
+    naive = 0.0
+    for c in range(3):
+        h = gram.astype(np.float64) + single.alpha[c] * single.precision
+        d = single.data[:, c]
+        b1 = b.sum(axis=1)
+        g1, bd = b.T @ b1, b.T @ d
+        u, v = np.linalg.solve(h, np.column_stack([bd, g1])).T
+        mean = (bd.sum() - g1 @ u) / (g1.sum() - g1 @ v)
+        rr = d @ d - 2 * mean * bd.sum() + mean**2 * g1.sum()
+        quad = rr - (bd - mean * g1) @ (u - mean * v)
+        logdet = np.linalg.slogdet(h)[1] - n * np.log(single.alpha[c]) - single._logdet_q
+        naive += quad / sigma[c] ** 2 + logdet
+    assert abs(naive - exact) > 100 * abs(single.value(a) - exact)
 
 
 def test_calibrate_finds_the_scene_s_signal_to_noise() -> None:

@@ -410,8 +410,13 @@ def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_fa
     assert moved == pytest.approx(abs(best_once[0] - start[0]) / lattice_step(setup, start)[0])
     assert moved > 0.0
     by_move = dataclasses.replace(never, refine_move=0.98 * moved)
-    _, again, _ = polish_by_evidence(setup, y, start, config=by_move)
+    best_again, again, n_again = polish_by_evidence(setup, y, start, config=by_move)
     assert again["refined"] is not None and again["refined"]["scene_shape"] == [rows, 2 * cols]
+    # from the first pass's end and from stage 3's estimate, the more likely end kept
+    np.testing.assert_allclose(again["end"], best_once)
+    np.testing.assert_allclose(again["refined"]["starts"], [again["end"], start])
+    np.testing.assert_allclose(again["refined"]["end"], best_again)
+    assert n_again == len(again["path"]) + len(again["refined"]["path"])
     # an end farther from the start than max_move periods is a run-away:
     # the start stands (the Euclidean move is at least the move along x)
     assert not once["kept_start"] and not again["kept_start"]

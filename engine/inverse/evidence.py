@@ -52,6 +52,7 @@ import numpy as np
 import scipy.linalg
 import scipy.linalg.blas
 import scipy.optimize
+import scipy.sparse
 from numpy.typing import NDArray
 from periscope.engine.inverse.noise import estimate_noise_sigma
 
@@ -97,6 +98,11 @@ class SceneEvidence:
         ε of the prior's precision (dimensionless, per patch²).
     noise : ndarray (C,), optional
         Pixel noise σ_c in the measurement's units; estimated if omitted.
+    single_precision_gram : bool
+        Form BᵀB of :meth:`value` in single precision (half the time of
+        double). Safe because the quadratic term is evaluated as the
+        minimum it is (see :meth:`value`), whose error is second order in
+        the solution's; ``False`` forms it in double (the tests' reference).
     """
 
     def __init__(
@@ -106,6 +112,7 @@ class SceneEvidence:
         *,
         smoothness: float = 0.1,
         noise: NDArray | None = None,
+        single_precision_gram: bool = True,
     ) -> None:
         y = np.asarray(measurement, dtype=np.float64)
         self.wall_shape = (y.shape[0], y.shape[1])
@@ -116,7 +123,14 @@ class SceneEvidence:
         self.noise = estimate_noise_sigma(y) if noise is None else np.asarray(noise, float)
         self.precision = smoothness_precision(scene_shape, smoothness)
         self._logdet_q = float(np.linalg.slogdet(self.precision)[1])
+        # Q's nonzeros in its upper triangle, as flat column-major indices, and Q
+        # itself sparse: what adding α Q to a Gram and hᵀ Q h need
+        upper_rows, upper_cols = np.nonzero(np.triu(self.precision))
+        self._q_flat = upper_rows + upper_cols * self.precision.shape[0]
+        self._q_values = self.precision[upper_rows, upper_cols]
+        self._q_sparse = scipy.sparse.csr_array(self.precision)
         self.alpha: NDArray[np.float64] | None = None
+        self.single_precision_gram = single_precision_gram
 
     def _project(self, a: NDArray) -> NDArray[np.float64]:
         """Π a for a (M, k): a with its room light (:func:`room_light_basis`) removed."""
@@ -126,10 +140,10 @@ class SceneEvidence:
         cube = np.array(a, dtype=np.float64, order="C").reshape(rows, cols, -1)
         cube -= cube.mean(axis=0, keepdims=True)
         b = cube.reshape(rows * cols, -1)
-        coefficients = self._planes.T @ b
-        # bᵀ (Fortran-ordered: updated in place) −= coefficientsᵀ planesᵀ
+        # bᵀ (Fortran-ordered: no copy, updated in place) −= (bᵀ planes) planesᵀ
+        coefficients = scipy.linalg.blas.dgemm(1.0, b.T, self._planes)
         updated = scipy.linalg.blas.dgemm(
-            -1.0, coefficients.T, self._planes.T, beta=1.0, c=b.T, overwrite_c=True
+            -1.0, coefficients, self._planes.T, beta=1.0, c=b.T, overwrite_c=True
         )
         return np.asarray(updated.T)
 
@@ -137,6 +151,18 @@ class SceneEvidence:
         """BᵀB by the symmetric rank-k update (half a general product's work)."""
         upper = scipy.linalg.blas.dsyrk(1.0, b.T)  # bᵀ is Fortran-ordered: no copy
         return np.asarray(np.triu(upper) + np.triu(upper, 1).T)
+
+    def _gram_upper(self, b: NDArray) -> NDArray[np.float64]:
+        """BᵀB in double, only its upper triangle valid (what the Cholesky reads).
+
+        Formed in single precision where ``single_precision_gram`` is set:
+        A itself comes from the kernel in single precision, so the Gram's
+        rounding is of the size of its input's.
+        """
+        if not self.single_precision_gram:
+            return np.asarray(scipy.linalg.blas.dsyrk(1.0, b.T), dtype=np.float64)
+        b32 = np.asarray(b, dtype=np.float32)
+        return np.asarray(scipy.linalg.blas.ssyrk(1.0, b32.T), dtype=np.float64)
 
     def calibrate(self, a: NDArray) -> NDArray[np.float64]:
         """Set each channel's α_c = σ_c²/s_c² to its most likely value at A and return them.
@@ -184,7 +210,19 @@ class SceneEvidence:
     def value(self, a: NDArray) -> float:
         """−2 log p(d | A), summed over channels, at the calibrated α (+ a constant).
 
-        One Cholesky factorization of H_c = BᵀB + α_c Q per channel.
+        One Cholesky factorization of H_c = BᵀB + α_c Q per channel. The
+        quadratic term is evaluated as the minimum it is,
+
+        .. math::
+
+            \\lVert r \\rVert^2 - (B^T r)^T H_c^{-1} B^T r
+            = \\min_{m, h} \\lVert d_c - m B \\mathbf 1 - B h \\rVert^2 + \\alpha_c h^T Q h,
+
+        at the minimizer (m̂, ĥ) that the factorization gives: the residual
+        is formed in double precision from B, so an error δ in (m̂, ĥ) (from
+        a single-precision Gram) changes the value by O(δ²) only, where the
+        difference of the left-hand side would lose ‖d‖²/σ² ≈ 10⁹ of its
+        digits at a million photo-electrons.
         """
         return self._evaluate(a, misfit=False)[0]
 
@@ -216,33 +254,45 @@ class SceneEvidence:
         if self.alpha is None:
             self.calibrate(a)
         assert self.alpha is not None
+        blas = scipy.linalg.blas
+        # every product here goes through scipy's BLAS: a second library's thread
+        # pool spinning beside the first costs more than the threads gain
         b = self._project(a)
-        gram = self._gram(b)
-        bd = b.T @ self.data
-        g1 = gram.sum(axis=1)
-        n = gram.shape[0]
-        total = 0.0
+        upper = self._gram_upper(b)
+        n = upper.shape[0]
         channels = self.data.shape[1]
-        chi2 = np.full(channels, np.inf)
-        dof = self.data.shape[0] - self.wall_shape[1] - self._planes.shape[1]
-        b1 = b.sum(axis=1) if misfit else None
+        b1 = b.sum(axis=1)
+        # Bᵀ [d, B1] in one pass over B (bᵀ is Fortran-ordered: no copy); the
+        # Gram's row sums Bᵀ(B1) in double, from B itself
+        rhs = blas.dgemm(1.0, b.T, np.asfortranarray(np.column_stack([self.data, b1])))
+        bd, g1 = rhs[:, :channels], rhs[:, channels]
+        work = np.empty((n, n), dtype=np.float64, order="F")
+        flat = work.reshape(-1, order="F")
+        scenes = np.empty((n, channels), dtype=np.float64, order="F")
+        means = np.empty(channels)
+        logdets = np.empty(channels)
         for c in range(channels):
             alpha = float(self.alpha[c])
+            np.copyto(work, upper)
+            flat[self._q_flat] += alpha * self._q_values
             try:
-                factor = scipy.linalg.cho_factor(gram + alpha * self.precision, check_finite=False)
+                # the upper triangle is all that the factorization reads
+                factor = scipy.linalg.cho_factor(
+                    work, lower=False, overwrite_a=True, check_finite=False
+                )
             except np.linalg.LinAlgError:
-                return float("inf"), chi2 if misfit else None
+                return float("inf"), np.full(channels, np.inf) if misfit else None
             u, v = scipy.linalg.cho_solve(factor, np.column_stack([bd[:, c], g1])).T
-            d = self.data[:, c]
             one_bd = float(bd[:, c].sum())
-            m = (one_bd - g1 @ u) / (g1.sum() - g1 @ v)
-            rr = d @ d - 2.0 * m * one_bd + m * m * g1.sum()
-            br = bd[:, c] - m * g1
-            quad = rr - br @ (u - m * v)
-            logdet = 2.0 * np.log(np.diag(factor[0])).sum() - n * np.log(alpha) - self._logdet_q
-            s2 = float(self.noise[c]) ** 2
-            total += quad / s2 + logdet
-            if b1 is not None:
-                residual = d - m * b1 - b @ (u - m * v)
-                chi2[c] = float(residual @ residual) / s2 / dof
-        return float(total), chi2 if misfit else None
+            means[c] = (one_bd - g1 @ u) / (g1.sum() - g1 @ v)
+            scenes[:, c] = u - means[c] * v
+            logdets[c] = 2.0 * np.log(np.diag(factor[0])).sum() - n * np.log(alpha) - self._logdet_q
+        # B [ĥ_c] in one pass over B
+        fits = blas.dgemm(1.0, b.T, scenes, trans_a=True)
+        residual = self.data - b1[:, None] * means[None, :] - fits
+        rr = np.einsum("ij,ij->j", residual, residual)
+        prior = np.einsum("ij,ij->j", scenes, self._q_sparse @ scenes)
+        s2 = self.noise.astype(np.float64) ** 2
+        total = float(np.sum((rr + self.alpha * prior) / s2 + logdets))
+        dof = self.data.shape[0] - self.wall_shape[1] - self._planes.shape[1]
+        return total, (rr / s2 / dof) if misfit else None

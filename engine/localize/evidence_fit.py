@@ -69,8 +69,9 @@ class EvidenceConfig:
         and stage 3's estimate is kept.
     refine_blas_threads : int
         BLAS threads of the second pass (the rest of the search runs on
-        one): its Gram and Cholesky factors of 2,088 × 2,088 take 0.89 s per
-        evaluation on two threads against 1.44 s on one.
+        one): an evaluation on its grids (the kernel's 6,552 × 2,088 matrix,
+        the single-precision Gram, three Cholesky factors of 2,088 × 2,088)
+        takes 0.81–0.87 s on two threads against 1.0–1.05 s on one.
     """
 
     wall_shape: tuple[int, int] = (52, 126)
@@ -211,10 +212,13 @@ def _evidence_simplex(
     end and the trace: the winning run's start and end, −2 log p at both,
     α, every evaluation's point and value (``path``, all runs), the scene
     grid and the misfit (χ²/ν per channel,
-    :meth:`SceneEvidence.misfit`) at the end.
+    :meth:`SceneEvidence.misfit`) at the end. The matrix that calibrates α
+    also gives the first start's value (not evaluated again).
     """
     evidence = SceneEvidence(y, setup.scene.shape, smoothness=config.smoothness)
+    known: tuple[float, NDArray] | None = None
     path: list[tuple[list[float], float]] = []
+    misfits: dict[tuple[float, ...], NDArray] = {}
     pinned = TransportModel(setup)
     points = np.atleast_2d(np.asarray(starts, dtype=np.float64))
     candidates = [
@@ -226,13 +230,28 @@ def _evidence_simplex(
         return pinned.matrix(as_xyz(p))
 
     with threadpool_limits(limits=blas_threads, user_api="blas"):
-        evidence.calibrate(pinned.matrix(as_xyz(reference)))
+        first_matrix = pinned.matrix(as_xyz(reference))
+        evidence.calibrate(first_matrix)
+        if is_valid(setup, reference):
+            known = evidence.value_and_misfit(first_matrix)
+        del first_matrix
         runs = [
-            _simplex_run(evidence, transport, setup, origin, config, path, on_evaluation)
-            for origin in candidates
+            _simplex_run(
+                evidence,
+                transport,
+                setup,
+                origin,
+                config,
+                path,
+                misfits,
+                on_evaluation,
+                known=known if k == 0 else None,
+            )
+            for k, origin in enumerate(candidates)
         ]
         last, origin, best, first = min(runs, key=lambda run: run[0])
-        misfit = evidence.misfit(transport(best)).tolist()
+        key = tuple(best.tolist())
+        misfit = (misfits[key] if key in misfits else evidence.misfit(transport(best))).tolist()
     assert evidence.alpha is not None
     trace = {
         "start": origin.tolist(),
@@ -255,20 +274,33 @@ def _simplex_run(
     origin: NDArray,
     config: EvidenceConfig,
     path: list[tuple[list[float], float]],
+    misfits: dict[tuple[float, ...], NDArray],
     on_evaluation: Callable[[int], None],
+    *,
+    known: tuple[float, NDArray] | None = None,
 ) -> tuple[float, NDArray, NDArray, float]:
     """One Nelder–Mead run of :func:`_evidence_simplex` from ``origin``.
 
-    Appends each evaluation to ``path``; returns (−2 log p at the end, the
-    start, the end, −2 log p at the start). The start is the first vertex,
-    so the end is never less likely than it.
+    Appends each evaluation to ``path`` and its misfit to ``misfits`` (by
+    point); returns (−2 log p at the end, the start, the end, −2 log p at
+    the start). The start is the first vertex, so the end is never less
+    likely than it; ``known`` is its value and misfit where it was already
+    evaluated.
     """
     scale = np.asarray(config.simplex, dtype=np.float64)
     first_index = len(path)
+    pending = [known] if known is not None else []
 
     def value(u: NDArray) -> float:
         p = origin + u * scale
-        v = evidence.value(transport(p)) if is_valid(setup, p) else float("inf")
+        misfit = np.full(evidence.data.shape[1], np.inf)
+        if pending and not np.any(u):
+            v, misfit = pending.pop()
+        elif is_valid(setup, p):
+            v, misfit = evidence.value_and_misfit(transport(p))
+        else:
+            v = float("inf")
+        misfits.setdefault(tuple(p.tolist()), np.asarray(misfit))
         path.append((p.tolist(), v if np.isfinite(v) else float("nan")))
         on_evaluation(len(path))
         return v
