@@ -104,6 +104,33 @@ def test_a_single_precision_gram_changes_the_value_by_far_less_than_a_unit() -> 
     assert abs(naive - exact) > 100 * abs(single.value(a) - exact)
 
 
+def test_data_that_want_no_prior_fall_back_to_a_double_precision_gram() -> None:
+    """Many more pixels than patches and almost no noise: the most likely α is so
+    small that H = BᵀB + αQ is as ill-conditioned as a single-precision Gram's
+    rounding. Calibration keeps double precision there, and the value equals the
+    double-precision reference; on well-posed data it keeps single precision."""
+    rng = np.random.default_rng(8)
+    wall, scene = (16, 20), (6, 12)
+    m, n = wall[0] * wall[1], scene[0] * scene[1]
+    a = rng.uniform(0.0, 1.0, size=(m, n)).astype(np.float32).astype(np.float64)
+    g = rng.uniform(0.5, 1.5, size=(n, 3))
+    y = (a @ g + 1e-9 * rng.normal(size=(m, 3))).reshape(*wall, 3)
+    single = SceneEvidence(y, scene, noise=np.full(3, 1e-9))
+    double = SceneEvidence(y, scene, noise=np.full(3, 1e-9), single_precision_gram=False)
+    alpha = single.calibrate(a)
+    double.alpha = alpha
+    assert float(alpha.max()) < 1e-6 * float(np.linalg.eigvalsh(a.T @ a).max())
+    assert single.single_precision_gram is False
+    assert single.at_calibration is not None
+    assert single.value(a) == pytest.approx(double.value(a), rel=1e-9)
+    assert single.at_calibration[0] == pytest.approx(double.value(a), rel=1e-9)
+    # well-posed data keep the single-precision Gram
+    noisy = (a @ g + 0.05 * rng.normal(size=(m, 3))).reshape(*wall, 3)
+    posed = SceneEvidence(noisy, scene, noise=np.full(3, 0.05))
+    posed.calibrate(a)
+    assert posed.single_precision_gram is True
+
+
 def test_calibrate_finds_the_scene_s_signal_to_noise() -> None:
     """Scenes drawn from the prior itself: the most likely α is the true σ²/s²."""
     rng = np.random.default_rng(3)

@@ -56,6 +56,11 @@ import scipy.sparse
 from numpy.typing import NDArray
 from periscope.engine.inverse.noise import estimate_noise_sigma
 
+#: Largest change of −2 log p (dimensionless) that a single-precision Gram may make
+#: at the calibrating position before the evidence falls back to double
+#: precision; the simplex stops at 0.5.
+SINGLE_PRECISION_TOLERANCE = 0.05
+
 
 def room_light_basis(wall_shape: tuple[int, int]) -> NDArray[np.float64]:
     """Orthonormal basis (M, cols + 3) of the room light on a wall grid, rows × cols.
@@ -102,7 +107,12 @@ class SceneEvidence:
         Form BᵀB of :meth:`value` in single precision (half the time of
         double). Safe because the quadratic term is evaluated as the
         minimum it is (see :meth:`value`), whose error is second order in
-        the solution's; ``False`` forms it in double (the tests' reference).
+        the solution's, unless α is so small that H is as ill-conditioned as
+        the Gram's rounding: :meth:`calibrate` compares both precisions at
+        its position and keeps double where they differ by more than
+        :data:`SINGLE_PRECISION_TOLERANCE`, and a failed factorization
+        falls back to double. ``False`` forms it in double (the tests'
+        reference).
     """
 
     def __init__(
@@ -131,6 +141,9 @@ class SceneEvidence:
         self._q_sparse = scipy.sparse.csr_array(self.precision)
         self.alpha: NDArray[np.float64] | None = None
         self.single_precision_gram = single_precision_gram
+        #: (value, misfit) at the matrix of the last :meth:`calibrate`, in the
+        #: precision kept (None until then, and without a single-precision Gram)
+        self.at_calibration: tuple[float, NDArray[np.float64]] | None = None
 
     def _project(self, a: NDArray) -> NDArray[np.float64]:
         """Π a for a (M, k): a with its room light (:func:`room_light_basis`) removed."""
@@ -205,6 +218,19 @@ class SceneEvidence:
             best = scipy.optimize.minimize_scalar(value, bounds=(lo, hi), method="bounded")
             alphas.append(top * float(np.exp(best.x)))
         self.alpha = np.array(alphas)
+        if self.single_precision_gram:
+            # where α is so small that H = BᵀB + αQ is as ill-conditioned as a
+            # single-precision Gram's rounding (data that want no prior), the
+            # value is formed in double from here on
+            single = self._evaluate(a, misfit=True)
+            self.single_precision_gram = False
+            double = self._evaluate(a, misfit=True)
+            self.single_precision_gram = bool(
+                np.isfinite(single[0]) and abs(single[0] - double[0]) <= SINGLE_PRECISION_TOLERANCE
+            )
+            kept_value, kept_misfit = single if self.single_precision_gram else double
+            assert kept_misfit is not None
+            self.at_calibration = (kept_value, kept_misfit)
         return self.alpha
 
     def value(self, a: NDArray) -> float:
@@ -281,6 +307,10 @@ class SceneEvidence:
                     work, lower=False, overwrite_a=True, check_finite=False
                 )
             except np.linalg.LinAlgError:
+                if self.single_precision_gram:
+                    # the single-precision Gram's rounding outweighs α Q: in double
+                    self.single_precision_gram = False
+                    return self._evaluate(a, misfit=misfit)
                 return float("inf"), np.full(channels, np.inf) if misfit else None
             u, v = scipy.linalg.cho_solve(factor, np.column_stack([bd[:, c], g1])).T
             one_bd = float(bd[:, c].sum())

@@ -127,6 +127,7 @@ def estimate_uncertainty(
         block_resize(y, grid.wall.shape), grid.scene.shape, smoothness=evidence.smoothness
     )
     scene_evidence.alpha = np.asarray(final["alpha"], dtype=np.float64)
+    scene_evidence.single_precision_gram = bool(final.get("single_precision_gram", True))
     steps = config.step * shadow_scale(setup, position)
     points = stencil(position, steps)
     values = np.full(len(points), np.nan)

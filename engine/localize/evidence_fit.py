@@ -233,7 +233,7 @@ def _evidence_simplex(
         first_matrix = pinned.matrix(as_xyz(reference))
         evidence.calibrate(first_matrix)
         if is_valid(setup, reference):
-            known = evidence.value_and_misfit(first_matrix)
+            known = evidence.at_calibration or evidence.value_and_misfit(first_matrix)
         del first_matrix
         runs = [
             _simplex_run(
@@ -263,6 +263,7 @@ def _evidence_simplex(
         "path": path,
         "scene_shape": list(setup.scene.shape),
         "misfit": misfit,
+        "single_precision_gram": evidence.single_precision_gram,
     }
     return best, trace
 
