@@ -222,15 +222,13 @@ class SceneEvidence:
             # where α is so small that H = BᵀB + αQ is as ill-conditioned as a
             # single-precision Gram's rounding (data that want no prior), the
             # value is formed in double from here on
-            single = self._evaluate(a, misfit=True)
-            self.single_precision_gram = False
-            double = self._evaluate(a, misfit=True)
+            # (B and its double-precision Gram are those formed above)
+            single = self._evaluate_projected(b, self._gram_upper(b))
+            double = self._evaluate_projected(b, gram)
             self.single_precision_gram = bool(
                 np.isfinite(single[0]) and abs(single[0] - double[0]) <= SINGLE_PRECISION_TOLERANCE
             )
-            kept_value, kept_misfit = single if self.single_precision_gram else double
-            assert kept_misfit is not None
-            self.at_calibration = (kept_value, kept_misfit)
+            self.at_calibration = single if self.single_precision_gram else double
         return self.alpha
 
     def value(self, a: NDArray) -> float:
@@ -250,7 +248,7 @@ class SceneEvidence:
         difference of the left-hand side would lose ‖d‖²/σ² ≈ 10⁹ of its
         digits at a million photo-electrons.
         """
-        return self._evaluate(a, misfit=False)[0]
+        return self._evaluate(a)[0]
 
     def misfit(self, a: NDArray) -> NDArray[np.float64]:
         """χ²_c/ν of the posterior-mean fit at A, per channel (dimensionless).
@@ -266,25 +264,24 @@ class SceneEvidence:
         the wall shows, well above when the scene has detail its patches
         cannot represent (3.1 on the rocket photograph at 1e6 photons).
         """
-        misfit = self._evaluate(a, misfit=True)[1]
-        assert misfit is not None
-        return misfit
+        return self._evaluate(a)[1]
 
     def value_and_misfit(self, a: NDArray) -> tuple[float, NDArray[np.float64]]:
         """:meth:`value` and :meth:`misfit` at A from one factorization per channel."""
-        value, misfit = self._evaluate(a, misfit=True)
-        assert misfit is not None
-        return value, misfit
+        return self._evaluate(a)
 
-    def _evaluate(self, a: NDArray, *, misfit: bool) -> tuple[float, NDArray[np.float64] | None]:
+    def _evaluate(self, a: NDArray) -> tuple[float, NDArray[np.float64]]:
         if self.alpha is None:
             self.calibrate(a)
+        b = self._project(a)
+        return self._evaluate_projected(b, self._gram_upper(b))
+
+    def _evaluate_projected(self, b: NDArray, upper: NDArray) -> tuple[float, NDArray[np.float64]]:
+        """(−2 log p, χ²/ν per channel) from B = ΠA and BᵀB (its upper triangle)."""
         assert self.alpha is not None
         blas = scipy.linalg.blas
         # every product here goes through scipy's BLAS: a second library's thread
         # pool spinning beside the first costs more than the threads gain
-        b = self._project(a)
-        upper = self._gram_upper(b)
         n = upper.shape[0]
         channels = self.data.shape[1]
         b1 = b.sum(axis=1)
@@ -310,8 +307,8 @@ class SceneEvidence:
                 if self.single_precision_gram:
                     # the single-precision Gram's rounding outweighs α Q: in double
                     self.single_precision_gram = False
-                    return self._evaluate(a, misfit=misfit)
-                return float("inf"), np.full(channels, np.inf) if misfit else None
+                    return self._evaluate_projected(b, self._gram_upper(b))
+                return float("inf"), np.full(channels, np.inf)
             u, v = scipy.linalg.cho_solve(factor, np.column_stack([bd[:, c], g1])).T
             one_bd = float(bd[:, c].sum())
             means[c] = (one_bd - g1 @ u) / (g1.sum() - g1 @ v)
@@ -325,4 +322,4 @@ class SceneEvidence:
         s2 = self.noise.astype(np.float64) ** 2
         total = float(np.sum((rr + self.alpha * prior) / s2 + logdets))
         dof = self.data.shape[0] - self.wall_shape[1] - self._planes.shape[1]
-        return total, (rr / s2 / dof) if misfit else None
+        return total, rr / s2 / dof
