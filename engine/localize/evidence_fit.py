@@ -317,8 +317,13 @@ def _simplex_run(
             "maxfev": config.max_evaluations,
         },
     )
-    end = origin + np.asarray(result.x) * scale
-    first, last = path[first_index][1], float(result.fun)
-    if not np.isfinite(last) or last > first:
-        end, last = origin, first
-    return (last if np.isfinite(last) else np.inf, origin, end, first)
+    del result  # its point can miss the run's best: an evaluation cut off by maxfev
+    # is not taken into the simplex, so the end is the run's most likely point
+    run = path[first_index:]
+    values = np.array([v for _, v in run], dtype=np.float64)
+    first = float(values[0])
+    if np.all(np.isnan(values)):
+        return (np.inf, origin, origin, first)
+    k = int(np.nanargmin(values))
+    end, last = np.asarray(run[k][0], dtype=np.float64), float(values[k])
+    return (last, origin, end, first)
