@@ -21,6 +21,7 @@ from periscope.engine.inverse.ensemble import Mapper, reconstruct_ensemble
 from periscope.engine.inverse.normal import NormalSystem
 from periscope.engine.inverse.reconstruct import Reconstruction, reconstruct_scene
 from periscope.engine.localize import OccluderEstimate, SearchSchedule, localize_occluder
+from periscope.engine.localize.margin import crop_to_window, modelled_setup
 from periscope.engine.model.setup import Setup, check_occluder_position
 from periscope.engine.model.transport import TransportModel
 
@@ -123,7 +124,7 @@ def locate(
         position = options.occluder
     elif options.localize:
         estimate = localize_occluder(
-            setup,
+            modelled_setup(setup)[0],
             measurement.data,
             schedule=options.schedule,
             progress=lambda stage, f: report(f"localize:{stage}", f),
@@ -192,12 +193,14 @@ def complete_job(
         timings["localize"] = located.seconds
     t1 = time.perf_counter()
     report("reconstruct", 0.0)
-    a = TransportModel(setup).matrix(position)
+    # the window and, where the setup asks for one, its margin (cropped below)
+    work, margin = modelled_setup(setup)
+    a = TransportModel(work).matrix(position)
     timings["transport"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     if options.ensemble:
         rec = reconstruct_ensemble(
-            setup,
+            work,
             measurement.data,
             position,
             lam=options.lam,
@@ -205,9 +208,9 @@ def complete_job(
             mapper=mapper,
         )
     else:
-        system = NormalSystem.build(a, setup.wall.shape)
+        system = NormalSystem.build(a, work.wall.shape)
         rec = reconstruct_scene(
-            system, measurement.data, scene_shape=setup.scene.shape, lam=options.lam
+            system, measurement.data, scene_shape=work.scene.shape, lam=options.lam
         )
     if measurement.channel_gains is not None:
         gains = np.asarray(measurement.channel_gains, dtype=np.float64)
@@ -220,6 +223,11 @@ def complete_job(
         if measurement.channel_gains is None
         else rec.image / np.asarray(measurement.channel_gains),
         measurement.data,
+    )
+    rec = Reconstruction(
+        np.ascontiguousarray(crop_to_window(rec.image, margin)),
+        rec.lam,
+        {**rec.diagnostics, "scene_margin": margin.to_dict()},
     )
     timings["total"] = time.perf_counter() - t1 + (located.seconds or 0.0)
     return JobResult(

@@ -98,6 +98,7 @@ def result_summary(result: JobResult) -> dict[str, Any]:
             ],
             "ensemble": rec.diagnostics.get("ensemble"),
             "model_error": rec.diagnostics.get("model_error"),
+            "scene_margin": rec.diagnostics.get("scene_margin"),
         },
         "measurement": {
             "sources": result.measurement.sources,

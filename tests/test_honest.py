@@ -311,3 +311,19 @@ def test_cli_quick_run_writes_json_and_markdown(tmp_path, capsys):
     page = tmp_path / "page.md"
     assert main(["bench", "markdown", str(out), "--part", "accuracy", "--out", str(page)]) == 0
     assert "report split" in page.read_text()
+
+
+def test_cli_inverts_with_the_scene_margin_it_is_given(tmp_path, capsys):
+    """--scene-margin sets the inversion's [scene] margin (the capture is rendered as
+    always): the JSON and the list of runs say so; a margin outside [0, 1] exits 2."""
+    out = tmp_path / "honest.json"
+    argv = ["bench", "honest", "--quick", "--cases", "1", "--scene-margin", "0.25"]
+    assert main([*argv, "--json", str(out)]) == 0
+    assert "scene margin 0.25" in capsys.readouterr().out
+    data = json.loads(out.read_text())
+    assert data["scene_margin"] == 0.25 and math.isfinite(data["cases"][0]["error_cm"])
+    page = tmp_path / "page.md"
+    assert main(["bench", "markdown", str(out), "--part", "accuracy", "--out", str(page)]) == 0
+    assert "the inversion's scene margin 0.25" in page.read_text()
+    assert main([*argv[:-1], "1.5"]) == 2
+    assert "--scene-margin must be between 0 and 1" in capsys.readouterr().err

@@ -44,6 +44,7 @@ return dataclasses; they never print and never assert accuracy.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -246,6 +247,11 @@ def geometry_setup(name: str, *, quick: bool = False) -> Setup:
     return setup
 
 
+def with_margin(setup: Setup, margin: float) -> Setup:
+    """``setup`` with the inversion's ``[scene] margin`` set to ``margin``."""
+    return dataclasses.replace(setup, scene=dataclasses.replace(setup.scene, margin=float(margin)))
+
+
 def sensor_for(geometry: str, photons: float) -> Sensor:
     bits, black = CAMERAS[geometry]
     return Sensor(photons=float(photons), bits=bits, black=black)
@@ -325,6 +331,7 @@ class HonestBench:
     geometries: dict[str, dict[str, Any]]
     render: dict[str, Any]
     room_level: float
+    scene_margin: float = 0.0
     cases: list[HonestCase] = field(default_factory=list)
     summary: dict[str, Any] = field(default_factory=dict)
     render_s: float = 0.0
@@ -377,6 +384,7 @@ def bench_honest(
     cases: int | None = None,
     quick: bool = False,
     schedule: SearchSchedule | None = None,
+    scene_margin: float = 0.0,
     progress: ProgressFn | None = None,
     on_case: Callable[[HonestCase], None] | None = None,
 ) -> HonestBench:
@@ -394,6 +402,9 @@ def bench_honest(
         :data:`QUICK_SCHEDULE`: the mechanics, not the figures.
     schedule : SearchSchedule, optional
         The search (default: the pipeline's; :data:`QUICK_SCHEDULE` with ``quick``).
+    scene_margin : float
+        The inversion's ``[scene] margin`` (:mod:`periscope.engine.localize.margin`);
+        the captures are rendered as always.
     progress : callable, optional
         ``progress(label, fraction)``, fraction of the whole benchmark.
     on_case : callable, optional
@@ -405,6 +416,7 @@ def bench_honest(
     render = RenderModel()
     report = progress or (lambda label, fraction: None)
     setups = {g: geometry_setup(g, quick=quick) for g in dict.fromkeys(s.geometry for s in specs)}
+    inverted = {g: with_margin(s, scene_margin) for g, s in setups.items()}
     bench = HonestBench(
         split=split,
         quick=quick,
@@ -420,6 +432,7 @@ def bench_honest(
         },
         render=asdict(render),
         room_level=ROOM_LEVEL,
+        scene_margin=scene_margin,
     )
     groups: dict[tuple[str, Vec3], list[CaseSpec]] = {}
     for s in specs:
@@ -442,7 +455,9 @@ def bench_honest(
             def stage(name: str, fraction: float, k: int = done, label: str = label) -> None:
                 report(f"{label} {name}", (k + min(max(fraction, 0.0), 1.0)) / len(specs))
 
-            case = _run_one(s, setup, scene, offset, signal, render, schedule, stage)
+            case = _run_one(
+                s, setup, inverted[geometry], scene, offset, signal, render, schedule, stage
+            )
             case.timings["render"] = render_s / len(members)
             bench.cases.append(case)
             if on_case is not None:
@@ -458,6 +473,7 @@ def bench_honest(
 def _run_one(
     spec: CaseSpec,
     setup: Setup,
+    inverted: Setup,
     scene: np.ndarray,
     offset: tuple[float, float],
     signal: np.ndarray,
@@ -465,7 +481,8 @@ def _run_one(
     schedule: SearchSchedule,
     stage: ProgressFn,
 ) -> HonestCase:
-    """Finish one capture, run the job and the job at the true position, measure."""
+    """Finish one capture, run the job (on ``inverted``, the setup with the inversion's
+    margin) and the job at the true position, measure."""
     t0 = time.perf_counter()
     _, room_rng, noise_rng = case_streams(spec.seed)
     sensor = sensor_for(spec.geometry, spec.photons)
@@ -476,7 +493,7 @@ def _run_one(
     truth = window_truth(scene, setup, render)
     timings = {"simulate": time.perf_counter() - t0}
     est = _job(
-        setup,
+        inverted,
         y,
         JobOptions(schedule=schedule),
         lambda s, f: stage(s, 0.9 * job_fraction(s, f)),
@@ -484,7 +501,9 @@ def _run_one(
     timings.update(est.timings)
     t0 = time.perf_counter()
     stage("true position", 0.92)
-    at_true = _job(setup, y, JobOptions(localize=False, occluder=spec.position), lambda s, f: None)
+    at_true = _job(
+        inverted, y, JobOptions(localize=False, occluder=spec.position), lambda s, f: None
+    )
     timings["true_job"] = time.perf_counter() - t0
     estimate = est.estimate
     assert estimate is not None

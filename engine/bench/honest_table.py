@@ -130,7 +130,9 @@ def describe_honest(data: dict[str, Any]) -> str:
     scenes = ", ".join(dict.fromkeys(c["scene"] for c in cases))
     photons = ", ".join(f"{p:.0e}" for p in dict.fromkeys(c["photons"] for c in cases))
     quick = " (--quick)" if data.get("quick") else ""
+    margin = data.get("scene_margin") or 0.0
+    modelled = f"; the inversion's scene margin {margin:g}" if margin else ""
     return (
         f", {data.get('split')} split{quick}, {len(cases)} captures: {geometries}; "
-        f"{scenes} at {photons} photo-electrons"
+        f"{scenes} at {photons} photo-electrons{modelled}"
     )

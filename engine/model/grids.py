@@ -34,12 +34,18 @@ class SceneGrid:
         (rows, cols) of scene pixels.
     subsamples : int
         Point samples per patch per axis; L = subsamples² per patch.
+    margin : float
+        Light from beyond the window is modelled on a margin of this fraction
+        of the window's patches on each side (rounded up to whole patches),
+        reconstructed and cropped (:mod:`periscope.engine.localize.margin`);
+        0 models the window alone.
     """
 
     x_range: Range
     z_range: Range
     shape: tuple[int, int]
     subsamples: int
+    margin: float = 0.0
 
     @property
     def patch_width(self) -> float:

@@ -73,6 +73,21 @@ class Setup:
             self, scene=dataclasses.replace(self.scene, subsamples=int(subsamples))
         )
 
+    def with_scene_margin(self, rows: int, cols: int) -> Setup:
+        """The same setup with its scene window widened by ``rows`` patches above and
+        below and ``cols`` patches left and right (the patches unchanged; the
+        widened window has no margin of its own)."""
+        sc = self.scene
+        w, h = sc.patch_width, sc.patch_height
+        scene = dataclasses.replace(
+            sc,
+            x_range=(sc.x_range[0] - cols * w, sc.x_range[1] + cols * w),
+            z_range=(sc.z_range[0] - rows * h, sc.z_range[1] + rows * h),
+            shape=(sc.shape[0] + 2 * int(rows), sc.shape[1] + 2 * int(cols)),
+            margin=0.0,
+        )
+        return dataclasses.replace(self, scene=scene)
+
     def with_occluder_position(self, position: tuple[float, float, float]) -> Setup:
         """The same setup with the occluder's anchor at ``position``."""
         check_occluder_position(self, position)
@@ -90,6 +105,7 @@ class Setup:
                 "z_range": list(self.scene.z_range),
                 "shape": list(self.scene.shape),
                 "subsamples": self.scene.subsamples,
+                "margin": self.scene.margin,
             },
             "wall": {
                 "distance": self.wall.distance,
@@ -133,7 +149,7 @@ class Setup:
 
 _ALLOWED = {
     "": {"scene", "wall", "emitter", "occluder", "search", "camera", "name"},
-    "scene": {"x_range", "z_range", "shape", "subsamples"},
+    "scene": {"x_range", "z_range", "shape", "subsamples", "margin"},
     "wall": {"distance", "x_range", "z_range", "shape"},
     "emitter": {"falloff_vertical", "falloff_horizontal", "matlab_vertical_axis"},
     "occluder": {"shape", "size", "stand_width", "mesh", "position", "offset", "part"},
@@ -352,7 +368,10 @@ def _parse_setup(
         z_range=scene_r.range("z_range"),
         shape=scene_r.shape("shape"),
         subsamples=scene_r.integer("subsamples", 8, lo=1, hi=32),
+        margin=scene_r.number("margin", 0.0),
     )
+    if not 0.0 <= scene.margin <= 1.0:
+        raise scene_r.fail("margin", f"must be between 0 and 1, got {scene.margin}")
     wall_r = _Reader(top.get("wall"), "wall", origin)
     wall = WallGrid(
         distance=wall_r.number("distance", positive=True),

@@ -344,6 +344,15 @@ def _add_honest(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="small grids and a tiny search: the mechanics, not the figures (for tests)",
     )
+    p.add_argument(
+        "--scene-margin",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="the inversion's [scene] margin: model light from F of the window beyond it "
+        "on each side, as a user who knows the room is lit would set it (default 0: the "
+        "window alone)",
+    )
     _add_output_options(p)
     add_device_argument(p)
     p.set_defaults(func=run_honest)

@@ -11,6 +11,7 @@ from periscope.cli.bench_run import _finish, _run_cases
 
 def run_honest(args: argparse.Namespace) -> int:
     from periscope.engine.bench.honest import HonestCase, bench_honest, select_cases
+    from periscope.engine.errors import InputError
 
     # the filters checked before any OpenCL work
     specs = select_cases(
@@ -20,11 +21,15 @@ def run_honest(args: argparse.Namespace) -> int:
         photons=args.photons,
         cases=args.cases,
     )
+    if not 0.0 <= args.scene_margin <= 1.0:
+        raise InputError(f"--scene-margin must be between 0 and 1, got {args.scene_margin}")
     apply_device(args)
     positions = len({(s.geometry, s.position) for s in specs})
     print(
         f"bench honest: {args.split} split, {len(specs)} captures at {positions} occluder "
-        "position(s)" + (" (--quick)" if args.quick else "")
+        "position(s)"
+        + (" (--quick)" if args.quick else "")
+        + (f", scene margin {args.scene_margin:g}" if args.scene_margin else "")
     )
     sys.stdout.flush()
 
@@ -44,6 +49,7 @@ def run_honest(args: argparse.Namespace) -> int:
             photons=args.photons,
             cases=args.cases,
             quick=args.quick,
+            scene_margin=args.scene_margin,
             progress=update,
             on_case=done,
         ),

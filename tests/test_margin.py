@@ -1,0 +1,128 @@
+"""Light from outside the window: the margin is modelled where the data call for it.
+
+The captures come from the honest simulator (its own renderer: a scene three
+times finer than the patch grid at a sub-patch offset, Bayer sites, noise),
+on the quick nature2019 grids, with the scene lit 20 % beyond the window on
+every side or dark there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from periscope.engine.bench import honest as bh
+from periscope.engine.bench.real import compare_with_truth
+from periscope.engine.capture.measurement import Measurement
+from periscope.engine.errors import InputError
+from periscope.engine.localize.margin import (
+    SceneMargin,
+    crop_to_window,
+    margin_patches,
+    modelled_setup,
+)
+from periscope.engine.model.setup import load_setup_text
+from periscope.engine.pipeline import JobOptions, run_job
+from periscope.engine.sim import honest as sh
+
+POSITION = (0.45, 0.51, 0.22)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return bh.geometry_setup("nature2019", quick=True)
+
+
+def _capture(setup, lit_outside: bool, seed: int = 5):
+    render = sh.RenderModel()
+    scene, _ = sh.draw_offset_scene("blobs", setup, render, np.random.default_rng(seed))
+    if not lit_outside:
+        k = render.oversample
+        er, ec = sh.margins(setup, render)
+        rows, cols = setup.scene.shape
+        inside = np.zeros_like(scene)
+        window = (slice(k * er, k * (er + rows)), slice(k * ec, k * (ec + cols)))
+        inside[window] = scene[window]
+        scene = inside
+    signal = sh.render_sites(setup, POSITION, [scene], render)[0]
+    y, _, _, _ = sh.finish_capture(
+        setup,
+        signal,
+        sensor=sh.Sensor(photons=1e6),
+        room=sh.RoomLight(level=0.0),
+        noise=np.random.default_rng(seed + 1),
+    )
+    return y, sh.window_truth(scene, setup, render)
+
+
+def test_widened_setup_keeps_the_patches_and_the_window(setup):
+    wide = setup.with_scene_margin(2, 3)
+    sc, wc = setup.scene, wide.scene
+    assert wc.shape == (sc.shape[0] + 4, sc.shape[1] + 6)
+    assert wc.patch_width == pytest.approx(sc.patch_width)
+    assert wc.patch_height == pytest.approx(sc.patch_height)
+    # the window's patch centres are the widened grid's inner ones
+    np.testing.assert_allclose(wc.column_x()[3:-3], sc.column_x())
+    np.testing.assert_allclose(wc.row_z()[2:-2], sc.row_z())
+    assert margin_patches((29, 36), 0.2) == SceneMargin(6, 8)
+    assert not margin_patches((29, 36), 0.0).modelled
+    with pytest.raises(ValueError, match="not negative"):
+        margin_patches((29, 36), -0.1)
+    image = np.arange(13 * 15 * 3, dtype=float).reshape(13, 15, 3)
+    np.testing.assert_array_equal(crop_to_window(image, SceneMargin(2, 3)), image[2:-2, 3:-3])
+    np.testing.assert_array_equal(crop_to_window(image, SceneMargin()), image)
+    # the setup's margin is what the job models; the modelled grid has none of its own
+    same, none = modelled_setup(setup)
+    assert same is setup and not none.modelled
+    lit = dataclasses.replace(setup, scene=dataclasses.replace(sc, margin=0.2))
+    work, margin = modelled_setup(lit)
+    assert margin == margin_patches(sc.shape, 0.2)
+    assert work.scene.shape == (sc.shape[0] + 2 * margin.rows, sc.shape[1] + 2 * margin.cols)
+    assert work.scene.margin == 0.0
+
+
+def test_setup_file_reads_the_margin_and_rejects_a_bad_one():
+    text = """
+[scene]
+x_range = [0.0, 0.4]
+z_range = [0.1, 0.4]
+shape = [8, 9]
+margin = 0.25
+[wall]
+distance = 1.0
+x_range = [0.5, 0.9]
+z_range = [0.05, 0.45]
+shape = [16, 16]
+[occluder]
+shape = "plate"
+size = [0.07, 0.07]
+"""
+    assert load_setup_text(text).scene.margin == 0.25
+    assert load_setup_text(text.replace("margin = 0.25\n", "")).scene.margin == 0.0
+    for bad, problem in (("1.5", "must be between 0 and 1"), ('"wide"', "expected a number")):
+        with pytest.raises(InputError, match=f"margin: {problem}"):
+            load_setup_text(text.replace("0.25", bad))
+
+
+@pytest.mark.parametrize("lit_outside", [True, False])
+def test_reconstruction_with_the_margin_sees_the_window_better_where_light_comes_from_beyond(
+    setup, lit_outside: bool
+):
+    """With light from beyond the window the margin raises the window's correlation
+    with the truth by more than 0.05; with the scene dark there it costs less than
+    0.1 (its patches take some of the window's light: about 0.06 here)."""
+    y, truth = _capture(setup, lit_outside=lit_outside)
+    lit = dataclasses.replace(setup, scene=dataclasses.replace(setup.scene, margin=0.2))
+    corr = {}
+    for name, s in (("margin", lit), ("window", setup)):
+        result = run_job(s, Measurement(y), JobOptions(localize=False, occluder=POSITION))
+        assert result.reconstruction.image.shape == truth.shape
+        assert result.setup is s
+        corr[name] = compare_with_truth(result.reconstruction.image, truth)[0]
+        margin = result.reconstruction.diagnostics["scene_margin"]
+        assert (margin["rows"] > 0) == (name == "margin")
+    if lit_outside:
+        assert corr["margin"] > corr["window"] + 0.05
+    else:
+        assert corr["window"] - 0.1 < corr["margin"] < corr["window"]
