@@ -124,6 +124,12 @@ def test_video_command_bad_input(sequence, tmp_path: Path):
         "--out", str(tmp_path / "o2"),
     )  # fmt: skip
     assert_one_line_error(proc, "wrong.npy")
+    lit = tmp_path / "lit.toml"
+    lit.write_text(setup_path.read_text().replace("[scene]", "[scene]\nmargin = 0.2", 1))
+    proc = run_cli(
+        "video", *map(str, paths), "--setup", str(lit), "--out", str(tmp_path / "o3"),
+    )  # fmt: skip
+    assert_one_line_error(proc, "margin to 0")
 
 
 def test_bench_video_runs_and_reports_a_ratio(sequence, tmp_path: Path):

@@ -76,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
     from periscope.engine.report import save_png
 
     setup = setup_from_args(args)
+    if setup.scene.margin > 0:
+        raise InputError(
+            "video reconstructs the window alone: set [scene] margin to 0 for a sequence"
+        )
     position = occluder_position(args, setup)
     if args.lam is not None and not args.lam >= 0:
         raise InputError("--lambda must be a non-negative number")
