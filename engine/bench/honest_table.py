@@ -19,7 +19,8 @@ def honest_tables(data: dict[str, Any]) -> list[Table]:
     """The accuracy table (one row per capture, the targets in its notes) and the seconds."""
     cases = data.get("cases", [])
     split = data.get("split", "?")
-    head = ["split", "geometry", "scene", "photons", "seed", "position m"]
+    margin = f"{data.get('scene_margin') or 0.0:g}"
+    head = ["split", "geometry", "scene", "photons", "seed", "position m", "margin"]
 
     def key(c: dict) -> list[str]:
         return [
@@ -29,6 +30,7 @@ def honest_tables(data: dict[str, Any]) -> list[Table]:
             f"{c['photons']:.0e}",
             f"{c['seed']}",
             _xyz(c["true_position"], ".3f"),
+            margin,
         ]
 
     s = data.get("summary") or {}
@@ -37,11 +39,13 @@ def honest_tables(data: dict[str, Any]) -> list[Table]:
         worst = s.get("worst_error_cm_1e6", {})
         listed = "; ".join(f"{k}: {v:.2f} cm" for k, v in worst.items()) or "none at 1e6"
         notes += [
-            f"{split} split: errors at 1e6 within {s['target_error_cm']:.0f} cm on every "
-            f"geometry and position: {'yes' if s['errors_met_1e6'] else 'no'} "
+            f"{split} split, margin {margin}: errors at 1e6 within "
+            f"{s['target_error_cm']:.0f} cm on every geometry and position: "
+            f"{'yes' if s['errors_met_1e6'] else 'no'} "
             f"({s['within_1e6']} of {s['cases_1e6']} captures; largest per position: {listed})",
-            f"{split} split: image at the estimate within {s['target_gap_db']} dB of the image "
-            f"at the true position on {s['within_gap']} of {len(cases)} captures "
+            f"{split} split, margin {margin}: image at the estimate within "
+            f"{s['target_gap_db']} dB of the image at the true position on "
+            f"{s['within_gap']} of {len(cases)} captures "
             f"({100 * s['fraction_within_gap']:.0f} %; target "
             f"{100 * s['target_fraction']:.0f} %: {'met' if s['gap_met'] else 'not met'})",
         ]
@@ -50,8 +54,9 @@ def honest_tables(data: dict[str, Any]) -> list[Table]:
         "patches), rendered 20 % beyond the window on each side; curved, coloured room "
         "light (room: what the cancellation leaves of it over the signal it keeps); RGGB "
         "sites, shot and read noise, 12- or 14-bit data, the pipeline's superpixel "
-        "demosaicing; PSNR after one gain, against the truth inside the window on the "
-        "patch grid; corr: Pearson correlation over all channels"
+        "demosaicing; margin: the inversion's [scene] margin (0: the window alone); PSNR "
+        "after one gain, against the truth inside the window on the patch grid; corr: "
+        "Pearson correlation over all channels"
         + ("; --quick: small grids, not the figures" if data.get("quick") else "")
     )
     accuracy = Table(
