@@ -13,7 +13,9 @@ and of the reconstruction by its square.
 Whether a capture needs it is the user's knowledge of the room, like the
 window itself: a monitor in a dark room does not, a lit room does. The
 data alone do not tell at a wrong position: there the window's own patches
-absorb the light from beyond (``docs/decisions.md``, Model error).
+absorb the light from beyond; and where nothing lies beyond, the margin's
+patches absorb a wrong position's misfit instead and can mislead the
+search (``docs/decisions.md``, Model error).
 """
 
 from __future__ import annotations
