@@ -265,10 +265,15 @@ def test_a_client_that_goes_away_stops_its_validation(server_factory, raw_files:
             assert time.monotonic() < deadline, "no validation started"
             time.sleep(0.01)
     deadline = time.monotonic() + 10
-    while _decoders(server, workers) or "client went away" not in server.log_text():
-        assert time.monotonic() < deadline, server.log_text()[-2000:]
+    jobs = server.data_dir / "jobs"
+    # the warning is logged before the submission's folder is removed: wait for both
+    while (
+        _decoders(server, workers)
+        or "client went away" not in server.log_text()
+        or list(jobs.iterdir())
+    ):
+        assert time.monotonic() < deadline, (list(jobs.iterdir()), server.log_text()[-2000:])
         time.sleep(0.05)
-    assert not list((server.data_dir / "jobs").iterdir())
     with server.client() as http:
         assert http.get("/v1/jobs").json()["jobs"] == []
 
