@@ -101,12 +101,7 @@ def test_scene_offset_is_sub_patch_and_edges_leave_the_patch_lines(setup, render
 
 def test_light_from_outside_the_window_changes_the_capture(setup, render):
     scene, _ = sh.draw_offset_scene("blobs", setup, render, np.random.default_rng(0))
-    k = render.oversample
-    er, ec = sh.margins(setup, render)
-    rows, cols = setup.scene.shape
-    inside = np.zeros_like(scene)
-    window = (slice(k * er, k * (er + rows)), slice(k * ec, k * (ec + cols)))
-    inside[window] = scene[window]
+    inside = sh.dark_beyond_window(scene, setup, render)
     both = sh.render_sites(setup, POSITION, [scene, inside], render)
     assert np.linalg.norm(both[0] - both[1]) / np.linalg.norm(both[1]) > 0.05
     # and the truth does not see it

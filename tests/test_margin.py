@@ -12,6 +12,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import SMALL_TOML
 from periscope.engine.bench import honest as bh
 from periscope.engine.bench.real import compare_with_truth
 from periscope.engine.capture.measurement import Measurement
@@ -38,13 +39,7 @@ def _capture(setup, lit_outside: bool, seed: int = 5):
     render = sh.RenderModel()
     scene, _ = sh.draw_offset_scene("blobs", setup, render, np.random.default_rng(seed))
     if not lit_outside:
-        k = render.oversample
-        er, ec = sh.margins(setup, render)
-        rows, cols = setup.scene.shape
-        inside = np.zeros_like(scene)
-        window = (slice(k * er, k * (er + rows)), slice(k * ec, k * (ec + cols)))
-        inside[window] = scene[window]
-        scene = inside
+        scene = sh.dark_beyond_window(scene, setup, render)
     signal = sh.render_sites(setup, POSITION, [scene], render)[0]
     y, _, _, _ = sh.finish_capture(
         setup,
@@ -83,23 +78,9 @@ def test_widened_setup_keeps_the_patches_and_the_window(setup):
 
 
 def test_setup_file_reads_the_margin_and_rejects_a_bad_one():
-    text = """
-[scene]
-x_range = [0.0, 0.4]
-z_range = [0.1, 0.4]
-shape = [8, 9]
-margin = 0.25
-[wall]
-distance = 1.0
-x_range = [0.5, 0.9]
-z_range = [0.05, 0.45]
-shape = [16, 16]
-[occluder]
-shape = "plate"
-size = [0.07, 0.07]
-"""
+    text = SMALL_TOML.replace("subsamples = 3\n", "subsamples = 3\nmargin = 0.25\n", 1)
     assert load_setup_text(text).scene.margin == 0.25
-    assert load_setup_text(text.replace("margin = 0.25\n", "")).scene.margin == 0.0
+    assert load_setup_text(SMALL_TOML).scene.margin == 0.0
     for bad, problem in (("1.5", "must be between 0 and 1"), ('"wide"', "expected a number")):
         with pytest.raises(InputError, match=f"margin: {problem}"):
             load_setup_text(text.replace("0.25", bad))

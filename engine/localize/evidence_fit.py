@@ -306,7 +306,9 @@ def _simplex_run(
         on_evaluation(len(path))
         return v
 
-    result = scipy.optimize.minimize(
+    # the end is the run's most likely point, not scipy's: an evaluation cut off by
+    # maxfev is not taken into the simplex, so its result can miss the best
+    scipy.optimize.minimize(
         value,
         np.zeros(3),
         method="Nelder-Mead",
@@ -317,8 +319,6 @@ def _simplex_run(
             "maxfev": config.max_evaluations,
         },
     )
-    del result  # its point can miss the run's best: an evaluation cut off by maxfev
-    # is not taken into the simplex, so the end is the run's most likely point
     run = path[first_index:]
     values = np.array([v for _, v in run], dtype=np.float64)
     first = float(values[0])

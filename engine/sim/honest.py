@@ -64,7 +64,6 @@ Functions here render and return arrays; they never run the inversion.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -74,6 +73,7 @@ from periscope.engine.arrays import resize_area
 from periscope.engine.capture.cfa import bayer_planes
 from periscope.engine.errors import InputError
 from periscope.engine.inverse.normal import background_model
+from periscope.engine.localize.margin import margin_patches
 from periscope.engine.model.setup import Setup, check_occluder_position
 from periscope.engine.model.transport import TransportModel
 from periscope.engine.sim.scenes import builtin_scene
@@ -231,8 +231,8 @@ def room_light_planes(setup: Setup, light: RoomLight) -> NDArray[np.float64]:
 
 def margins(setup: Setup, render: RenderModel) -> tuple[int, int]:
     """(e_r, e_c): patches added above and below, and left and right, of the window."""
-    rows, cols = setup.scene.shape
-    return math.ceil(render.margin * rows), math.ceil(render.margin * cols)
+    m = margin_patches(setup.scene.shape, render.margin)
+    return m.rows, m.cols
 
 
 def rendered_setup(setup: Setup, render: RenderModel) -> Setup:
@@ -243,18 +243,11 @@ def rendered_setup(setup: Setup, render: RenderModel) -> Setup:
         raise InputError(f"oversample must be at least 3 pixels per patch axis, got {k}")
     if render.supersample < 1 or render.margin < 0:
         raise InputError("supersample must be at least 1 and margin not negative")
-    er, ec = margins(setup, render)
-    sc = setup.scene
-    w, h = sc.patch_width, sc.patch_height
-    rows, cols = sc.shape
-    scene = dataclasses.replace(
-        sc,
-        x_range=(sc.x_range[0] - ec * w, sc.x_range[1] + ec * w),
-        z_range=(sc.z_range[0] - er * h, sc.z_range[1] + er * h),
-        shape=(k * (rows + 2 * er), k * (cols + 2 * ec)),
-        subsamples=sc.subsamples // k + 1,
+    wide = setup.with_scene_margin(*margins(setup, render))
+    rows, cols = wide.scene.shape
+    return wide.with_scene_shape((k * rows, k * cols)).with_subsamples(
+        setup.scene.subsamples // k + 1
     )
-    return dataclasses.replace(setup, scene=scene)
 
 
 def draw_offset_scene(
@@ -277,13 +270,26 @@ def draw_offset_scene(
     return resize_area(crop, (rows, cols)), (ox / (q * k), oz / (q * k))
 
 
-def window_truth(scene: NDArray, setup: Setup, render: RenderModel) -> NDArray[np.float64]:
-    """The rendered scene inside the reconstruction window, area-averaged to its patches."""
+def _window(setup: Setup, render: RenderModel) -> tuple[slice, slice]:
+    """The reconstruction window's rows and columns in the rendered scene."""
     k = render.oversample
     er, ec = margins(setup, render)
     rows, cols = setup.scene.shape
-    inside = np.asarray(scene, dtype=np.float64)[k * er : k * (er + rows), k * ec : k * (ec + cols)]
-    return resize_area(inside, (rows, cols))
+    return slice(k * er, k * (er + rows)), slice(k * ec, k * (ec + cols))
+
+
+def window_truth(scene: NDArray, setup: Setup, render: RenderModel) -> NDArray[np.float64]:
+    """The rendered scene inside the reconstruction window, area-averaged to its patches."""
+    inside = np.asarray(scene, dtype=np.float64)[_window(setup, render)]
+    return resize_area(inside, setup.scene.shape)
+
+
+def dark_beyond_window(scene: NDArray, setup: Setup, render: RenderModel) -> NDArray[np.float64]:
+    """The rendered scene with no light beyond the reconstruction window (a control)."""
+    window = _window(setup, render)
+    inside = np.zeros_like(scene, dtype=np.float64)
+    inside[window] = scene[window]
+    return inside
 
 
 def site_setups(setup: Setup) -> list[tuple[int, int, int, Setup]]:
