@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from periscope.engine.calibrate.falloff import calibrate_falloff
 from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError
 from periscope.engine.inverse.ensemble import Mapper, reconstruct_ensemble
@@ -191,10 +192,26 @@ def complete_job(
     timings: dict[str, float] = {}
     if located.seconds is not None:
         timings["localize"] = located.seconds
-    t1 = time.perf_counter()
+    t0 = time.perf_counter()
     report("reconstruct", 0.0)
     # the window and, where the setup asks for one, its margin (cropped below)
     work, margin = modelled_setup(setup)
+    calibration = None
+    if work.emitter.fit_falloff:
+        # the fall-off fitted at the position found, the reconstruction on it
+        # at the position found, around the fit the localization ran on
+        earlier = located.estimate.calibration if located.estimate is not None else None
+        calibration = calibrate_falloff(
+            work,
+            measurement.data,
+            position,
+            lam=None if options.lam is None else [options.lam] * measurement.data.shape[2],
+            around=earlier,
+            progress=lambda f: report("reconstruct", 0.6 * f),
+        )
+        work = calibration.setup
+        timings["calibrate"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
     a = TransportModel(work).matrix(position)
     timings["transport"] = time.perf_counter() - t1
     t2 = time.perf_counter()
@@ -227,9 +244,13 @@ def complete_job(
     rec = Reconstruction(
         np.ascontiguousarray(crop_to_window(rec.image, margin)),
         rec.lam,
-        {**rec.diagnostics, "scene_margin": margin.to_dict()},
+        {
+            **rec.diagnostics,
+            "scene_margin": margin.to_dict(),
+            "calibration": None if calibration is None else calibration.to_dict(),
+        },
     )
-    timings["total"] = time.perf_counter() - t1 + (located.seconds or 0.0)
+    timings["total"] = time.perf_counter() - t0 + (located.seconds or 0.0)
     return JobResult(
         setup=setup,
         measurement=measurement,

@@ -13,7 +13,9 @@ STAGE_SHARES: dict[str, tuple[float, float]] = {
     "localize:coarse": (0.0, 0.02),
     "localize:refine": (0.02, 0.08),
     "localize:valley": (0.08, 0.34),
-    "localize:polish": (0.34, 0.35),
+    "localize:polish": (0.34, 0.345),
+    # only where the setup asks for the fall-off to be fitted
+    "localize:calibrate": (0.345, 0.35),
     "localize:tv": (0.35, 0.51),
     "localize:evidence": (0.51, 0.88),
     "localize:uncertainty": (0.88, 0.95),

@@ -99,6 +99,7 @@ def result_summary(result: JobResult) -> dict[str, Any]:
             "ensemble": rec.diagnostics.get("ensemble"),
             "model_error": rec.diagnostics.get("model_error"),
             "scene_margin": rec.diagnostics.get("scene_margin"),
+            "calibration": rec.diagnostics.get("calibration"),
         },
         "measurement": {
             "sources": result.measurement.sources,
@@ -180,6 +181,10 @@ def plot_report(result: JobResult, path: Path) -> None:
     if model_error:
         chi2 = " / ".join(f"{v:.2f}" for v in model_error["heldout_chi2"])
         title += f"\nheld-out χ²/ν R/G/B {chi2}"
+    for key, fit in (result.reconstruction.diagnostics.get("calibration") or {}).items():
+        if fit.get("fitted"):
+            axis = key.removeprefix("falloff_")
+            title += f"\n{axis} fall-off {fit['exponent']:.1f} ± {fit['sigma']:.1f} (fitted)"
     axes[2].set_title(title, fontsize=9)
     fig.colorbar(im, ax=axes[2], shrink=0.7)
     _plot_landscape(axes[3], result)

@@ -30,6 +30,7 @@ LAYERS = [
     {"model"},
     {"capture"},
     {"inverse"},
+    {"calibrate"},
     {"localize"},
     {"pipeline", "report"},
     {"distributed"},

@@ -12,6 +12,7 @@ ORDER = [
     "localize:refine",
     "localize:valley",
     "localize:polish",
+    "localize:calibrate",
     "localize:tv",
     "localize:evidence",
     "localize:uncertainty",

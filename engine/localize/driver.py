@@ -24,6 +24,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
+from periscope.engine.calibrate.falloff import FalloffCalibration, calibrate_falloff
 from periscope.engine.errors import InputError
 from periscope.engine.localize.curvature import UncertaintyConfig, estimate_uncertainty
 from periscope.engine.localize.evidence_fit import EvidenceConfig, refine_by_evidence
@@ -89,6 +90,11 @@ class OccluderEstimate:
     uncertainty : PositionUncertainty or None
         The position's covariance and whether to trust it
         (:func:`~periscope.engine.localize.curvature.estimate_uncertainty`).
+    calibration : FalloffCalibration or None
+        Where the setup asks for it (``[emitter] fit_falloff``), the fall-off
+        fitted at stage 2's estimate, on which stages 3 and 4 ran
+        (:mod:`periscope.engine.calibrate.falloff`; also ``calibration`` in
+        the landscape).
     """
 
     position: tuple[float, float, float]
@@ -97,6 +103,7 @@ class OccluderEstimate:
     landscape: dict = field(default_factory=dict)
     evaluations: int = 0
     uncertainty: PositionUncertainty | None = None
+    calibration: FalloffCalibration | None = None
 
 
 def localize_occluder(
@@ -164,6 +171,16 @@ def _localize(
         landscape.update(more)
         evaluations += n_eval
         finished("valley", n_eval)
+    calibration = None
+    if setup.emitter.fit_falloff:
+        # the fall-off fitted at stage 2's estimate: a wrong exponent moves the
+        # position that stages 3 and 4 find as well as the image
+        calibration = calibrate_falloff(
+            setup, y, position, progress=lambda f: report("calibrate", f)
+        )
+        setup = calibration.setup
+        landscape["calibration"] = calibration.to_dict()
+        finished("calibrate", sum(len(f.exponents) for f in calibration.fits))
     if schedule.tv_fit is not None:
         alternatives = [
             np.asarray(t["position"])
@@ -210,4 +227,5 @@ def _localize(
         landscape=landscape,
         evaluations=evaluations,
         uncertainty=uncertainty,
+        calibration=calibration,
     )

@@ -113,12 +113,16 @@ class Emitter:
     Δ = scene point − wall point. ``matlab_vertical_axis`` reproduces the
     published MATLAB code, which evaluates Δz with the wall's vertical axis
     mirrored about the centre of the field of view (a compatibility switch;
-    the default is the geometrically consistent model).
+    the default is the geometrically consistent model). ``fit_falloff``
+    names the axes ("vertical", "horizontal") whose exponent the job fits
+    to the capture (:mod:`periscope.engine.calibrate.falloff`); the
+    exponents above are then its nominal values.
     """
 
     falloff_vertical: float = 20.0
     falloff_horizontal: float = 1.0
     matlab_vertical_axis: bool = False
+    fit_falloff: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -151,7 +151,7 @@ _ALLOWED = {
     "": {"scene", "wall", "emitter", "occluder", "search", "camera", "name"},
     "scene": {"x_range", "z_range", "shape", "subsamples", "margin"},
     "wall": {"distance", "x_range", "z_range", "shape"},
-    "emitter": {"falloff_vertical", "falloff_horizontal", "matlab_vertical_axis"},
+    "emitter": {"falloff_vertical", "falloff_horizontal", "matlab_vertical_axis", "fit_falloff"},
     "occluder": {"shape", "size", "stand_width", "mesh", "position", "offset", "part"},
     "occluder.part": {"shape", "size", "stand_width", "mesh", "offset"},
     "search": {"x", "y", "z"},
@@ -383,10 +383,21 @@ def _parse_setup(
     compat = em_r.get("matlab_vertical_axis", False)
     if not isinstance(compat, bool):
         raise em_r.fail("matlab_vertical_axis", f"expected true or false, got {compat!r}")
+    fit = em_r.get("fit_falloff", [])
+    axes = ("vertical", "horizontal")
+    if (
+        not isinstance(fit, list)
+        or any(axis not in axes for axis in fit)
+        or len(set(fit)) != len(fit)
+    ):
+        raise em_r.fail(
+            "fit_falloff", f"expected a list of distinct axes among {', '.join(axes)}, got {fit!r}"
+        )
     emitter = Emitter(
         falloff_vertical=em_r.number("falloff_vertical", 20.0),
         falloff_horizontal=em_r.number("falloff_horizontal", 1.0),
         matlab_vertical_axis=compat,
+        fit_falloff=tuple(axis for axis in axes if axis in fit),
     )
     if emitter.falloff_vertical < 0 or emitter.falloff_horizontal < 0:
         raise em_r.fail("falloff_vertical", "fall-off exponents must be 0 or positive")

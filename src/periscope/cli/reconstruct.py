@@ -129,6 +129,12 @@ def _execute(args: argparse.Namespace, *, localize: bool) -> int:
             f"held-out misfit chi2/nu R/G/B {chi2} "
             "(1: the model explains the photo to its noise; above: model error)"
         )
+    for key, fit in (summary["reconstruction"].get("calibration") or {}).items():
+        if fit.get("fitted"):
+            print(
+                f"{key.replace('_', ' ')} exponent fitted {fit['exponent']:.2f} "
+                f"+/- {fit['sigma']:.2f} (setup {fit['nominal']:g})"
+            )
     warn_if_untrusted(args.command, summary.get("uncertainty"))
     return 0
 
