@@ -366,3 +366,26 @@ def test_reconstruct_honours_lambda(tmp_path: Path, workdir: Path, capsys) -> No
     auto, scene_auto = _reconstruct(capsys, workdir, tmp_path / "b")
     assert auto["lambda"] != [0.003] * 3
     assert not np.array_equal(scene, scene_auto)
+
+
+def test_reconstruct_prints_and_records_a_fitted_falloff(
+    tmp_path: Path, workdir: Path, capsys
+) -> None:
+    fitted = write_setup(
+        tmp_path,
+        SMALL_TOML.replace("[emitter]", '[emitter]\nfit_falloff = ["vertical"]'),
+        "fit.toml",
+    )
+    argv = ["reconstruct", str(workdir / "capture.npy"), "--setup", str(fitted)]
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 0
+    out = capsys.readouterr().out
+    result = json.loads((tmp_path / "a" / "result.json").read_text())
+    entry = result["reconstruction"]["calibration"]["falloff_vertical"]
+    assert entry["fitted"] is True and entry["nominal"] == 20.0
+    assert len(entry["exponents"]) == len(entry["heldout_chi2"]) >= 7
+    assert f"falloff vertical exponent fitted {entry['exponent']:.2f}" in out
+    assert result["reconstruction"]["calibration"]["falloff_horizontal"]["fitted"] is False
+    assert "calibrate" in result["timings"]
+    plain, _ = _reconstruct(capsys, workdir, tmp_path / "b")
+    assert plain["reconstruction"]["calibration"] is None
+    assert "fitted" not in capsys.readouterr().out
