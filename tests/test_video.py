@@ -130,6 +130,14 @@ def test_video_command_bad_input(sequence, tmp_path: Path):
         "video", *map(str, paths), "--setup", str(lit), "--out", str(tmp_path / "o3"),
     )  # fmt: skip
     assert_one_line_error(proc, "margin to 0")
+    fit = tmp_path / "fit.toml"
+    text = setup_path.read_text()
+    assert "[emitter]" in text
+    fit.write_text(text.replace("[emitter]", '[emitter]\nfit_falloff = ["vertical"]', 1))
+    proc = run_cli(
+        "video", *map(str, paths), "--setup", str(fit), "--out", str(tmp_path / "o4"),
+    )  # fmt: skip
+    assert_one_line_error(proc, "fit_falloff")
 
 
 def test_bench_video_runs_and_reports_a_ratio(sequence, tmp_path: Path):

@@ -33,6 +33,11 @@ one's fit. A re-fit at a moved position (``around``: the job fits once at
 stage 2's estimate, localizes on that fit and fits again at the end) spans
 :data:`REFIT_POINTS` exponents over the earlier fit ± max(5 σ, 1).
 
+The first fit runs on stage 4's grids (52 × 126 wall pixels and 4 × 4
+cells per patch for ``nature2019``: 14.39 against 14.47 on the full grids
+on the capture below, 0.4 cm from the truth, in half the time); the
+re-fit on the job's own.
+
 Why the job fits before stages 3 and 4 rather than after them: a wrong
 exponent moves the position as well as the image. On that capture the job
 with k_v = 20 ended 0.41 cm off (PSNR 14.7 dB); the exponent fitted there

@@ -24,11 +24,19 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
-from periscope.engine.calibrate.falloff import FalloffCalibration, calibrate_falloff
+from periscope.engine.calibrate.falloff import (
+    FalloffCalibration,
+    calibrate_falloff,
+    with_falloff,
+)
 from periscope.engine.errors import InputError
 from periscope.engine.localize.curvature import UncertaintyConfig, estimate_uncertainty
-from periscope.engine.localize.evidence_fit import EvidenceConfig, refine_by_evidence
-from periscope.engine.localize.search import ProgressFn, as_xyz
+from periscope.engine.localize.evidence_fit import (
+    EvidenceConfig,
+    evidence_setup,
+    refine_by_evidence,
+)
+from periscope.engine.localize.search import ProgressFn, as_xyz, block_resize
 from periscope.engine.localize.subspace import SubspaceConfig, search_subspace
 from periscope.engine.localize.tv_fit import TVFitConfig, refine_by_tv_fit
 from periscope.engine.localize.uncertainty import PositionUncertainty, unknown_uncertainty
@@ -175,10 +183,17 @@ def _localize(
     if setup.emitter.fit_falloff:
         # the fall-off fitted at stage 2's estimate: a wrong exponent moves the
         # position that stages 3 and 4 find as well as the image
+        # on stage 4's grids (half the full wall's time, the same exponent within
+        # 0.1 on the module's capture); the job fits again on its own at the end
+        grid = evidence_setup(setup, y.shape[:2], schedule.evidence or EvidenceConfig())
         calibration = calibrate_falloff(
-            setup, y, position, progress=lambda f: report("calibrate", f)
+            grid,
+            block_resize(y, grid.wall.shape),
+            position,
+            progress=lambda f: report("calibrate", f),
         )
-        setup = calibration.setup
+        for fit in calibration.fits:
+            setup = with_falloff(setup, fit.axis, fit.exponent)
         landscape["calibration"] = calibration.to_dict()
         finished("calibrate", sum(len(f.exponents) for f in calibration.fits))
     if schedule.tv_fit is not None:

@@ -80,6 +80,11 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(
             "video reconstructs the window alone: set [scene] margin to 0 for a sequence"
         )
+    if setup.emitter.fit_falloff:
+        raise InputError(
+            "video keeps the setup's fall-off: fit it on one frame with periscope reconstruct, "
+            "then set the exponents and drop [emitter] fit_falloff"
+        )
     position = occluder_position(args, setup)
     if args.lam is not None and not args.lam >= 0:
         raise InputError("--lambda must be a non-negative number")
