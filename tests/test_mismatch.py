@@ -16,6 +16,7 @@ import pytest
 from conftest import SMALL_TOML, TRUE_POSITION, small_setup
 from periscope.engine.bench import mismatch as bm
 from periscope.engine.bench import pipeline as bp
+from periscope.engine.bench.tables import mismatch_tables
 from periscope.engine.errors import InputError
 from periscope.engine.localize import SearchSchedule, SubspaceConfig, ValleyConfig
 from periscope.engine.model.geometry import Occluder, OccluderPart
@@ -325,6 +326,21 @@ def test_bench_mismatch_structure(bench_setup):
     assert [c["kind"] for c in data["cases"]] == ["none", "tilt", "albedo", "albedo+flat"]
     plain = bm.bench_mismatch(setup, kinds=["albedo"], schedule=TINY_SCHEDULE, flat_field=False)
     assert [c.kind for c in plain.cases] == ["none", "albedo"]
+    assert all(c.fitted_falloff == {} for c in r.cases)
+
+
+def test_bench_mismatch_records_a_fitted_falloff(bench_setup):
+    setup = dataclasses.replace(
+        bench_setup,
+        emitter=dataclasses.replace(bench_setup.emitter, fit_falloff=("vertical",)),
+    )
+    r = bm.bench_mismatch(setup, kinds=["falloff18"], schedule=TINY_SCHEDULE)
+    for c in r.cases:
+        assert set(c.fitted_falloff) == {"vertical"}
+        assert 0.0 <= c.fitted_falloff["vertical"] <= 40.0
+    (table,) = mismatch_tables(json.loads(json.dumps(r.to_dict())))
+    assert table.headers[:3] == ["setup", "mismatch", "fitted"]
+    assert [row[2].split()[0] for row in table.rows] == ["v", "v"]
 
 
 def test_bench_mismatch_rejects_unknown_kind(bench_setup):

@@ -78,6 +78,9 @@ class MismatchCase:
         costs the reconstruction alone).
     lambda_est : list of float
         Automatic λ per channel at the estimate.
+    fitted_falloff : dict of str to float
+        The fall-off exponents the job fitted (axis → exponent), where the
+        setup asks for it (``[emitter] fit_falloff``); empty otherwise.
     timings : dict of str to float
         Seconds: ``fine_transport`` (0 when shared with an earlier kind),
         ``simulate``, the pipeline's stages, ``reconstruct_true``.
@@ -98,6 +101,7 @@ class MismatchCase:
     psnr_true_db: float
     ssim_true: float
     lambda_est: list[float]
+    fitted_falloff: dict[str, float] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -284,6 +288,7 @@ def bench_mismatch(
                 psnr_true_db=p_true,
                 ssim_true=s_true,
                 lambda_est=run.lam_est,
+                fitted_falloff=run.fitted_falloff,
                 timings=timings,
             )
         )

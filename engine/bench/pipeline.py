@@ -177,6 +177,7 @@ class JobRun:
     lam_est: list[float]
     timings: dict[str, float]
     system_est: NormalSystem
+    fitted_falloff: dict[str, float]
 
 
 def run_case(
@@ -204,7 +205,17 @@ def run_case(
         lam_est=list(rec.lam),
         timings=dict(result.timings),
         system_est=NormalSystem.build(a, setup.wall.shape),
+        fitted_falloff=fitted_falloff(rec.diagnostics.get("calibration")),
     )
+
+
+def fitted_falloff(calibration: dict[str, Any] | None) -> dict[str, float]:
+    """The exponents a job fitted (axis → exponent), from its ``calibration`` diagnostics."""
+    return {
+        key.removeprefix("falloff_"): float(fit["exponent"])
+        for key, fit in (calibration or {}).items()
+        if fit.get("fitted")
+    }
 
 
 # ------------------------------------------------------------------ pipeline

@@ -179,11 +179,17 @@ def mismatch_tables(data: dict[str, Any]) -> list[Table]:
     ]
     if moved:
         notes.append(f"moved by more than 1 cm: {', '.join(moved)}")
+    notes.append(
+        "setup: the inversion's; fitted: the fall-off exponents its job fitted "
+        "(`[emitter] fit_falloff`), – where it keeps the setup's; PSNR true with the setup's"
+    )
     return [
         Table(
-            "estimate under each mismatch (inversion with the nominal setup); offsets in cm",
+            "estimate under each mismatch (inversion with the setup named); offsets in cm",
             [
+                "setup",
                 "mismatch",
+                "fitted",
                 "estimate x y z (m)",
                 "moved dx dy dz",
                 "|moved|",
@@ -195,7 +201,10 @@ def mismatch_tables(data: dict[str, Any]) -> list[Table]:
             ],
             [
                 [
+                    str(data.get("setup", "")),
                     c["kind"],
+                    " ".join(f"{k[0]} {v:.2f}" for k, v in c.get("fitted_falloff", {}).items())
+                    or "–",
                     " ".join(f"{v:.4f}" for v in c["estimate"]),
                     _xyz_cm(c["shift_cm"]),
                     f"{c['shift_norm_cm']:.2f}",
