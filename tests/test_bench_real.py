@@ -138,3 +138,16 @@ def test_known_position_needs_a_position(tmp_path, capsys) -> None:
     d = _folder(tmp_path, "nopos", manifest=False)
     assert main(["bench", "real", str(d), "--known-position"]) == 2
     assert "needs [occluder] position" in capsys.readouterr().err
+
+
+def test_a_setup_that_fits_the_falloff_reports_the_fit(tmp_path, capsys) -> None:
+    folder = _folder(tmp_path, "fit", photons=1e6)
+    (folder / "setup.toml").write_text(
+        SMALL_TOML.replace("[emitter]", '[emitter]\nfit_falloff = ["vertical"]')
+    )
+    out = tmp_path / "fit.json"
+    assert main(["bench", "real", str(folder), "--known-position", "--json", str(out)]) == 0
+    assert "fitted fall-off" in capsys.readouterr().out
+    (case,) = json.loads(out.read_text())["cases"]
+    assert set(case["fitted_falloff"]) == {"vertical"}
+    assert 0.0 <= case["fitted_falloff"]["vertical"] <= 40.0

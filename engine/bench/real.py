@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.arrays import resize_area
+from periscope.engine.bench.pipeline import fitted_falloff
 from periscope.engine.bench.transport import peak_rss_bytes
 from periscope.engine.capture.ingest import load_capture
 from periscope.engine.capture.npy import read_npy_checked
@@ -104,6 +105,7 @@ class RealCase:
     trusted: bool | None = None
     model_error_variance: list[float] | None = None
     model_error_variance_error: list[float] | None = None
+    fitted_falloff: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -331,6 +333,7 @@ def bench_real(
             trusted=None if uncertainty is None else uncertainty.trusted,
             model_error_variance=model_error.get("variance"),
             model_error_variance_error=model_error.get("variance_error"),
+            fitted_falloff=fitted_falloff(rec.diagnostics.get("calibration")),
         )
         bench.cases.append(case)
         if on_case is not None:

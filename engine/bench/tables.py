@@ -375,6 +375,7 @@ def real_tables(data: dict[str, Any]) -> list[Table]:
             "chi2/nu R/G/B",
             "held-out chi2/nu R/G/B",
             "rel. resid R/G/B",
+            "fitted fall-off",
         ],
         [
             [
@@ -391,6 +392,7 @@ def real_tables(data: dict[str, Any]) -> list[Table]:
                 triple(c["chi2_nu"], ".1f"),
                 triple(c.get("heldout_chi2"), ".2f"),
                 triple(c["relative_residual"], ".2f"),
+                " ".join(f"{k[0]} {v:.2f}" for k, v in c.get("fitted_falloff", {}).items()) or "-",
             ]
             for c in cases
         ],
@@ -401,7 +403,8 @@ def real_tables(data: dict[str, Any]) -> list[Table]:
             "data's misfit in units of the pixel noise estimated from the capture (1: the "
             "model explains the photo to its noise); held-out chi2/nu: the same for bands of "
             "wall columns predicted by a fit to the rest (the automatic lambda's "
-            "cross-validation)"
+            "cross-validation); fitted fall-off: the exponents fitted where the setup asks "
+            "(`[emitter] fit_falloff`; v vertical, h horizontal)"
         ],
     )
     seconds = Table(
