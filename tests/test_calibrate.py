@@ -171,3 +171,28 @@ def test_job_localizes_on_the_fitted_exponent_and_refits_around_it(setup, captur
     assert error < min(nominal_error, 0.0025)
     gain = psnr(result.reconstruction.image, truth) - psnr(nominal.reconstruction.image, truth)
     assert gain > 3.0
+
+
+def test_both_axes_are_fitted_in_rounds_until_they_settle(setup):
+    """A wrong horizontal exponent pulls the vertical fit; the rounds undo it."""
+    render = sh.RenderModel()
+    scene, _ = sh.draw_offset_scene("blobs", setup, render, np.random.default_rng(11))
+    scene = sh.dark_beyond_window(scene, setup, render)
+    rendered = dataclasses.replace(
+        setup, emitter=dataclasses.replace(setup.emitter, falloff_horizontal=3.0)
+    )
+    signal = sh.render_sites(rendered, POSITION, [scene], render)[0]
+    y, _, _, _ = sh.finish_capture(
+        rendered,
+        signal,
+        sensor=sh.Sensor(photons=1e6),
+        room=sh.RoomLight(level=0.0),
+        noise=np.random.default_rng(12),
+    )
+    calibration = calibrate_falloff(setup, y, POSITION, axes=["horizontal", "vertical"])
+    vertical, horizontal = calibration.fits
+    assert (vertical.axis, horizontal.axis) == ("vertical", "horizontal")
+    assert vertical.nominal == 20.0 and horizontal.nominal == 1.0
+    assert abs(vertical.exponent - 20.0) <= 1.5
+    assert abs(horizontal.exponent - 3.0) <= 1.0
+    assert calibration.setup.emitter.falloff_horizontal == pytest.approx(horizontal.exponent)

@@ -29,7 +29,13 @@ where the lowest point is an end of the grid (k = 0: an emitter without
 fall-off) the fit is reported ``at_bound`` with σ_k half the grid's step,
 its resolution there.
 Each axis is fitted in turn (vertical first), the next one at the previous
-one's fit. A re-fit at a moved position (``around``: the job fits once at
+one's fit; where both are fitted, the rounds repeat (up to
+:data:`MAX_ROUNDS`, each on the re-fit's grid below) until neither moves by
+more than its σ. Rendered with k_h = 3 against the preset's (20, 1)
+(mushroom, 10⁶, at the true position), one round fitted k_v = 24.89 (the
+vertical absorbing the wrong horizontal) and then k_h = 2.17; three rounds
+(22.64, 2.50), still short of (20, 3), in 101 s. Fit the vertical alone
+where the horizontal is not in doubt. A re-fit at a moved position (``around``: the job fits once at
 stage 2's estimate, localizes on that fit and fits again at the end) spans
 :data:`REFIT_POINTS` exponents over the earlier fit ± max(5 σ, 1).
 
@@ -75,6 +81,10 @@ GRID_POINTS = 7
 
 #: k_max for a nominal exponent below half of it (a flat emitter, k = 0 or 1).
 SMALLEST_BRACKET = 4.0
+
+#: Rounds of fits in turn where both axes are fitted (each after the first on
+#: the re-fit's grid around the round before).
+MAX_ROUNDS = 3
 
 #: Exponents of a re-fit around an earlier fit, and its half-width: this many of
 #: the earlier fit's σ, at least :data:`REFIT_MIN_HALF_WIDTH`.
@@ -325,18 +335,32 @@ def calibrate_falloff(
         system = NormalSystem.build(a, setup.wall.shape)
         lam = reconstruct_scene(system, y, scene_shape=setup.scene.shape).lam
     lams = [float(v) for v in lam]
-    fits = []
     current = setup
     ordered = [axis for axis in FALLOFF_AXES if axis in chosen]
     earlier = {f.axis: f for f in around.fits} if around is not None else {}
-    for n, axis in enumerate(ordered):
+    # one axis is one fit; two are fitted in turn until neither moves by more
+    # than its σ (a wrong horizontal exponent pulls the vertical fit with it)
+    rounds = 1 if len(ordered) == 1 else MAX_ROUNDS
+    steps = rounds * len(ordered)
+    step = 0
+    for _ in range(rounds):
+        moved = False
+        for axis in ordered:
 
-        def axis_progress(f: float, n: int = n) -> None:
-            report((n + f) / len(ordered))
+            def axis_progress(f: float, k: int = step) -> None:
+                report(min((k + f) / steps, 1.0))
 
-        fit = fit_falloff_axis(
-            current, y, position, axis, lams, earlier=earlier.get(axis), progress=axis_progress
-        )
-        fits.append(fit)
-        current = with_falloff(current, axis, fit.exponent)
-    return FalloffCalibration(current, tuple(fits))
+            before = earlier.get(axis)
+            fit = fit_falloff_axis(
+                current, y, position, axis, lams, earlier=before, progress=axis_progress
+            )
+            step += 1
+            moved |= before is None or abs(fit.exponent - before.exponent) > max(
+                fit.sigma, before.sigma
+            )
+            earlier[axis] = fit
+            current = with_falloff(current, axis, fit.exponent)
+        if not moved:
+            break
+    report(1.0)
+    return FalloffCalibration(current, tuple(earlier[axis] for axis in ordered))
