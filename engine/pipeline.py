@@ -20,7 +20,11 @@ from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError
 from periscope.engine.inverse.ensemble import Mapper, reconstruct_ensemble
 from periscope.engine.inverse.normal import NormalSystem
-from periscope.engine.inverse.reconstruct import Reconstruction, reconstruct_scene
+from periscope.engine.inverse.reconstruct import (
+    Reconstruction,
+    channel_lambdas,
+    reconstruct_scene,
+)
 from periscope.engine.localize import OccluderEstimate, SearchSchedule, localize_occluder
 from periscope.engine.localize.margin import crop_to_window, modelled_setup
 from periscope.engine.model.setup import Setup, check_occluder_position
@@ -198,14 +202,14 @@ def complete_job(
     work, margin = modelled_setup(setup)
     calibration = None
     if work.emitter.fit_falloff:
-        # the fall-off fitted at the position found, the reconstruction on it
-        # at the position found, around the fit the localization ran on
+        # fitted again at the position found, around the fit the localization ran
+        # on; the reconstruction runs on this fit
         earlier = located.estimate.calibration if located.estimate is not None else None
         calibration = calibrate_falloff(
             work,
             measurement.data,
             position,
-            lam=None if options.lam is None else [options.lam] * measurement.data.shape[2],
+            lam=None if options.lam is None else channel_lambdas(options.lam),
             around=earlier,
             progress=lambda f: report("reconstruct", 0.6 * f),
         )

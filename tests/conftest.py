@@ -193,3 +193,37 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> s
     for needle in needles:
         assert needle.lower() in err.lower(), f"{needle!r} not in {err!r}"
     return err
+
+
+def honest_capture(
+    setup: Setup,
+    position: Sequence[float],
+    *,
+    scene: str = "blobs",
+    seed: int = 5,
+    lit_outside: bool = False,
+    rendered: Setup | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A capture from the honest simulator's own renderer and its window's truth.
+
+    The scene is drawn with seed ``seed`` (dark beyond the window unless
+    ``lit_outside``), rendered on ``rendered`` (default ``setup``, another
+    one to inject a model error) at 10⁶ photo-electrons without room light,
+    its noise drawn with ``seed + 1``.
+    """
+    from periscope.engine.sim import honest as sh
+
+    render = sh.RenderModel()
+    drawn, _ = sh.draw_offset_scene(scene, setup, render, np.random.default_rng(seed))
+    if not lit_outside:
+        drawn = sh.dark_beyond_window(drawn, setup, render)
+    world = setup if rendered is None else rendered
+    signal = sh.render_sites(world, position, [drawn], render)[0]
+    y, _, _, _ = sh.finish_capture(
+        world,
+        signal,
+        sensor=sh.Sensor(photons=1e6),
+        room=sh.RoomLight(level=0.0),
+        noise=np.random.default_rng(seed + 1),
+    )
+    return y, sh.window_truth(drawn, setup, render)

@@ -13,7 +13,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import SMALL_TOML
+from conftest import SMALL_TOML, honest_capture
 from periscope.engine.bench import honest as bh
 from periscope.engine.calibrate import calibrate_falloff, heldout_misfit
 from periscope.engine.capture.measurement import Measurement
@@ -21,7 +21,6 @@ from periscope.engine.errors import InputError, SetupError
 from periscope.engine.model.setup import load_setup_text
 from periscope.engine.pipeline import JobOptions, run_job
 from periscope.engine.report import psnr, result_summary
-from periscope.engine.sim import honest as sh
 
 POSITION = (0.45, 0.51, 0.22)
 RENDERED_EXPONENT = 13.0
@@ -41,20 +40,8 @@ def setup():
 @pytest.fixture(scope="module")
 def capture(setup):
     """A capture rendered with k_v = 13 (the setup says 20) and its window's truth."""
-    render = sh.RenderModel()
-    rng = np.random.default_rng(11)
-    scene, _ = sh.draw_offset_scene("blobs", setup, render, rng)
-    scene = sh.dark_beyond_window(scene, setup, render)
     rendered = _with_vertical(setup, RENDERED_EXPONENT)
-    signal = sh.render_sites(rendered, POSITION, [scene], render)[0]
-    y, _, _, _ = sh.finish_capture(
-        rendered,
-        signal,
-        sensor=sh.Sensor(photons=1e6),
-        room=sh.RoomLight(level=0.0),
-        noise=np.random.default_rng(12),
-    )
-    return y, sh.window_truth(scene, setup, render)
+    return honest_capture(setup, POSITION, seed=11, rendered=rendered)
 
 
 @pytest.fixture(scope="module")
@@ -98,18 +85,7 @@ def test_reconstruction_on_the_fitted_exponent_is_better(setup, capture, calibra
 
 
 def test_exponent_the_setup_has_right_stays(setup):
-    render = sh.RenderModel()
-    rng = np.random.default_rng(21)
-    scene, _ = sh.draw_offset_scene("bars", setup, render, rng)
-    scene = sh.dark_beyond_window(scene, setup, render)
-    signal = sh.render_sites(setup, POSITION, [scene], render)[0]
-    y, _, _, _ = sh.finish_capture(
-        setup,
-        signal,
-        sensor=sh.Sensor(photons=1e6),
-        room=sh.RoomLight(level=0.0),
-        noise=np.random.default_rng(22),
-    )
+    y, _ = honest_capture(setup, POSITION, scene="bars", seed=21)
     (fit,) = calibrate_falloff(setup, y, POSITION, axes=["vertical"]).fits
     assert abs(fit.exponent - 20.0) <= 3.0 * fit.sigma + 0.5
 
@@ -175,20 +151,10 @@ def test_job_localizes_on_the_fitted_exponent_and_refits_around_it(setup, captur
 
 def test_both_axes_are_fitted_in_rounds_until_they_settle(setup):
     """A wrong horizontal exponent pulls the vertical fit; the rounds undo it."""
-    render = sh.RenderModel()
-    scene, _ = sh.draw_offset_scene("blobs", setup, render, np.random.default_rng(11))
-    scene = sh.dark_beyond_window(scene, setup, render)
     rendered = dataclasses.replace(
         setup, emitter=dataclasses.replace(setup.emitter, falloff_horizontal=3.0)
     )
-    signal = sh.render_sites(rendered, POSITION, [scene], render)[0]
-    y, _, _, _ = sh.finish_capture(
-        rendered,
-        signal,
-        sensor=sh.Sensor(photons=1e6),
-        room=sh.RoomLight(level=0.0),
-        noise=np.random.default_rng(12),
-    )
+    y, _ = honest_capture(setup, POSITION, seed=11, rendered=rendered)
     calibration = calibrate_falloff(setup, y, POSITION, axes=["horizontal", "vertical"])
     vertical, horizontal = calibration.fits
     assert (vertical.axis, horizontal.axis) == ("vertical", "horizontal")

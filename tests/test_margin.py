@@ -12,7 +12,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import SMALL_TOML
+from conftest import SMALL_TOML, honest_capture
 from periscope.engine.bench import honest as bh
 from periscope.engine.bench.real import compare_with_truth
 from periscope.engine.capture.measurement import Measurement
@@ -25,7 +25,6 @@ from periscope.engine.localize.margin import (
 )
 from periscope.engine.model.setup import load_setup_text
 from periscope.engine.pipeline import JobOptions, run_job
-from periscope.engine.sim import honest as sh
 
 POSITION = (0.45, 0.51, 0.22)
 
@@ -36,19 +35,7 @@ def setup():
 
 
 def _capture(setup, lit_outside: bool, seed: int = 5):
-    render = sh.RenderModel()
-    scene, _ = sh.draw_offset_scene("blobs", setup, render, np.random.default_rng(seed))
-    if not lit_outside:
-        scene = sh.dark_beyond_window(scene, setup, render)
-    signal = sh.render_sites(setup, POSITION, [scene], render)[0]
-    y, _, _, _ = sh.finish_capture(
-        setup,
-        signal,
-        sensor=sh.Sensor(photons=1e6),
-        room=sh.RoomLight(level=0.0),
-        noise=np.random.default_rng(seed + 1),
-    )
-    return y, sh.window_truth(scene, setup, render)
+    return honest_capture(setup, POSITION, seed=seed, lit_outside=lit_outside)
 
 
 def test_widened_setup_keeps_the_patches_and_the_window(setup):

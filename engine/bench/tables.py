@@ -167,6 +167,12 @@ def pipeline_tables(data: dict[str, Any]) -> list[Table]:
     return [localization, lam, seconds]
 
 
+def _fitted_cell(case: dict[str, Any], none: str) -> str:
+    """A case's fitted fall-off exponents ("v 18.14 h 1.02"), or ``none`` where it fitted none."""
+    fitted = case.get("fitted_falloff", {})
+    return " ".join(f"{axis[0]} {v:.2f}" for axis, v in fitted.items()) or none
+
+
 def mismatch_tables(data: dict[str, Any]) -> list[Table]:
     """The table of ``periscope bench mismatch``: where each mismatch moves the estimate."""
     cases = data.get("cases", [])
@@ -203,8 +209,7 @@ def mismatch_tables(data: dict[str, Any]) -> list[Table]:
                 [
                     str(data.get("setup", "")),
                     c["kind"],
-                    " ".join(f"{k[0]} {v:.2f}" for k, v in c.get("fitted_falloff", {}).items())
-                    or "–",
+                    _fitted_cell(c, "–"),
                     " ".join(f"{v:.4f}" for v in c["estimate"]),
                     _xyz_cm(c["shift_cm"]),
                     f"{c['shift_norm_cm']:.2f}",
@@ -392,7 +397,7 @@ def real_tables(data: dict[str, Any]) -> list[Table]:
                 triple(c["chi2_nu"], ".1f"),
                 triple(c.get("heldout_chi2"), ".2f"),
                 triple(c["relative_residual"], ".2f"),
-                " ".join(f"{k[0]} {v:.2f}" for k, v in c.get("fitted_falloff", {}).items()) or "-",
+                _fitted_cell(c, "-"),
             ]
             for c in cases
         ],

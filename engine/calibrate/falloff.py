@@ -35,8 +35,10 @@ more than its σ. Rendered with k_h = 3 against the preset's (20, 1)
 (mushroom, 10⁶, at the true position), one round fitted k_v = 24.89 (the
 vertical absorbing the wrong horizontal) and then k_h = 2.17; three rounds
 (22.64, 2.50), still short of (20, 3), in 101 s. Fit the vertical alone
-where the horizontal is not in doubt. A re-fit at a moved position (``around``: the job fits once at
-stage 2's estimate, localizes on that fit and fits again at the end) spans
+where the horizontal is not in doubt.
+
+A re-fit at a moved position (``around``: the job fits once at stage 2's
+estimate, localizes on that fit and fits again at the end) spans
 :data:`REFIT_POINTS` exponents over the earlier fit ± max(5 σ, 1).
 
 The first fit runs on stage 4's grids (52 × 126 wall pixels and 4 × 4
@@ -70,11 +72,9 @@ from periscope.engine.inverse.cross_validation import build_folds, cross_validat
 from periscope.engine.inverse.noise import estimate_noise_sigma
 from periscope.engine.inverse.normal import NormalSystem
 from periscope.engine.inverse.reconstruct import reconstruct_scene
+from periscope.engine.model.grids import FALLOFF_AXES
 from periscope.engine.model.setup import Setup
 from periscope.engine.model.transport import TransportModel
-
-#: The axes whose exponent can be fitted, in the order they are.
-FALLOFF_AXES = ("vertical", "horizontal")
 
 #: Exponents of the grid per axis (including 0 and k_max).
 GRID_POINTS = 7
@@ -141,10 +141,14 @@ class FalloffCalibration:
         return out
 
 
-def with_falloff(setup: Setup, axis: str, exponent: float) -> Setup:
-    """``setup`` with the ``axis`` fall-off exponent replaced by ``exponent``."""
+def _check_axis(axis: str) -> None:
     if axis not in FALLOFF_AXES:
         raise InputError(f"fall-off axis must be one of {', '.join(FALLOFF_AXES)}, got {axis!r}")
+
+
+def with_falloff(setup: Setup, axis: str, exponent: float) -> Setup:
+    """``setup`` with the ``axis`` fall-off exponent replaced by ``exponent``."""
+    _check_axis(axis)
     if axis == "vertical":
         emitter = dataclasses.replace(setup.emitter, falloff_vertical=float(exponent))
     else:
@@ -219,15 +223,19 @@ def fit_falloff_axis(
     lams: Sequence[float],
     *,
     earlier: FalloffFit | None = None,
+    sigma: NDArray | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> FalloffFit:
     """Fit one axis's exponent (module docstring); λ_c = ``lams[c]`` throughout.
 
-    ``earlier``, a fit of this axis at another position, centres the grid.
+    ``earlier``, a fit of this axis at another position, centres the grid;
+    ``sigma`` is the pixel noise per channel (estimated from the capture if
+    omitted).
     """
     report = progress or (lambda fraction: None)
     y = np.asarray(measurement, dtype=np.float64)
-    sigma = estimate_noise_sigma(y)
+    if sigma is None:
+        sigma = estimate_noise_sigma(y)
     nominal = float(getattr(setup.emitter, f"falloff_{axis}"))
     if earlier is not None:
         nominal = earlier.nominal
@@ -239,8 +247,7 @@ def fit_falloff_axis(
         )
         report((i + 1) / (len(grid) + 1))
     folds = np.array(per_fold)  # (points, J)
-    weights = np.ones(folds.shape[1]) / folds.shape[1]
-    totals = folds @ weights
+    totals = folds.mean(axis=1)
     exponents = list(grid)
     values = list(totals)
     best, vertex = _lowest_with_vertex(grid, totals)
@@ -250,7 +257,7 @@ def fit_falloff_axis(
             with_falloff(setup, axis, vertex), y, position, lams, sigma=sigma
         )
         exponents.append(vertex)
-        values.append(float(at_vertex @ weights))
+        values.append(float(at_vertex.mean()))
         if values[-1] < totals[best]:
             exponent = vertex
     report(1.0)
@@ -322,10 +329,7 @@ def calibrate_falloff(
         setup = with_falloff(setup, fit.axis, fit.exponent)
     chosen = tuple(setup.emitter.fit_falloff if axes is None else axes)
     for axis in chosen:
-        if axis not in FALLOFF_AXES:
-            raise InputError(
-                f"fall-off axis must be one of {', '.join(FALLOFF_AXES)}, got {axis!r}"
-            )
+        _check_axis(axis)
     report = progress or (lambda fraction: None)
     y = np.asarray(measurement, dtype=np.float64)
     if not chosen:
@@ -335,6 +339,7 @@ def calibrate_falloff(
         system = NormalSystem.build(a, setup.wall.shape)
         lam = reconstruct_scene(system, y, scene_shape=setup.scene.shape).lam
     lams = [float(v) for v in lam]
+    sigma = estimate_noise_sigma(y)
     current = setup
     ordered = [axis for axis in FALLOFF_AXES if axis in chosen]
     earlier = {f.axis: f for f in around.fits} if around is not None else {}
@@ -352,7 +357,14 @@ def calibrate_falloff(
 
             before = earlier.get(axis)
             fit = fit_falloff_axis(
-                current, y, position, axis, lams, earlier=before, progress=axis_progress
+                current,
+                y,
+                position,
+                axis,
+                lams,
+                earlier=before,
+                sigma=sigma,
+                progress=axis_progress,
             )
             step += 1
             moved |= before is None or abs(fit.exponent - before.exponent) > max(

@@ -181,10 +181,9 @@ def _localize(
         finished("valley", n_eval)
     calibration = None
     if setup.emitter.fit_falloff:
-        # the fall-off fitted at stage 2's estimate: a wrong exponent moves the
-        # position that stages 3 and 4 find as well as the image
-        # on stage 4's grids (half the full wall's time, the same exponent within
-        # 0.1 on the module's capture); the job fits again on its own at the end
+        # fitted at stage 2's estimate, since a wrong exponent moves the position
+        # that stages 3 and 4 find as well as the image; on stage 4's grids (half
+        # the full wall's time), as the job fits again on its own at the end
         grid = evidence_setup(setup, y.shape[:2], schedule.evidence or EvidenceConfig())
         calibration = calibrate_falloff(
             grid,

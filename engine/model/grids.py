@@ -105,6 +105,10 @@ class WallGrid:
         return _cell_centres(*self.z_range, self.shape[0])[::-1].copy()
 
 
+#: The axes of the emitter's fall-off, in the order its exponents are fitted.
+FALLOFF_AXES = ("vertical", "horizontal")
+
+
 @dataclass(frozen=True)
 class Emitter:
     """Angular fall-off μ of the scene plane's radiance.

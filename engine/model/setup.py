@@ -31,6 +31,7 @@ from periscope.engine.errors import InputError, SetupError
 from periscope.engine.model.geometry import MeshLimits, Occluder, OccluderPart, load_obj
 from periscope.engine.model.grids import (
     CFA_PATTERNS,
+    FALLOFF_AXES,
     Camera,
     Emitter,
     SceneGrid,
@@ -384,20 +385,20 @@ def _parse_setup(
     if not isinstance(compat, bool):
         raise em_r.fail("matlab_vertical_axis", f"expected true or false, got {compat!r}")
     fit = em_r.get("fit_falloff", [])
-    axes = ("vertical", "horizontal")
     if (
         not isinstance(fit, list)
-        or any(axis not in axes for axis in fit)
+        or any(axis not in FALLOFF_AXES for axis in fit)
         or len(set(fit)) != len(fit)
     ):
         raise em_r.fail(
-            "fit_falloff", f"expected a list of distinct axes among {', '.join(axes)}, got {fit!r}"
+            "fit_falloff",
+            f"expected a list of distinct axes among {', '.join(FALLOFF_AXES)}, got {fit!r}",
         )
     emitter = Emitter(
         falloff_vertical=em_r.number("falloff_vertical", 20.0),
         falloff_horizontal=em_r.number("falloff_horizontal", 1.0),
         matlab_vertical_axis=compat,
-        fit_falloff=tuple(axis for axis in axes if axis in fit),
+        fit_falloff=tuple(axis for axis in FALLOFF_AXES if axis in fit),
     )
     if emitter.falloff_vertical < 0 or emitter.falloff_horizontal < 0:
         raise em_r.fail("falloff_vertical", "fall-off exponents must be 0 or positive")
