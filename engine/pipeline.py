@@ -18,8 +18,8 @@ from numpy.typing import NDArray
 from periscope.engine.calibrate.falloff import calibrate_falloff
 from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError
+from periscope.engine.inverse.difference_scale import difference_scale, reconstruction_system
 from periscope.engine.inverse.ensemble import Mapper, reconstruct_ensemble
-from periscope.engine.inverse.normal import NormalSystem
 from periscope.engine.inverse.reconstruct import (
     Reconstruction,
     channel_lambdas,
@@ -49,6 +49,11 @@ class JobOptions:
         λ for every channel; automatic when None.
     schedule : SearchSchedule
         The localization search.
+    difference_scale : float or None
+        σ (wall rows) of the reconstruction's vertical difference; from the
+        setup's geometry when None
+        (:func:`~periscope.engine.inverse.difference_scale.difference_scale`),
+        0 for the plain difference of neighbouring rows.
     """
 
     localize: bool = True
@@ -56,6 +61,7 @@ class JobOptions:
     ensemble: bool = False
     lam: float | None = None
     schedule: SearchSchedule = field(default_factory=SearchSchedule)
+    difference_scale: float | None = None
 
 
 @dataclass(frozen=True)
@@ -219,6 +225,11 @@ def complete_job(
     a = TransportModel(work).matrix(position)
     timings["transport"] = time.perf_counter() - t1
     t2 = time.perf_counter()
+    scale = (
+        difference_scale(work, position)
+        if options.difference_scale is None
+        else float(options.difference_scale)
+    )
     if options.ensemble:
         rec = reconstruct_ensemble(
             work,
@@ -227,9 +238,10 @@ def complete_job(
             lam=options.lam,
             progress=lambda f: report("reconstruct", f),
             mapper=mapper,
+            scale=scale,
         )
     else:
-        system = NormalSystem.build(a, work.wall.shape)
+        system = reconstruction_system(a, work, position, scale=scale)
         rec = reconstruct_scene(
             system, measurement.data, scene_shape=work.scene.shape, lam=options.lam
         )
@@ -251,6 +263,7 @@ def complete_job(
         {
             **rec.diagnostics,
             "scene_margin": margin.to_dict(),
+            "difference_scale": scale,
             "calibration": None if calibration is None else calibration.to_dict(),
         },
     )

@@ -99,6 +99,7 @@ def result_summary(result: JobResult) -> dict[str, Any]:
             "ensemble": rec.diagnostics.get("ensemble"),
             "model_error": rec.diagnostics.get("model_error"),
             "scene_margin": rec.diagnostics.get("scene_margin"),
+            "difference_scale": rec.diagnostics.get("difference_scale"),
             "calibration": rec.diagnostics.get("calibration"),
         },
         "measurement": {

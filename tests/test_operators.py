@@ -46,6 +46,17 @@ def test_vertical_difference_dot_test(shape: tuple[int, int]) -> None:
         assert dottest(op, rng=np.random.default_rng(seed))
 
 
+@pytest.mark.parametrize("sigma", [0.4, 1.0, 2.5, 9.0])
+@pytest.mark.parametrize("shape", [(2, 3), (16, 20), (29, 36)])
+def test_smoothed_difference_dot_test(shape: tuple[int, int], sigma: float) -> None:
+    op = VerticalDifference(shape, sigma)
+    assert op.shape == ((shape[0] - 1) * shape[1], shape[0] * shape[1])
+    for seed in range(3):
+        assert dottest(op, rng=np.random.default_rng(seed))
+    y = np.random.default_rng(9).standard_normal((op.shape[0], 4))
+    np.testing.assert_allclose(op.rmatmat(y), np.stack([op.rmatvec(c) for c in y.T], axis=1))
+
+
 @pytest.mark.parametrize("shape", SHAPES)
 def test_gradient_dot_test(shape: tuple[int, int]) -> None:
     op = Gradient2D(shape)
@@ -163,12 +174,50 @@ def test_vertical_difference_definition() -> None:
     np.testing.assert_allclose(op.matvec(background.ravel()), 0.0, atol=1e-15)
 
 
+def test_smoothed_difference_definition() -> None:
+    """K = D_v G_σ: the difference of a Gaussian-smoothed column, continued by point reflection.
+
+    Checked against scipy's Gaussian filter on a column padded by hand
+    (y[−j] = 2y[0] − y[j]), which keeps constants and straight lines: K
+    cancels a column-constant background and turns a straight line in z
+    into a constant, as D_v does; white noise of variance 1 comes out with
+    the variance ``noise_gain``.
+    """
+    import scipy.ndimage
+
+    rng = np.random.default_rng(4)
+    rows, cols, sigma = 40, 3, 1.7
+    op = VerticalDifference((rows, cols), sigma)
+    img = rng.standard_normal((rows, cols))
+    half = int(np.ceil(4 * sigma))
+    top = 2 * img[:1] - img[half:0:-1]
+    bottom = 2 * img[-1:] - img[-2 : -half - 2 : -1]
+    padded = np.concatenate([top, img, bottom])
+    # scipy truncates at 4σ too; "constant" padding is never reached here
+    smooth = scipy.ndimage.gaussian_filter1d(padded, sigma, axis=0, mode="constant", truncate=4.0)
+    expected = np.diff(smooth[half : half + rows], axis=0)
+    np.testing.assert_allclose(op.matvec(img.ravel()), expected.ravel(), atol=1e-12)
+    background = np.tile(rng.uniform(1, 2, cols), (rows, 1))
+    np.testing.assert_allclose(op.matvec(background.ravel()), 0.0, atol=1e-12)
+    line = np.outer(np.arange(rows), rng.uniform(1, 2, cols)) + background
+    out = op.matvec(line.ravel()).reshape(rows - 1, cols)
+    np.testing.assert_allclose(out, np.tile(out[:1], (rows - 1, 1)), atol=1e-12)
+    noise = rng.standard_normal((rows, 4000))
+    column = VerticalDifference((rows, 1), sigma)
+    variance = column.apply_rows(noise).var(axis=1).mean()
+    assert variance == pytest.approx(column.noise_gain, rel=0.05)
+    assert column.noise_gain < 0.1 * VerticalDifference((rows, 1)).noise_gain
+    assert VerticalDifference((rows, 1)).noise_gain == 2.0
+    with pytest.raises(ValueError, match="smoothing"):
+        VerticalDifference((rows, cols), -1.0)
+
+
 def test_vertical_difference_apply_rows_matches_matvec(transport_matrix: np.ndarray) -> None:
     shape = small_setup().wall.shape
-    op = VerticalDifference(shape)
-    applied = op.apply_rows(transport_matrix)
-    for j in (0, 7, transport_matrix.shape[1] - 1):
-        np.testing.assert_allclose(applied[:, j], op.matvec(transport_matrix[:, j]))
+    for op in (VerticalDifference(shape), VerticalDifference(shape, 1.3)):
+        applied = op.apply_rows(transport_matrix)
+        for j in (0, 7, transport_matrix.shape[1] - 1):
+            np.testing.assert_allclose(applied[:, j], op.matvec(transport_matrix[:, j]))
 
 
 def test_gradient_definition_and_total_variation() -> None:

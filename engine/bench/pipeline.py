@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 from periscope.engine.bench.transport import peak_rss_bytes
 from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError
+from periscope.engine.inverse.difference_scale import reconstruction_system
 from periscope.engine.inverse.ensemble import image_shift, translate_image
 from periscope.engine.inverse.normal import NormalSystem
 from periscope.engine.inverse.reconstruct import reconstruct_scene
@@ -153,7 +154,7 @@ class TruePosition:
     def __init__(self, setup: Setup, position: Vec3) -> None:
         t0 = time.perf_counter()
         a = TransportModel(setup).matrix(position)
-        self.system = NormalSystem.build(a, setup.wall.shape)
+        self.system = reconstruction_system(a, setup, position)
         self.build_s = time.perf_counter() - t0
 
     def reconstruct(self, y: NDArray, truth: NDArray) -> tuple[float, float, list[float], float]:
@@ -204,7 +205,7 @@ def run_case(
         image=rec.image,
         lam_est=list(rec.lam),
         timings=dict(result.timings),
-        system_est=NormalSystem.build(a, setup.wall.shape),
+        system_est=reconstruction_system(a, setup, result.position),
         fitted_falloff=fitted_falloff(rec.diagnostics.get("calibration")),
     )
 

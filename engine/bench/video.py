@@ -31,7 +31,7 @@ import scipy.ndimage
 from numpy.typing import NDArray
 from periscope.engine.bench.transport import peak_rss_bytes
 from periscope.engine.errors import InputError
-from periscope.engine.inverse.normal import NormalSystem
+from periscope.engine.inverse.difference_scale import reconstruction_system
 from periscope.engine.inverse.reconstruct import reconstruct_scene
 from periscope.engine.inverse.video import reconstruct_frames
 from periscope.engine.model.opencl import get_state
@@ -174,7 +174,7 @@ def bench_video(
 
     report("cached", 0.0)
     t0 = time.perf_counter()
-    system = NormalSystem.build(TransportModel(setup).matrix(position), setup.wall.shape)
+    system = reconstruction_system(TransportModel(setup).matrix(position), setup, position)
     setup_s = time.perf_counter() - t0
     video = reconstruct_frames(
         system,
@@ -198,7 +198,7 @@ def bench_video(
         t0 = time.perf_counter()
         a = TransportModel(setup).matrix(position)
         rec = reconstruct_scene(
-            NormalSystem.build(a, setup.wall.shape), ys[k], scene_shape=setup.scene.shape
+            reconstruction_system(a, setup, position), ys[k], scene_shape=setup.scene.shape
         )
         seconds.append(time.perf_counter() - t0)
         bench.psnr_baseline_db.append(psnr(rec.image, truths[k]))

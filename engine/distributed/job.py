@@ -107,7 +107,9 @@ def complete_task(
     from periscope.engine.pipeline import complete_job
 
     report = _reporter(tag)
-    mapper = _member_mapper(setup, measurement, located.position, report)
+    mapper = _member_mapper(
+        setup, measurement, located.position, report, scale=options.difference_scale
+    )
     return complete_job(setup, measurement, located, options, progress=report, mapper=mapper)
 
 
@@ -117,6 +119,7 @@ def member_task(
     position: tuple[float, float, float],
     shift: tuple[int, int],
     lam: list[float],
+    scale: float | None = None,
 ) -> NDArray:
     """Task: one member of the ensemble.
 
@@ -124,7 +127,7 @@ def member_task(
     """
     from periscope.engine.inverse.ensemble import ensemble_member
 
-    return ensemble_member(setup, measurement.data, position, shift, lam)
+    return ensemble_member(setup, measurement.data, position, shift, lam, scale=scale)
 
 
 def _member_mapper(
@@ -132,6 +135,8 @@ def _member_mapper(
     measurement: Measurement,
     position: tuple[float, float, float],
     report: ProgressFn | None,
+    *,
+    scale: float | None = None,
 ) -> Mapper:
     """Run the ensemble's members as tasks from inside a task."""
 
@@ -141,7 +146,9 @@ def _member_mapper(
         with worker_client() as client:
             setup_f, measurement_f = client.scatter([setup, measurement], hash=False)
             futures = [
-                client.submit(member_task, setup_f, measurement_f, position, s, lam, pure=False)
+                client.submit(
+                    member_task, setup_f, measurement_f, position, s, lam, scale, pure=False
+                )
                 for s in shifts
             ]
             done = 0

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import InputError
+from periscope.engine.inverse.difference_scale import reconstruction_system
 from periscope.engine.inverse.normal import NormalSystem
 from periscope.engine.inverse.video import FrameReconstructor, FrameTiming, VideoResult
 from periscope.engine.model.setup import Setup
@@ -126,7 +127,7 @@ def video_batch_task(
 
     def build() -> NormalSystem:
         t0 = time.perf_counter()
-        system = NormalSystem.build(TransportModel(setup).matrix(position), setup.wall.shape)
+        system = reconstruction_system(TransportModel(setup).matrix(position), setup, position)
         built.append(time.perf_counter() - t0)
         return system
 

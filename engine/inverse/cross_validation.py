@@ -50,6 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from periscope.engine.inverse.noise import estimate_noise_sigma
 from periscope.engine.inverse.normal import (
     ChannelData,
     NormalSystem,
@@ -130,7 +131,7 @@ def build_folds(
     nch = y.shape[2]
     a = system.transport
     if system.difference:
-        c = VerticalDifference(system.wall_shape).apply_rows(a)
+        c = VerticalDifference(system.wall_shape, system.smoothing).apply_rows(a)
         grid = (rows - 1, cols)
     else:
         c = np.array(a, copy=True)
@@ -138,7 +139,12 @@ def build_folds(
     q = BackgroundProjector(grid).basis
     w = q.T.astype(c.dtype, copy=False) @ c
     c -= q.astype(c.dtype, copy=False) @ w  # B = P C
-    d = background_model(y.reshape(-1, nch), system.wall_shape, difference=system.difference)
+    d = background_model(
+        y.reshape(-1, nch),
+        system.wall_shape,
+        difference=system.difference,
+        smoothing=system.smoothing,
+    )
     column = np.tile(fold_of_column(cols, folds=folds, bands=bands), grid[0])
     scales = np.array([dc.scale for dc in data])
     norm = system.sigma1 * scales  # d is normalized by σ₁ s_c, B by σ₁
@@ -216,7 +222,8 @@ class ModelError:
     capture with noise alone (:func:`noise_replica`: the fit plus pixel
     noise of σ̂, so that e*_k holds the noise and the prediction's own
     variance), and v_n = 2σ̂² the noise's variance per differenced
-    measurement (σ̂² without the difference):
+    measurement (σ̂² without the difference, σ̂² Σ_j K_rj² averaged over the
+    rows r of a difference K taken at a scale):
 
     .. math::
 
@@ -290,7 +297,11 @@ def estimate_model_error(
     over √n, n the wall pixels less a border) is added in quadrature to the
     folds' spread.
     """
-    per = 2.0 if system.difference else 1.0
+    per = (
+        VerticalDifference(system.wall_shape, system.smoothing).noise_gain
+        if system.difference
+        else 1.0
+    )
     counts = np.array([f.count for f in folds], dtype=np.float64)
     rows, cols = system.wall_shape
     relative = NOISE_VARIANCE_ERROR / np.sqrt(max((rows - 2) * (cols - 2), 1))
@@ -373,3 +384,94 @@ def ascend_cross_validation(
         near_band = [i for i in range(current - band, current + band + 1) if i in errors[c]]
         picks.append(min(near_band, key=errors[c].__getitem__))
     return picks, errors
+
+
+def select_lambda_by_cross_validation(
+    system: NormalSystem,
+    y: NDArray,
+    data: Sequence[ChannelData],
+    shape: tuple[int, int],
+    *,
+    grid: Sequence[float],
+    extension: Sequence[float] = (),
+    nonneg: bool = True,
+) -> tuple[list[float], NDArray, dict]:
+    """λ per channel where the blocked cross-validation's held-out error is least.
+
+    The rule of a difference taken at a scale (``system.smoothing`` > 0):
+    CV(λ) of :mod:`~periscope.engine.inverse.cross_validation` on every λ of
+    ``grid``, all channels and λ in one batch per fold, from a uniform
+    image; where a channel's least CV lies on the smallest λ evaluated, the
+    two next smaller λ of ``extension`` (the reconstruction's whole grid),
+    until it does not or ``extension`` ends. The risk does not carry over:
+    the smoothed difference leaves correlated noise, and its estimate ran
+    to the grid's smallest λ.
+
+    Returns
+    -------
+    lams : list of float, one per channel
+    x0 : ndarray (N, C), the uniform images the folds started from
+    info : dict
+        ``lambda`` (the grid), ``error`` (CV per channel at each λ,
+        normalized units) and ``errors_at_picks`` (K, C).
+    """
+    grid_arr = np.asarray(sorted(grid), dtype=np.float64)
+    every = np.sort(np.asarray(extension, dtype=np.float64))
+    folds = build_folds(system, y, data)
+    x0 = np.stack([np.full(system.n, system.uniform_level(d)) for d in data], axis=1)
+    evaluated: dict[float, NDArray] = {}  # λ → (K, C)
+
+    def evaluate(lams: Sequence[float]) -> None:
+        todo = [float(v) for v in lams if float(v) not in evaluated]
+        if todo:
+            errors = cross_validation_errors(system, folds, data, shape, todo, x0=x0, nonneg=nonneg)
+            for i, lam in enumerate(todo):
+                evaluated[lam] = errors[:, i, :]
+
+    evaluate(grid_arr)
+    while True:
+        lams = np.array(sorted(evaluated))
+        total = np.stack([evaluated[v].sum(axis=0) for v in lams])  # (λ, C)
+        picks = [int(i) for i in np.argmin(total, axis=0)]
+        # a pick on the lowest λ evaluated: extend two steps down the grid
+        below = every[every < lams[0] * 0.999][-2:]
+        if min(picks) > 0 or below.size == 0:
+            break
+        evaluate(below)
+    info = {
+        "lambda": [float(v) for v in lams],
+        "error": [[float(v) for v in total[:, c]] for c in range(len(data))],
+        "errors_at_picks": np.stack(
+            [evaluated[float(lams[i])][:, c] for c, i in enumerate(picks)], axis=1
+        ),
+    }
+    return [float(lams[i]) for i in picks], x0, info
+
+
+def heldout_model_error(
+    system: NormalSystem,
+    y: NDArray,
+    data: Sequence[ChannelData],
+    shape: tuple[int, int],
+    lams: Sequence[float],
+    images: NDArray,
+    errors: NDArray,
+    *,
+    nonneg: bool = True,
+) -> dict:
+    """:class:`~periscope.engine.inverse.cross_validation.ModelError` at each channel's λ.
+
+    ``errors`` (K, C) are the capture's held-out errors at ``lams``;
+    ``images`` (N, C) the normalized solutions, from which the noise-only
+    replica is made.
+    """
+    sigma = estimate_noise_sigma(y)
+    replica = noise_replica(system, images, data, sigma)
+    replica_data = [system.channel_at_scale(replica[:, :, c], d.scale) for c, d in enumerate(data)]
+    folds = build_folds(system, replica, replica_data)
+    nch = len(data)
+    per_lam = cross_validation_errors(
+        system, folds, replica_data, shape, list(lams), x0=images, nonneg=nonneg
+    )
+    at_picks = np.stack([per_lam[:, c, c] for c in range(nch)], axis=1)
+    return estimate_model_error(errors, at_picks, folds, data, system, sigma).to_dict()

@@ -25,7 +25,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import scipy.ndimage
 from numpy.typing import NDArray
-from periscope.engine.inverse.normal import NormalSystem
+from periscope.engine.inverse.difference_scale import reconstruction_system
 from periscope.engine.inverse.reconstruct import Reconstruction, reconstruct_scene
 from periscope.engine.model.setup import Setup
 from periscope.engine.model.transport import TransportModel
@@ -114,14 +114,18 @@ def ensemble_member(
     *,
     difference: bool = True,
     model: TransportModel | None = None,
+    scale: float | None = None,
 ) -> NDArray:
     """One member: the reconstruction at the position shifting the image by ``shift``
-    (h, v), registered back; λ the centre's (``model``: the setup's, if made already)."""
+    (h, v), registered back; λ the centre's (``model``: the setup's, if made already),
+    the difference at the centre's ``scale`` (σ in wall rows; the setup's rule when None)."""
     h, v = shift
     y = np.asarray(measurement, dtype=np.float64)
     model = model or TransportModel(setup)
-    a = model.matrix(shifted_position(setup, position, h, v))
-    system = NormalSystem.build(a, setup.wall.shape, difference=difference)
+    moved = shifted_position(setup, position, h, v)
+    system = reconstruction_system(
+        model.matrix(moved), setup, position, difference=difference, scale=scale
+    )
     rec = reconstruct_scene(system, y, scene_shape=setup.scene.shape, lam=lam)
     return shift_image(rec.image, v, h)
 
@@ -137,6 +141,7 @@ def reconstruct_ensemble(
     difference: bool = True,
     progress: Callable[[float], None] | None = None,
     mapper: Mapper | None = None,
+    scale: float | None = None,
 ) -> Reconstruction:
     """Equation 8: the trimmed mean of reconstructions at shifted positions.
 
@@ -144,13 +149,16 @@ def reconstruct_ensemble(
     reused for every member, so that members differ only by position. The
     members other than the centre are independent: ``mapper`` (for example
     one that runs them as tasks on a cluster, with ``difference`` True)
-    computes them, else they run here one after another.
+    computes them, else they run here one after another. Every member's
+    difference is taken at ``scale`` (σ in wall rows; the setup's rule at
+    the centre when None).
     """
     y = np.asarray(measurement, dtype=np.float64)
     model = TransportModel(setup)
-    centre = reconstruct_scene(
-        model.matrix(position), y, scene_shape=setup.scene.shape, lam=lam, difference=difference
+    system = reconstruction_system(
+        model.matrix(position), setup, position, difference=difference, scale=scale
     )
+    centre = reconstruct_scene(system, y, scene_shape=setup.scene.shape, lam=lam)
     grid = [(h, v) for v in shifts for h in shifts]
     others = [s for s in grid if s != (0, 0)]
     total = len(grid)
@@ -161,7 +169,14 @@ def reconstruct_ensemble(
         images = {}
         for i, shift in enumerate(others):
             images[shift] = ensemble_member(
-                setup, y, position, shift, centre.lam, difference=difference, model=model
+                setup,
+                y,
+                position,
+                shift,
+                centre.lam,
+                difference=difference,
+                model=model,
+                scale=scale,
             )
             if progress is not None:
                 progress((i + 1) / total)

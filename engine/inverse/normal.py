@@ -18,22 +18,31 @@ from numpy.typing import DTypeLike, NDArray
 from periscope.engine.inverse.operators import BackgroundProjector, VerticalDifference
 
 
-def background_model(a: NDArray, wall_shape: tuple[int, int], *, difference: bool) -> NDArray:
+def background_model(
+    a: NDArray, wall_shape: tuple[int, int], *, difference: bool, smoothing: float = 0.0
+) -> NDArray:
     """P D_v applied to the columns of ``a`` (M, k): what the solver fits.
 
-    With ``difference`` the vertical difference of equation 7 followed by
-    the projector removing the plane it leaves of a smooth room light;
-    without, only the projector removing a plane.
+    With ``difference`` the vertical difference of equation 7 (taken at the
+    scale ``smoothing``, σ in wall rows: :class:`VerticalDifference`)
+    followed by the projector removing the plane it leaves of a smooth room
+    light; without, only the projector removing a plane.
     """
     rows, cols = wall_shape
     if difference:
-        a = VerticalDifference(wall_shape).apply_rows(a)  # a new array: P may overwrite it
+        # a new array: P may overwrite it
+        a = VerticalDifference(wall_shape, smoothing).apply_rows(a)
         return BackgroundProjector((rows - 1, cols)).apply_rows(a, overwrite=True)
     return BackgroundProjector((rows, cols)).apply_rows(a)
 
 
 def back_project(
-    d: NDArray, wall_shape: tuple[int, int], *, difference: bool, dtype: DTypeLike = np.float32
+    d: NDArray,
+    wall_shape: tuple[int, int],
+    *,
+    difference: bool,
+    dtype: DTypeLike = np.float32,
+    smoothing: float = 0.0,
 ) -> NDArray:
     """D_vᵀ d (or d without ``difference``), (M, k) or (M,), for d = P d already projected.
 
@@ -44,12 +53,14 @@ def back_project(
     """
     d = np.asarray(d, dtype=np.float64)
     if difference:
-        op = VerticalDifference(wall_shape)
+        op = VerticalDifference(wall_shape, smoothing)
         d = op.rmatvec(d) if d.ndim == 1 else op.rmatmat(d)
     return np.asarray(d, dtype=dtype)
 
 
-def background_gram(a: NDArray, wall_shape: tuple[int, int], *, difference: bool) -> NDArray:
+def background_gram(
+    a: NDArray, wall_shape: tuple[int, int], *, difference: bool, smoothing: float = 0.0
+) -> NDArray:
     """BᵀB for B = P D_v A (as :func:`background_model`), without forming B.
 
     P = I − QQᵀ is an orthogonal projector, so with C = D_v A
@@ -76,7 +87,7 @@ def background_gram(a: NDArray, wall_shape: tuple[int, int], *, difference: bool
         # A's columns lie largely in the plane P removes (they are all
         # positive): CᵀC − WᵀW would cancel ten-fold, so form P A instead
         return gram_matrix(background_model(a, wall_shape, difference=False))
-    c = VerticalDifference(wall_shape).apply_rows(a)
+    c = VerticalDifference(wall_shape, smoothing).apply_rows(a)
     q = BackgroundProjector((int(wall_shape[0]) - 1, int(wall_shape[1]))).basis
     # coefficients in C's precision (a float64 copy of C would cost more
     # than the product), the correction itself in float64
@@ -90,7 +101,9 @@ def background_gram(a: NDArray, wall_shape: tuple[int, int], *, difference: bool
 class NormalSystem:
     """The normalized normal equations of Â, shared by the colour channels.
 
-    ``gram`` = BᵀB with B = D_vÂ/σ₁ (or Â/σ₁ without differencing); its
+    ``gram`` = BᵀB with B = P D_vÂ/σ₁ (or PÂ/σ₁ without differencing), D_v
+    taken at the scale ``smoothing`` (σ in wall rows,
+    :class:`~periscope.engine.inverse.operators.VerticalDifference`); its
     eigendecomposition gives the exact least-squares residual.
     """
 
@@ -102,6 +115,7 @@ class NormalSystem:
     eigvals: NDArray[np.float64]
     eigvecs: NDArray[np.float64]
     mean_column_sum: float
+    smoothing: float = 0.0
 
     @classmethod
     def build(
@@ -112,6 +126,7 @@ class NormalSystem:
         difference: bool = True,
         spectrum: bool = True,
         top: NDArray | None = None,
+        smoothing: float = 0.0,
     ) -> NormalSystem:
         """Form BᵀB from Â (M, N) measured on ``wall_shape``.
 
@@ -129,7 +144,7 @@ class NormalSystem:
         a = np.asarray(a)
         if a.dtype != np.float32:
             a = a.astype(np.float64)
-        gram = background_gram(a, wall_shape, difference=difference)
+        gram = background_gram(a, wall_shape, difference=difference, smoothing=smoothing)
         if spectrum:
             w, v = np.linalg.eigh(gram)
         else:
@@ -145,6 +160,7 @@ class NormalSystem:
             w / sigma1**2,
             v,
             float(a.sum(axis=1, dtype=np.float64).mean()),
+            float(smoothing) if difference else 0.0,
         )
 
     @cached_property
@@ -185,11 +201,17 @@ class NormalSystem:
         channel's own: h(y + n) = h(y) + h(n).
         """
         yv = np.asarray(y, dtype=np.float64).ravel()
-        d = background_model(yv[:, None], self.wall_shape, difference=self.difference)[:, 0]
+        d = background_model(
+            yv[:, None], self.wall_shape, difference=self.difference, smoothing=self.smoothing
+        )[:, 0]
         norm = self.sigma1 * scale
         # Bᵀd = Âᵀ D_vᵀ P d and P d = d, so B itself is not needed here
         back = back_project(
-            d, self.wall_shape, difference=self.difference, dtype=self.transport.dtype
+            d,
+            self.wall_shape,
+            difference=self.difference,
+            dtype=self.transport.dtype,
+            smoothing=self.smoothing,
         )
         rhs = (self.transport.T @ back).astype(np.float64)
         return ChannelData(rhs / (self.sigma1 * norm), float(d @ d) / norm**2, scale)

@@ -8,7 +8,8 @@ each of them.
 * :class:`MatrixOperator` — the light-transport matrix A (M × N), dense.
 * :class:`VerticalDifference` — D_v, the paper's background cancellation
   (equation 7): (D_v y)[r, c] = y[r + 1, c] − y[r, c] on the measurement
-  image, shape ((rows − 1)·cols) × (rows·cols).
+  image, shape ((rows − 1)·cols) × (rows·cols); optionally taken at a scale,
+  D_v G_σ, G_σ a Gaussian of σ wall rows down each column.
 * :class:`BackgroundProjector` — P = I − QQᵀ, removing a smooth background
   that survives the vertical difference (a room light sloping in z).
 * :class:`Gradient2D` — forward differences of a scene image with Neumann
@@ -41,34 +42,95 @@ class MatrixOperator(LinearOperator):
 class VerticalDifference(LinearOperator):
     """Differences of vertically neighbouring measurement rows (equation 7).
 
+    (D_v y)[r, c] = y[r + 1, c] − y[r, c]; with ``smoothing`` σ > 0 the
+    difference is taken at that scale, K = D_v G_σ, G_σ the Gaussian of
+    standard deviation σ (wall rows) down each column, truncated at 4σ and
+    normalized, the column continued past its ends by point reflection
+    (y[−j] = 2y[0] − y[j]), so that G_σ keeps constants and straight lines.
+    K still cancels any background constant along a column (K 1 = 0) and
+    leaves of a straight line in z a constant, as D_v does. A derivative of
+    Gaussian rather than of neighbours: D_v weights vertical frequency f
+    (cycles per row) by 4 sin²(πf), most where a capture holds the least
+    signal; K weights it by 4 sin²(πf) exp(−4π²σ²f²).
+
     Parameters
     ----------
     shape : (rows, cols)
         Measurement image shape; vectors are row-major images.
+    smoothing : float
+        σ in wall rows (0: the plain difference).
     """
 
-    def __init__(self, shape: tuple[int, int]) -> None:
+    def __init__(self, shape: tuple[int, int], smoothing: float = 0.0) -> None:
         self.image_shape = (int(shape[0]), int(shape[1]))
+        self.smoothing = float(smoothing)
+        if not np.isfinite(self.smoothing) or self.smoothing < 0:
+            raise ValueError(f"smoothing must be a finite σ ≥ 0 in rows, got {smoothing!r}")
         rows, cols = self.image_shape
+        self.kernel = None if self.smoothing == 0 else smoothed_difference(rows, self.smoothing)
         super().__init__(dtype=np.float64, shape=((rows - 1) * cols, rows * cols))
 
+    @property
+    def noise_gain(self) -> float:
+        """Mean over the output rows of Σ_j K_rj²: white pixel noise σ² becomes σ² times this."""
+        if self.kernel is None:
+            return 2.0
+        return float(np.mean(np.sum(self.kernel**2, axis=1)))
+
     def _matvec(self, x: NDArray) -> NDArray:
-        img = x.reshape(self.image_shape)
-        return (img[1:] - img[:-1]).ravel()
+        return self.apply_rows(np.asarray(x)[:, None])[:, 0]
 
     def _rmatvec(self, y: NDArray) -> NDArray:
         rows, cols = self.image_shape
-        d = y.reshape(rows - 1, cols)
+        d = np.asarray(y).reshape(rows - 1, cols)
+        if self.kernel is not None:
+            return (self.kernel.T @ d).ravel()
         out = np.zeros((rows, cols), dtype=np.result_type(y, np.float64))
         out[1:] += d
         out[:-1] -= d
         return out.ravel()
 
-    def apply_rows(self, a: NDArray) -> NDArray:
-        """D_v applied to every column of a matrix with M rows: (M', k)."""
+    def _rmatmat(self, y: NDArray) -> NDArray:
         rows, cols = self.image_shape
-        img = a.reshape(rows, cols, -1)
-        return (img[1:] - img[:-1]).reshape((rows - 1) * cols, -1)
+        d = np.asarray(y).reshape(rows - 1, -1)
+        if self.kernel is not None:
+            return (self.kernel.T @ d).reshape(rows * cols, -1)
+        out = np.zeros((rows, d.shape[1]), dtype=np.result_type(y, np.float64))
+        out[1:] += d
+        out[:-1] -= d
+        return out.reshape(rows * cols, -1)
+
+    def apply_rows(self, a: NDArray) -> NDArray:
+        """The operator applied to every column of a matrix with M rows: (M', k)."""
+        rows, cols = self.image_shape
+        img = np.asarray(a).reshape(rows, -1)
+        if self.kernel is None:
+            return (img[1:] - img[:-1]).reshape((rows - 1) * cols, -1)
+        k = self.kernel.astype(np.result_type(img.dtype, np.float32), copy=False)
+        return (k @ img).reshape((rows - 1) * cols, -1)
+
+
+@functools.lru_cache(maxsize=32)
+def smoothed_difference(rows: int, sigma: float) -> NDArray[np.float64]:
+    """K = D_v G_σ as a ((rows − 1) × rows) matrix (:class:`VerticalDifference`), computed once."""
+    half = max(int(np.ceil(4.0 * sigma)), 1)
+    taps = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
+    taps /= taps.sum()
+    g = np.zeros((rows, rows))
+    for r in range(rows):
+        for t, w in zip(range(r - half, r + half + 1), taps, strict=True):
+            # past an end, y[-j] = 2 y[0] - y[j] (and likewise at the bottom)
+            if t < 0:
+                g[r, 0] += 2.0 * w
+                g[r, min(-t, rows - 1)] -= w
+            elif t >= rows:
+                g[r, rows - 1] += 2.0 * w
+                g[r, max(2 * (rows - 1) - t, 0)] -= w
+            else:
+                g[r, t] += w
+    k = g[1:] - g[:-1]
+    k.setflags(write=False)  # shared by every operator of this shape and σ
+    return k
 
 
 class BackgroundProjector(LinearOperator):

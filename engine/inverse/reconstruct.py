@@ -8,10 +8,13 @@ Per colour channel c, with B = P D_v Â / σ₁ and d = P D_v y_c / (σ₁ s_c),
     \\qquad \\hat f_c = s_c \\hat g_c
 
 where D_v is the vertical difference (equation 7; background cancellation,
-optional), P the projector removing the plane that D_v leaves of a smooth
-room light sloping in z (:class:`~periscope.engine.inverse.operators.BackgroundProjector`),
-σ₁ the largest singular value of P D_vÂ and s_c the brightness of a
-uniform scene giving the channel's mean wall irradiance, so that λ is
+optional), taken at the scale of one scene patch's shadow on the wall
+(``NormalSystem.smoothing``, σ rows of a Gaussian down each column:
+:mod:`~periscope.engine.inverse.difference_scale`), P the projector
+removing the plane that D_v leaves of a smooth room light sloping in z
+(:class:`~periscope.engine.inverse.operators.BackgroundProjector`), σ₁ the
+largest singular value of P D_vÂ and s_c the brightness of a uniform scene
+giving the channel's mean wall irradiance, so that λ is
 dimensionless and comparable across channels and exposures.
 
 λ rule (``choose_lambda``): the λ whose image has the least estimated
@@ -55,6 +58,13 @@ image 0.635); cross-validation picks 3·10⁻² (0.792; the best λ of a sweep
 0.80). On the simulations the held-out misfit is the noise on most
 channels, and where the scene's detail is finer than the patches (letters
 at 1e6, red: held-out χ²/ν 1.29) the ascent kept the risk's λ.
+
+λ of a difference taken at a scale (``system.smoothing`` > 0, the job's
+default): the held-out error's minimum over a grid
+(:func:`~periscope.engine.inverse.cross_validation.select_lambda_by_cross_validation`),
+since the smoothed difference leaves correlated noise, which the risk's
+estimate mistakes (it ran to the grid's smallest λ: ``docs/decisions.md``);
+the model error is then measured at that λ against a noise-only replica.
 
 The discrepancy principle (``discrepancy_lambda``), the start: a
 discrepancy principle with the noise measured
@@ -101,7 +111,9 @@ from periscope.engine.inverse.cross_validation import (
     build_folds,
     cross_validation_errors,
     estimate_model_error,
+    heldout_model_error,
     noise_replica,
+    select_lambda_by_cross_validation,
 )
 from periscope.engine.inverse.noise import estimate_noise_sigma
 from periscope.engine.inverse.normal import ChannelData, NormalSystem
@@ -110,6 +122,9 @@ from periscope.engine.inverse.tv import solve_tv_normal
 
 #: λ values of the automatic sweep (dimensionless, see module docstring).
 LAMBDA_GRID = np.logspace(-6, -0.5, 23)
+
+#: The λ the cross-validation of a smoothed difference evaluates (10⁻⁴ to 10^−0.5).
+CROSS_VALIDATION_GRID = LAMBDA_GRID[LAMBDA_GRID >= 0.99e-4]
 
 #: The automatic λ's criteria (``lambda_rule``), see the module docstring.
 LAMBDA_RULES = ("cross_validation", "risk")
@@ -427,7 +442,23 @@ def reconstruct_scene(
         system = NormalSystem.build(a, wall_shape, difference=difference)
     data = [system.channel(y[:, :, c]) for c in range(3)]
     infos: list[dict] = [{}, {}, {}]
-    if lam is None:
+    if lam is None and system.smoothing > 0:
+        lams, x0, cv_info = select_lambda_by_cross_validation(
+            system,
+            y,
+            data,
+            scene_shape,
+            grid=CROSS_VALIDATION_GRID,
+            extension=LAMBDA_GRID,
+            nonneg=nonneg,
+        )
+        for c, info in enumerate(infos):
+            info["cross_validation"] = {
+                "lambda": cv_info["lambda"],
+                "error": cv_info["error"][c],
+                "pick": lams[c],
+            }
+    elif lam is None:
         probes = noise_probes(system, y, data, count=RISK_PROBES)
         lams, g0, infos = choose_lambda(system, data, scene_shape, probes, nonneg=nonneg)
         x0 = g0.reshape(-1, 3)
@@ -478,7 +509,18 @@ def reconstruct_scene(
     if channel_gains is not None:
         image *= np.asarray(channel_gains, dtype=np.float64)[None, None, :]
     diag = {"channels": channels, "iterations": result.iterations, "converged": result.converged}
-    if lam is None and lambda_rule == "cross_validation":
+    if lam is None and system.smoothing > 0:
+        diag["model_error"] = heldout_model_error(
+            system,
+            y,
+            data,
+            scene_shape,
+            lams,
+            result.images.reshape(system.n, -1),
+            cv_info["errors_at_picks"],
+            nonneg=nonneg,
+        )
+    elif lam is None and lambda_rule == "cross_validation":
         diag["model_error"] = cv_info["model_error"]
     return Reconstruction(np.maximum(image, 0.0), lams, diag)
 

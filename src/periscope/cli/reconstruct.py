@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from periscope.cli._common import (
@@ -48,6 +49,15 @@ def _common(p: argparse.ArgumentParser) -> None:
         metavar="L",
         help="TV weight (dimensionless); chosen automatically when omitted",
     )
+    p.add_argument(
+        "--difference-scale",
+        dest="difference_scale",
+        type=float,
+        default=None,
+        metavar="ROWS",
+        help="sigma, in wall rows, of the vertical difference's Gaussian (0: the paper's "
+        "difference of neighbouring rows); from the setup's geometry when omitted",
+    )
     add_scheduler_argument(p)
     add_device_argument(p)
 
@@ -84,6 +94,9 @@ def _execute(args: argparse.Namespace, *, localize: bool) -> int:
     measurement = load_capture_from_args(args, setup)
     if args.lam is not None and not args.lam >= 0:
         raise InputError("--lambda must be a non-negative number")
+    scale = args.difference_scale
+    if scale is not None and not (math.isfinite(scale) and scale >= 0):
+        raise InputError("--difference-scale must be a non-negative number of wall rows")
     occluder = None
     if not localize:
         if getattr(args, "occluder", None):
@@ -99,6 +112,7 @@ def _execute(args: argparse.Namespace, *, localize: bool) -> int:
         ensemble=args.ensemble,
         lam=args.lam,
         schedule=schedule,
+        difference_scale=scale,
     )
     if args.scheduler:
         from periscope.engine.distributed.job import run_on_cluster

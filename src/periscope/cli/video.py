@@ -159,12 +159,12 @@ def _here(
 ) -> VideoResult:
     """The frames in this process (in batches with --batch-frames)."""
     from periscope.engine.distributed.video import reconstruct_in_batches
-    from periscope.engine.inverse.normal import NormalSystem
+    from periscope.engine.inverse.difference_scale import reconstruction_system
     from periscope.engine.inverse.video import reconstruct_frames
     from periscope.engine.model.transport import TransportModel
 
     t0 = time.perf_counter()
-    system = NormalSystem.build(TransportModel(setup).matrix(position), setup.wall.shape)
+    system = reconstruction_system(TransportModel(setup).matrix(position), setup, position)
     setup_s = time.perf_counter() - t0
     progress = lambda done: bar.update(done - bar.n)  # noqa: E731
     if args.batch_frames is None:
