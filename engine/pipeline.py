@@ -26,7 +26,7 @@ from periscope.engine.inverse.reconstruct import (
     reconstruct_scene,
 )
 from periscope.engine.localize import OccluderEstimate, SearchSchedule, localize_occluder
-from periscope.engine.localize.margin import crop_to_window, modelled_setup
+from periscope.engine.localize.margin import choose_margin, crop_to_window, modelled_setup
 from periscope.engine.model.setup import Setup, check_occluder_position
 from periscope.engine.model.transport import TransportModel
 
@@ -221,16 +221,31 @@ def complete_job(
         )
         work = calibration.setup
         timings["calibrate"] = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    a = TransportModel(work).matrix(position)
-    timings["transport"] = time.perf_counter() - t1
-    t2 = time.perf_counter()
     scale = (
         difference_scale(work, position)
         if options.difference_scale is None
         else float(options.difference_scale)
     )
-    if options.ensemble:
+    margin_choice = chosen = None
+    if setup.scene.fit_margin:
+        t1 = time.perf_counter()
+        margin_choice, chosen = choose_margin(
+            setup,
+            measurement.data,
+            position,
+            emitter=work.emitter,
+            scale=scale,
+            progress=lambda f: report("reconstruct", 0.9 * f),
+        )
+        work, margin = chosen.setup, chosen.margin
+        timings["margin"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    a = TransportModel(work).matrix(position) if chosen is None else chosen.transport
+    timings["transport"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    if chosen is not None and not options.ensemble and options.lam is None:
+        rec = chosen.reconstruction
+    elif options.ensemble:
         rec = reconstruct_ensemble(
             work,
             measurement.data,
@@ -263,6 +278,7 @@ def complete_job(
         {
             **rec.diagnostics,
             "scene_margin": margin.to_dict(),
+            "margin_choice": None if margin_choice is None else margin_choice.to_dict(),
             "difference_scale": scale,
             "calibration": None if calibration is None else calibration.to_dict(),
         },

@@ -100,6 +100,7 @@ def result_summary(result: JobResult) -> dict[str, Any]:
             "model_error": rec.diagnostics.get("model_error"),
             "scene_margin": rec.diagnostics.get("scene_margin"),
             "difference_scale": rec.diagnostics.get("difference_scale"),
+            "margin_choice": rec.diagnostics.get("margin_choice"),
             "calibration": rec.diagnostics.get("calibration"),
         },
         "measurement": {

@@ -18,6 +18,8 @@ from periscope.engine.bench.real import compare_with_truth
 from periscope.engine.capture.measurement import Measurement
 from periscope.engine.errors import InputError
 from periscope.engine.localize.margin import (
+    MARGIN_CANDIDATES,
+    MARGIN_GAIN,
     SceneMargin,
     crop_to_window,
     margin_patches,
@@ -94,3 +96,39 @@ def test_reconstruction_with_the_margin_sees_the_window_better_where_light_comes
         assert corr["margin"] > corr["window"] + 0.05
     else:
         assert corr["window"] - 0.1 < corr["margin"] < corr["window"]
+
+
+def test_setup_file_reads_fit_margin_and_rejects_a_bad_one():
+    text = SMALL_TOML.replace("subsamples = 3\n", "subsamples = 3\nfit_margin = true\n", 1)
+    assert load_setup_text(text).scene.fit_margin is True
+    assert load_setup_text(SMALL_TOML).scene.fit_margin is False
+    with pytest.raises(InputError, match="fit_margin: must be true or false"):
+        load_setup_text(text.replace("fit_margin = true", 'fit_margin = "yes"'))
+
+
+@pytest.mark.parametrize("lit_outside", [True, False])
+def test_fit_margin_lets_the_held_out_error_choose_the_margin(setup, lit_outside: bool):
+    """Lit 20 % beyond the window, the job models the widest candidate and its image
+    is nearer the truth than the window's alone; dark there, it keeps the window."""
+    y, truth = _capture(setup, lit_outside=lit_outside)
+    fit = dataclasses.replace(setup, scene=dataclasses.replace(setup.scene, fit_margin=True))
+    result = run_job(fit, Measurement(y), JobOptions(localize=False, occluder=POSITION))
+    choice = result.reconstruction.diagnostics["margin_choice"]
+    assert choice["fractions"] == list(MARGIN_CANDIDATES)
+    scores = [sum(c) for c in choice["heldout_chi2"]]
+    taken = MARGIN_CANDIDATES.index(choice["chosen"])
+    # taken: more than MARGIN_GAIN below every narrower candidate taken before it
+    assert all(scores[taken] < (1 - MARGIN_GAIN) * scores[i] for i in range(taken))
+    assert result.reconstruction.image.shape == truth.shape
+    margin = result.reconstruction.diagnostics["scene_margin"]
+    assert margin == margin_patches(setup.scene.shape, choice["chosen"]).to_dict()
+    assert "margin" in result.timings
+    if lit_outside:
+        assert choice["chosen"] == max(MARGIN_CANDIDATES)
+        assert scores[-1] < 0.2 * scores[0]
+        window = run_job(setup, Measurement(y), JobOptions(localize=False, occluder=POSITION))
+        fitted_corr = compare_with_truth(result.reconstruction.image, truth)[0]
+        window_corr = compare_with_truth(window.reconstruction.image, truth)[0]
+        assert fitted_corr > window_corr + 0.05
+    else:
+        assert choice["chosen"] == 0.0

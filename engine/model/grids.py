@@ -39,6 +39,10 @@ class SceneGrid:
         of the window's patches on each side (rounded up to whole patches),
         reconstructed and cropped (:mod:`periscope.engine.localize.margin`);
         0 models the window alone.
+    fit_margin : bool
+        Let the data choose the reconstruction's margin
+        (:mod:`periscope.engine.localize.margin`: the least held-out error
+        of its candidates); ``margin`` is then the localization's.
     """
 
     x_range: Range
@@ -46,6 +50,7 @@ class SceneGrid:
     shape: tuple[int, int]
     subsamples: int
     margin: float = 0.0
+    fit_margin: bool = False
 
     @property
     def patch_width(self) -> float:

@@ -86,6 +86,7 @@ class Setup:
             z_range=(sc.z_range[0] - rows * h, sc.z_range[1] + rows * h),
             shape=(sc.shape[0] + 2 * int(rows), sc.shape[1] + 2 * int(cols)),
             margin=0.0,
+            fit_margin=False,
         )
         return dataclasses.replace(self, scene=scene)
 
@@ -107,6 +108,7 @@ class Setup:
                 "shape": list(self.scene.shape),
                 "subsamples": self.scene.subsamples,
                 "margin": self.scene.margin,
+                "fit_margin": self.scene.fit_margin,
             },
             "wall": {
                 "distance": self.wall.distance,
@@ -150,7 +152,7 @@ class Setup:
 
 _ALLOWED = {
     "": {"scene", "wall", "emitter", "occluder", "search", "camera", "name"},
-    "scene": {"x_range", "z_range", "shape", "subsamples", "margin"},
+    "scene": {"x_range", "z_range", "shape", "subsamples", "margin", "fit_margin"},
     "wall": {"distance", "x_range", "z_range", "shape"},
     "emitter": {"falloff_vertical", "falloff_horizontal", "matlab_vertical_axis", "fit_falloff"},
     "occluder": {"shape", "size", "stand_width", "mesh", "position", "offset", "part"},
@@ -370,9 +372,12 @@ def _parse_setup(
         shape=scene_r.shape("shape"),
         subsamples=scene_r.integer("subsamples", 8, lo=1, hi=32),
         margin=scene_r.number("margin", 0.0),
+        fit_margin=scene_r.get("fit_margin", False),
     )
     if not 0.0 <= scene.margin <= 1.0:
         raise scene_r.fail("margin", f"must be between 0 and 1, got {scene.margin}")
+    if not isinstance(scene.fit_margin, bool):
+        raise scene_r.fail("fit_margin", f"must be true or false, got {scene.fit_margin!r}")
     wall_r = _Reader(top.get("wall"), "wall", origin)
     wall = WallGrid(
         distance=wall_r.number("distance", positive=True),
