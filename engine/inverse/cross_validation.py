@@ -428,7 +428,7 @@ def select_lambda_by_cross_validation(
             for i, lam in enumerate(todo):
                 evaluated[lam] = errors[:, i, :]
 
-    evaluate(grid_arr)
+    evaluate([float(v) for v in grid_arr])
     while True:
         lams = np.array(sorted(evaluated))
         total = np.stack([evaluated[v].sum(axis=0) for v in lams])  # (λ, C)
@@ -437,7 +437,7 @@ def select_lambda_by_cross_validation(
         below = every[every < lams[0] * 0.999][-2:]
         if min(picks) > 0 or below.size == 0:
             break
-        evaluate(below)
+        evaluate([float(v) for v in below])
     info = {
         "lambda": [float(v) for v in lams],
         "error": [[float(v) for v in total[:, c]] for c in range(len(data))],

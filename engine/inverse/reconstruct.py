@@ -448,8 +448,8 @@ def reconstruct_scene(
             y,
             data,
             scene_shape,
-            grid=CROSS_VALIDATION_GRID,
-            extension=LAMBDA_GRID,
+            grid=tuple(CROSS_VALIDATION_GRID),
+            extension=tuple(LAMBDA_GRID),
             nonneg=nonneg,
         )
         for c, info in enumerate(infos):
