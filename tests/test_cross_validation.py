@@ -11,6 +11,7 @@ from periscope.engine.inverse.cross_validation import (
     build_folds,
     cross_validation_errors,
     fold_of_column,
+    refill_folds,
 )
 from periscope.engine.inverse.normal import NormalSystem, background_model
 from periscope.engine.inverse.reconstruct import reconstruct_scene
@@ -169,3 +170,24 @@ def test_lambda_rules(transport: np.ndarray) -> None:
             assert cv.lam[c] == max(pick, risk.lam[c])
     with pytest.raises(InputError, match="lambda_rule"):
         reconstruct_scene(system, y, scene_shape=SCENE, lambda_rule="gcv")
+
+
+@pytest.mark.parametrize(("difference", "smoothing"), [(True, 0.0), (True, 1.3), (False, 0.0)])
+def test_refilled_folds_equal_folds_built_for_the_other_measurement(
+    difference: bool, smoothing: float
+) -> None:
+    """G_k kept, h_k and (dᵀd)_k of the new measurement as build_folds forms them."""
+    setup = small_setup()
+    a = TransportModel(setup).matrix(TRUE_POSITION)
+    system = NormalSystem.build(a, setup.wall.shape, difference=difference, smoothing=smoothing)
+    rng = np.random.default_rng(3)
+    first, second = (rng.uniform(1, 2, (*setup.wall.shape, 3)) for _ in range(2))
+    data = [system.channel(second[:, :, c]) for c in range(3)]
+    folds = build_folds(system, first, [system.channel(first[:, :, c]) for c in range(3)])
+    refilled = refill_folds(system, folds, second, data)
+    for new, direct in zip(refilled, build_folds(system, second, data), strict=True):
+        assert new.count == direct.count
+        np.testing.assert_array_equal(new.gram, direct.gram)
+        scale = np.abs(direct.rhs).max()
+        np.testing.assert_allclose(new.rhs, direct.rhs, rtol=0, atol=1e-5 * scale)
+        np.testing.assert_allclose(new.dd, direct.dd, rtol=1e-9)

@@ -54,6 +54,7 @@ from periscope.engine.inverse.noise import estimate_noise_sigma
 from periscope.engine.inverse.normal import (
     ChannelData,
     NormalSystem,
+    back_project,
     background_model,
     gram_matrix,
 )
@@ -161,6 +162,49 @@ def build_folds(
                 count=int(held.sum()),
             )
         )
+    return out
+
+
+def refill_folds(
+    system: NormalSystem,
+    folds: Sequence[Fold],
+    y: NDArray,
+    data: Sequence[ChannelData],
+    *,
+    bands: int = BANDS_PER_FOLD,
+) -> list[Fold]:
+    """``folds`` (:func:`build_folds`) with the sums of another measurement ``y``.
+
+    G_k depends on Â alone and is kept; with m_k fold k's mask on the
+    differenced grid, h_k = B_kᵀd_k = Âᵀ D_vᵀ P (m_k ⊙ d)/σ₁ takes one
+    product with Âᵀ per fold (:func:`~periscope.engine.inverse.normal.back_project`),
+    where forming B again would repeat the difference of Â and every G_k.
+    """
+    rows, cols = system.wall_shape
+    y = np.asarray(y, dtype=np.float64)
+    nch = y.shape[2]
+    grid = (rows - 1, cols) if system.difference else (rows, cols)
+    d = background_model(
+        y.reshape(-1, nch),
+        system.wall_shape,
+        difference=system.difference,
+        smoothing=system.smoothing,
+    )
+    d /= system.sigma1 * np.array([dc.scale for dc in data])[None, :]
+    column = np.tile(fold_of_column(cols, folds=len(folds), bands=bands), grid[0])
+    projector = BackgroundProjector(grid)
+    out = []
+    for k, fold in enumerate(folds):
+        d_k = np.where((column == k)[:, None], d, 0.0)
+        back = back_project(
+            projector.apply_rows(d_k),
+            system.wall_shape,
+            difference=system.difference,
+            dtype=system.transport.dtype,
+            smoothing=system.smoothing,
+        )
+        rhs = (system.transport.T @ back).astype(np.float64) / system.sigma1
+        out.append(Fold(fold.gram, rhs, (d_k**2).sum(axis=0), fold.count))
     return out
 
 
@@ -412,10 +456,10 @@ def select_lambda_by_cross_validation(
     lams : list of float, one per channel
     x0 : ndarray (N, C), the uniform images the folds started from
     info : dict
-        ``lambda`` (the grid), ``error`` (CV per channel at each λ,
-        normalized units) and ``errors_at_picks`` (K, C).
+        ``lambda`` (the λ evaluated), ``error`` (CV per channel at each λ,
+        normalized units), ``errors_at_picks`` (K, C) and ``folds`` (the
+        capture's :class:`Fold`, for :func:`heldout_model_error`).
     """
-    grid_arr = np.asarray(sorted(grid), dtype=np.float64)
     every = np.sort(np.asarray(extension, dtype=np.float64))
     folds = build_folds(system, y, data)
     x0 = np.stack([np.full(system.n, system.uniform_level(d)) for d in data], axis=1)
@@ -428,7 +472,7 @@ def select_lambda_by_cross_validation(
             for i, lam in enumerate(todo):
                 evaluated[lam] = errors[:, i, :]
 
-    evaluate([float(v) for v in grid_arr])
+    evaluate(sorted(float(v) for v in grid))
     while True:
         lams = np.array(sorted(evaluated))
         total = np.stack([evaluated[v].sum(axis=0) for v in lams])  # (λ, C)
@@ -444,6 +488,7 @@ def select_lambda_by_cross_validation(
         "errors_at_picks": np.stack(
             [evaluated[float(lams[i])][:, c] for c, i in enumerate(picks)], axis=1
         ),
+        "folds": folds,
     }
     return [float(lams[i]) for i in picks], x0, info
 
@@ -452,6 +497,7 @@ def heldout_model_error(
     system: NormalSystem,
     y: NDArray,
     data: Sequence[ChannelData],
+    folds: Sequence[Fold],
     shape: tuple[int, int],
     lams: Sequence[float],
     images: NDArray,
@@ -461,17 +507,17 @@ def heldout_model_error(
 ) -> dict:
     """:class:`~periscope.engine.inverse.cross_validation.ModelError` at each channel's λ.
 
-    ``errors`` (K, C) are the capture's held-out errors at ``lams``;
-    ``images`` (N, C) the normalized solutions, from which the noise-only
-    replica is made.
+    ``folds`` are the capture's, ``errors`` (K, C) its held-out errors at
+    ``lams``; ``images`` (N, C) the normalized solutions, from which the
+    noise-only replica is made (its folds by :func:`refill_folds`).
     """
     sigma = estimate_noise_sigma(y)
     replica = noise_replica(system, images, data, sigma)
     replica_data = [system.channel_at_scale(replica[:, :, c], d.scale) for c, d in enumerate(data)]
-    folds = build_folds(system, replica, replica_data)
+    replica_folds = refill_folds(system, folds, replica, replica_data)
     nch = len(data)
     per_lam = cross_validation_errors(
-        system, folds, replica_data, shape, list(lams), x0=images, nonneg=nonneg
+        system, replica_folds, replica_data, shape, list(lams), x0=images, nonneg=nonneg
     )
     at_picks = np.stack([per_lam[:, c, c] for c in range(nch)], axis=1)
-    return estimate_model_error(errors, at_picks, folds, data, system, sigma).to_dict()
+    return estimate_model_error(errors, at_picks, replica_folds, data, system, sigma).to_dict()

@@ -81,14 +81,7 @@ class VerticalDifference(LinearOperator):
         return self.apply_rows(np.asarray(x)[:, None])[:, 0]
 
     def _rmatvec(self, y: NDArray) -> NDArray:
-        rows, cols = self.image_shape
-        d = np.asarray(y).reshape(rows - 1, cols)
-        if self.kernel is not None:
-            return (self.kernel.T @ d).ravel()
-        out = np.zeros((rows, cols), dtype=np.result_type(y, np.float64))
-        out[1:] += d
-        out[:-1] -= d
-        return out.ravel()
+        return self._rmatmat(np.asarray(y).reshape(-1, 1)).ravel()
 
     def _rmatmat(self, y: NDArray) -> NDArray:
         rows, cols = self.image_shape

@@ -514,6 +514,7 @@ def reconstruct_scene(
             system,
             y,
             data,
+            cv_info["folds"],
             scene_shape,
             lams,
             result.images.reshape(system.n, -1),
