@@ -69,8 +69,9 @@ def test_value_equals_the_dense_gaussian_likelihood() -> None:
 
 def test_a_single_precision_gram_changes_the_value_by_far_less_than_a_unit() -> None:
     """At a million photo-electrons ‖d‖²/σ² is above 10⁹: with a single-precision
-    Gram the minimum form used agrees with the double-precision value to 10⁻²
-    (the simplex's tolerance is 0.5), more than a hundred times closer than the
+    Gram (and B = ΠA projected in single precision where A is the kernel's
+    float32) the minimum form used agrees with the double-precision value to 10⁻²
+    (stage 4 tells positions apart at about 0.5), more than a hundred times closer than the
     difference form ‖r‖² − (Bᵀr)ᵀH⁻¹Bᵀr from the same Gram (0.06 here; it grows
     with ‖d‖²/σ²)."""
     rng = np.random.default_rng(7)
@@ -86,6 +87,8 @@ def test_a_single_precision_gram_changes_the_value_by_far_less_than_a_unit() -> 
     assert float(np.min((y.reshape(m, 3) ** 2).sum(axis=0) / sigma**2)) > 1e9
     exact = double.value(a)
     assert abs(single.value(a) - exact) < 1e-2
+    # A in the kernel's single precision: B = ΠA is then projected in single too
+    assert abs(single.value(a.astype(np.float32)) - exact) < 1e-2
     # the difference form with the single-precision Gram, for comparison
     b = single._project(a)
     gram = b.astype(np.float32).T @ b.astype(np.float32)

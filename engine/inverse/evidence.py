@@ -58,7 +58,7 @@ from periscope.engine.inverse.noise import estimate_noise_sigma
 
 #: Largest change of −2 log p (dimensionless) that a single-precision Gram may make
 #: at the calibrating position before the evidence falls back to double
-#: precision; the simplex stops at 0.5.
+#: precision; stage 4 tells positions apart at about 0.5.
 SINGLE_PRECISION_TOLERANCE = 0.05
 
 
@@ -160,6 +160,26 @@ class SceneEvidence:
         )
         return np.asarray(updated.T)
 
+    def _project_single(self, a: NDArray) -> NDArray[np.float32]:
+        """Π A in single precision, for A (M, N) as the kernel gives it (float32).
+
+        The column means are accumulated in double and the plane
+        coefficients formed in single precision; the result differs from
+        the double-precision Π A by the rounding of a float32 entry, the
+        size of A's own. Half the bytes of :meth:`_project`'s passes, and
+        the single-precision Gram needs no conversion of B.
+        """
+        rows, cols = self.wall_shape
+        cube = np.asarray(a).reshape(rows, cols, -1)
+        means = cube.mean(axis=0, dtype=np.float64, keepdims=True).astype(np.float32)
+        b = np.subtract(cube, means, dtype=np.float32).reshape(rows * cols, -1)
+        planes = self._planes.astype(np.float32)
+        coefficients = scipy.linalg.blas.sgemm(1.0, b.T, planes)
+        updated = scipy.linalg.blas.sgemm(
+            -1.0, coefficients, planes.T, beta=1.0, c=b.T, overwrite_c=True
+        )
+        return np.asarray(updated.T)
+
     def _gram(self, b: NDArray) -> NDArray[np.float64]:
         """BᵀB by the symmetric rank-k update (half a general product's work)."""
         upper = scipy.linalg.blas.dsyrk(1.0, b.T)  # bᵀ is Fortran-ordered: no copy
@@ -173,7 +193,8 @@ class SceneEvidence:
         rounding is of the size of its input's.
         """
         if not self.single_precision_gram:
-            return np.asarray(scipy.linalg.blas.dsyrk(1.0, b.T), dtype=np.float64)
+            b64 = np.asarray(b, dtype=np.float64)
+            return np.asarray(scipy.linalg.blas.dsyrk(1.0, b64.T), dtype=np.float64)
         b32 = np.asarray(b, dtype=np.float32)
         return np.asarray(scipy.linalg.blas.ssyrk(1.0, b32.T), dtype=np.float64)
 
@@ -273,7 +294,8 @@ class SceneEvidence:
     def _evaluate(self, a: NDArray) -> tuple[float, NDArray[np.float64]]:
         if self.alpha is None:
             self.calibrate(a)
-        b = self._project(a)
+        single = self.single_precision_gram and np.asarray(a).dtype == np.float32
+        b = self._project_single(a) if single else self._project(a)
         return self._evaluate_projected(b, self._gram_upper(b))
 
     def _evaluate_projected(self, b: NDArray, upper: NDArray) -> tuple[float, NDArray[np.float64]]:
@@ -284,6 +306,8 @@ class SceneEvidence:
         # pool spinning beside the first costs more than the threads gain
         n = upper.shape[0]
         channels = self.data.shape[1]
+        # the products with B in double (a single-precision B's entries exactly)
+        b = np.asarray(b, dtype=np.float64)
         b1 = b.sum(axis=1)
         # Bᵀ [d, B1] in one pass over B (bᵀ is Fortran-ordered: no copy); the
         # Gram's row sums Bᵀ(B1) in double, from B itself
