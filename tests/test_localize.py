@@ -339,7 +339,8 @@ def test_estimate_structure_progress_and_search_box() -> None:
     assert est.evaluations > 27
     timed = est.landscape["stages"]  # each stage's time and evaluations, in order
     assert list(timed) == ["subspace", "valley", "tv_fit", "evidence", "uncertainty"]
-    assert timed["uncertainty"]["evaluations"] == 13  # the curvature's stencil
+    # the curvature's stencil, its centre (stage 4's end) not evaluated again
+    assert timed["uncertainty"]["evaluations"] == 12
     assert sum(t["evaluations"] for t in timed.values()) == est.evaluations
     assert all(t["seconds"] > 0 for t in timed.values())
     stages = [s for s, _ in calls]
@@ -368,7 +369,7 @@ def test_estimate_structure_progress_and_search_box() -> None:
 
 
 def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_far() -> None:
-    """With the misfit threshold at 0 stage 4 always runs a second simplex on twice
+    """With the misfit threshold at 0 stage 4 always runs a second search on twice
     the scene columns, from the first one's end or its start; with both thresholds
     at infinity never; with the move's threshold just under the first pass's move
     along x (in patch shadows) it runs again; with the leash shorter than that
@@ -378,7 +379,7 @@ def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_fa
     setup = base_setup()
     y = capture(setup, "letters", TRUE_POSITION, seed=3)
     start = np.add(TRUE_POSITION, [0.002, -0.003, 0.001])
-    base = EvidenceConfig(simplex=(0.002, 0.003, 0.002), max_evaluations=40)
+    base = EvidenceConfig(steps=(0.002, 0.003, 0.002), max_evaluations=40)
     rows, cols = setup.scene.shape
 
     calls: list[float] = []
@@ -397,7 +398,9 @@ def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_fa
     for t in (trace, refined):
         values = [v for _, v in t["path"]]
         assert t["end_value"] == pytest.approx(np.nanmin(values))
-        assert t["end_value"] <= t["start_value"] == values[0]
+        # the winning run's start, first evaluated of its run
+        at_start = [v for q, v in t["path"] if np.array_equal(q, t["start"])]
+        assert t["end_value"] <= t["start_value"] == at_start[0]
         assert len(t["misfit"]) == 3 and min(t["misfit"]) > 0.5
     assert n == len(trace["path"]) + len(refined["path"])
     assert calls == sorted(calls) and calls[-1] == pytest.approx(1.0)

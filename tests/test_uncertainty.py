@@ -15,6 +15,7 @@ import dataclasses
 import numpy as np
 import pytest
 from conftest import TRUE_POSITION, small_setup
+from periscope.engine.inverse.evidence import SceneEvidence
 from periscope.engine.localize import (
     EvidenceConfig,
     UncertaintyConfig,
@@ -30,6 +31,7 @@ from periscope.engine.localize.uncertainty import (
     untrusted_axes,
 )
 from periscope.engine.model.setup import load_setup
+from periscope.engine.model.transport import TransportModel
 from periscope.engine.sim.scenes import builtin_scene
 from periscope.engine.sim.simulate import CaptureModel, simulate_capture
 from threadpoolctl import threadpool_limits
@@ -194,7 +196,7 @@ def stage_4(setup, seed: int, photons: float):
     y = simulate_capture(
         setup, builtin_scene("letters", setup.scene.shape), TRUE_POSITION, model=model, seed=seed
     )
-    config = EvidenceConfig(simplex=(0.002, 0.003, 0.002), max_evaluations=60)
+    config = EvidenceConfig(steps=(0.002, 0.003, 0.002), max_evaluations=60)
     start = np.add(TRUE_POSITION, [0.002, -0.003, 0.001])
     best, trace, _ = polish_by_evidence(setup, y, start, config=config)
     return y, best, trace, config
@@ -218,9 +220,19 @@ def test_uncertainty_of_small_captures_covers_their_errors() -> None:
             np.testing.assert_allclose(u.covariance, u.covariance.T)
             assert np.all(np.linalg.eigvalsh(u.covariance) > 0)
             assert np.all(np.isfinite(u.sigma)) and np.all(u.sigma > 0)
-            assert n == u.evaluations == 13 and u.seconds > 0
+            # the centre is stage 4's end: its value is the search's, not evaluated again
+            assert n == u.evaluations == 12 and u.seconds > 0
             assert landscape is not None and len(landscape["values"]) == 13
             np.testing.assert_allclose(landscape["points"][0], best)
+            final = trace["refined"] or trace
+            assert landscape["values"][0] == final["end_value"]
+            if seed == 0:
+                # which a fresh evaluation at the same grids and α reproduces
+                grid = setup.with_scene_shape(tuple(final["scene_shape"]))
+                again = SceneEvidence(y, grid.scene.shape, smoothness=config.smoothness)
+                again.alpha = np.asarray(final["alpha"])
+                fresh = again.value(TransportModel(grid).matrix(tuple(best)))
+                assert fresh == pytest.approx(final["end_value"], abs=0.05)
             assert u.inflation is not None and u.inflation >= 1.0
             errors.append(np.abs(best - TRUE_POSITION))
             sigmas.append(u.sigma)

@@ -7,10 +7,11 @@ and calibrated α as the pass that produced p̂, a quadratic is fitted
 Hessian H gives Σ = max(1, χ²/ν) · 2 H⁻¹
 (:mod:`periscope.engine.localize.uncertainty` has the derivation).
 
-Why a stencil and not the simplex's own evaluations: Nelder–Mead ends on
-a simplex a few hundredths of a millimetre wide, where the evidence
-changes by less than the transport matrix's single-precision rounding,
-and its earlier points lie along its path, not around p̂. The stencil's
+Why a stencil and not the search's own evaluations: stage 4's search
+ends on a trust region a few hundredths of a millimetre wide, where the
+evidence changes by less than the transport matrix's single-precision
+rounding, and its earlier points lie along its path, not around p̂. The
+stencil's centre is stage 4's end, whose value is the search's own. The stencil's
 half-step is ``step`` scene-patch shadows per axis
 (:func:`~periscope.engine.localize.uncertainty.shadow_scale`): the
 evidence ripples along x and z with the period of one patch's shadow
@@ -106,7 +107,8 @@ def estimate_uncertainty(
     landscape : dict or None
         The stencil's ``points`` and ``values`` (−2 log p), or None.
     evaluations : int
-        Transport matrices evaluated (13, or 0 without stage 4).
+        Transport matrices evaluated (12, the centre being stage 4's end; 13
+        otherwise; 0 without stage 4).
     """
     if trace is None or evidence is None:
         reason = "stage 4 (the evidence) did not run, and only its criterion is a likelihood"
@@ -133,6 +135,10 @@ def estimate_uncertainty(
     values = np.full(len(points), np.nan)
     misfit = np.full(y.shape[2], np.nan)
     valid = [i for i, p in enumerate(points) if is_valid(grid, p)]
+    if np.array_equal(points[0], final["end"]) and np.isfinite(final["end_value"]):
+        # the centre is the search's end: its value and misfit are the search's
+        values[0], misfit = final["end_value"], np.asarray(final["misfit"])
+        valid = valid[1:] if valid[:1] == [0] else valid
     threads = evidence.refine_blas_threads if trace["refined"] else 1
     with threadpool_limits(limits=threads, user_api="blas"):
         matrices = TransportModel(grid).iter_matrices(points[valid])

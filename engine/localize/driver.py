@@ -8,8 +8,9 @@ The stages, each a module with its own configuration:
    followed along the depth valley (a scan, then a finer re-scan);
 3. :mod:`~periscope.engine.localize.tv_fit` — the data fit of the TV
    reconstruction F(p), Stein-corrected along depth, by coordinate rounds;
-4. :mod:`~periscope.engine.localize.evidence_fit` — Nelder–Mead on the
-   evidence −2 log p(y | p), the scene integrated out.
+4. :mod:`~periscope.engine.localize.evidence_fit` — a quadratic-model
+   trust-region search (COBYQA) on the evidence −2 log p(y | p), the scene
+   integrated out.
 
 Then :mod:`~periscope.engine.localize.curvature` estimates the position's
 uncertainty from the evidence's curvature at the estimate.

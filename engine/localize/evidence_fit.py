@@ -1,6 +1,7 @@
 """Stage 4: maximize the evidence of the occluder's position, the scene integrated out.
 
-Nelder–Mead from stage 3's estimate on −2 log p(y | p), the scene
+A model-based trust-region search (COBYQA) from stage 3's estimate on
+−2 log p(y | p), the scene
 integrated out under a Gaussian smoothness prior
 (:mod:`periscope.engine.inverse.evidence`), on stage 3's full-width wall
 and the setup's scene grid. Stage 3's plug-in image and Monte-Carlo Stein
@@ -52,9 +53,10 @@ class EvidenceConfig:
     smoothness : float
         ε of the prior's precision ∇ᵀ∇ + ε I (correlations over about
         ε^{-1/2} patches).
-    simplex, tolerance, max_evaluations :
-        The first simplex's steps (m in x, y, z), the size (m) at which the
-        simplex stops and the cap on evaluations (about 70 are used).
+    steps, trust_radius, tolerance, max_evaluations :
+        The search's units (m in x, y, z: the search runs in p / steps),
+        its first trust region's radius in those units, the radius (m) at
+        which it stops and the cap on evaluations (20–40 are used).
     refine_misfit, refine_move, refine_columns :
         The second pass runs on ``refine_columns`` times
         the scene columns where the first pass's fit leaves χ²/ν above
@@ -77,7 +79,8 @@ class EvidenceConfig:
     wall_shape: tuple[int, int] = (52, 126)
     subsamples: int | None = 4
     smoothness: float = 0.1
-    simplex: tuple[float, float, float] = (0.001, 0.0015, 0.001)
+    steps: tuple[float, float, float] = (0.001, 0.0015, 0.001)
+    trust_radius: float = 0.5
     tolerance: float = 2e-5
     max_evaluations: int = 150
     refine_misfit: float = 1.5
@@ -130,13 +133,17 @@ def polish_by_evidence(
     on the scene (:class:`periscope.engine.inverse.evidence.SceneEvidence`, its
     α_c = σ_c²/s_c² calibrated at ``start``), on the setup's grids (here
     the full-width wall, ``config.wall_shape``, and the setup's fixed scene
-    grid). Nelder–Mead from ``start`` with a first simplex of
-    ``config.simplex`` (m per axis), until the simplex is within
-    ``config.tolerance`` (m) or after ``config.max_evaluations``; the
-    start is one of its vertices, so the result is never less likely than
-    the start. The evidence is smooth in p (exact-area visibility) and
-    needs no warm start, so a simplex fits it better than coordinate
-    rounds. Where the fit at the end leaves χ²/ν above
+    grid). COBYQA (scipy's model-based trust-region method) from ``start``
+    in units of ``config.steps`` (m per axis), with a first trust region of
+    ``config.trust_radius`` of them, until the region has shrunk to
+    ``config.tolerance`` (m) or after ``config.max_evaluations``; the start
+    is its first point, so the result is never less likely than the start.
+    The evidence is smooth in p (exact-area visibility) and, within one
+    basin of the patch lattice's ripple, close to a quadratic: a quadratic
+    model interpolating the evaluations finds its minimum in a half to a
+    third of the evaluations of a Nelder–Mead simplex, and, as the
+    evidence needs no warm start, in far fewer than coordinate rounds.
+    Where the fit at the end leaves χ²/ν above
     ``config.refine_misfit`` in some channel (:meth:`SceneEvidence.misfit`), or where it moved
     along x by more than ``config.refine_move`` periods of the patch
     lattice (:func:`lattice_step`), a second pass runs on
@@ -145,7 +152,7 @@ def polish_by_evidence(
     more than ``config.max_move`` lattice periods from ``start`` is
     rejected and ``start`` returned (``kept_start`` in the trace). Returns
     the position, the trace (``start`` and ``end`` positions, −2 log p at
-    both, the calibrated α per channel, the simplex's path, the scene grid,
+    both, the calibrated α per channel, every evaluation's point and value, the scene grid,
     the misfit at the end, ``moved_periods`` (the first pass's move along
     x in lattice periods) and ``refined``, the second pass's own trace or
     None) and the number of evaluations of both passes.
@@ -154,13 +161,13 @@ def polish_by_evidence(
     report = progress or (lambda stage_name, fraction: None)
     y = block_resize(np.asarray(measurement, dtype=np.float64), setup.wall.shape)
     origin = np.asarray(start, dtype=np.float64)
-    # Nelder-Mead ends after about 70 evaluations on full-size captures
-    best, trace = _evidence_simplex(
+    # the search ends after 20-40 evaluations on full-size captures
+    best, trace = _evidence_search(
         setup,
         y,
         origin,
         config,
-        lambda n: report("evidence", 0.6 * min(n / 80.0, 1.0)),
+        lambda n: report("evidence", 0.6 * min(n / 40.0, 1.0)),
     )
     trace["refined"] = None
     period = float(lattice_step(setup, origin)[0])
@@ -179,12 +186,12 @@ def polish_by_evidence(
         # from the first pass's end and from stage 3's estimate, the more likely
         # end kept: on the finer grid's own lattice ripple (one period 2.6 mm
         # for nature2019) the first pass's end can lie one period off
-        best, trace["refined"] = _evidence_simplex(
+        best, trace["refined"] = _evidence_search(
             finer,
             y,
             [best, origin],
             config,
-            lambda n: report("evidence", 0.6 + 0.39 * min(n / 80.0, 1.0)),
+            lambda n: report("evidence", 0.6 + 0.39 * min(n / 50.0, 1.0)),
             blas_threads=config.refine_blas_threads,
         )
     # a run-away end (unmodelled detail): stage 3's estimate stands
@@ -196,7 +203,7 @@ def polish_by_evidence(
     return best, trace, evaluations
 
 
-def _evidence_simplex(
+def _evidence_search(
     setup: Setup,
     y: NDArray,
     starts: NDArray | Sequence[NDArray],
@@ -205,7 +212,7 @@ def _evidence_simplex(
     *,
     blas_threads: int = 1,
 ) -> tuple[NDArray, dict]:
-    """Nelder–Mead runs of :func:`polish_by_evidence` on ``setup``'s grids.
+    """Trust-region runs of :func:`polish_by_evidence` on ``setup``'s grids.
 
     One run from each of ``starts`` (one point (3,) or several), all under
     the α calibrated at the first, and the most likely end is kept. Returns that
@@ -236,7 +243,7 @@ def _evidence_simplex(
             known = evidence.at_calibration or evidence.value_and_misfit(first_matrix)
         del first_matrix
         runs = [
-            _simplex_run(
+            _trust_region_run(
                 evidence,
                 transport,
                 setup,
@@ -268,7 +275,7 @@ def _evidence_simplex(
     return best, trace
 
 
-def _simplex_run(
+def _trust_region_run(
     evidence: SceneEvidence,
     transport: Callable[[NDArray], NDArray],
     setup: Setup,
@@ -280,17 +287,19 @@ def _simplex_run(
     *,
     known: tuple[float, NDArray] | None = None,
 ) -> tuple[float, NDArray, NDArray, float]:
-    """One Nelder–Mead run of :func:`_evidence_simplex` from ``origin``.
+    """One COBYQA run of :func:`_evidence_search` from ``origin``.
 
-    Appends each evaluation to ``path`` and its misfit to ``misfits`` (by
-    point); returns (−2 log p at the end, the start, the end, −2 log p at
-    the start). The start is the first vertex, so the end is never less
-    likely than it; ``known`` is its value and misfit where it was already
-    evaluated.
+    In u = (p − origin) / ``config.steps``, bounded in depth to where the
+    occluder lies between the scene and the wall. Appends each evaluation
+    to ``path`` and its misfit to ``misfits`` (by point); returns (−2 log p
+    at the end, the start, the end, −2 log p at the start). The start is
+    the first point evaluated, so the end is never less likely than it;
+    ``known`` is its value and misfit where it was already evaluated.
     """
-    scale = np.asarray(config.simplex, dtype=np.float64)
+    scale = np.asarray(config.steps, dtype=np.float64)
     first_index = len(path)
     pending = [known] if known is not None else []
+    finite: list[float] = []
 
     def value(u: NDArray) -> float:
         p = origin + u * scale
@@ -304,18 +313,24 @@ def _simplex_run(
         misfits.setdefault(tuple(p.tolist()), np.asarray(misfit))
         path.append((p.tolist(), v if np.isfinite(v) else float("nan")))
         on_evaluation(len(path))
+        if not np.isfinite(v):
+            # a failed factorization: worse than anything seen, but finite,
+            # so that the quadratic model stays defined
+            top = max(finite, default=0.0)
+            return top + abs(top) + 1.0
+        finite.append(v)
         return v
 
     # the end is the run's most likely point, not scipy's: an evaluation cut off by
-    # maxfev is not taken into the simplex, so its result can miss the best
+    # maxfev is not taken into the model, so its result can miss the best
     scipy.optimize.minimize(
         value,
         np.zeros(3),
-        method="Nelder-Mead",
+        method="COBYQA",
+        bounds=_depth_bounds(setup, origin, scale),
         options={
-            "initial_simplex": np.vstack([np.zeros(3), np.eye(3)]),
-            "xatol": config.tolerance / float(scale.min()),
-            "fatol": 0.5,
+            "initial_tr_radius": config.trust_radius,
+            "final_tr_radius": config.tolerance / float(scale.min()),
             "maxfev": config.max_evaluations,
         },
     )
@@ -327,3 +342,20 @@ def _simplex_run(
     k = int(np.nanargmin(values))
     end, last = np.asarray(run[k][0], dtype=np.float64), float(values[k])
     return (last, origin, end, first)
+
+
+def _depth_bounds(setup: Setup, origin: NDArray, scale: NDArray) -> scipy.optimize.Bounds:
+    """Bounds on u = (p − origin) / scale keeping the occluder strictly between scene and wall.
+
+    x and z are free; the anchor's depth keeps every vertex at 0 < y < D
+    (:func:`~periscope.engine.localize.search.is_valid`), with a margin of
+    a micrometre.
+    """
+    depths = setup.occluder.triangles(origin)[..., 1] - origin[1]
+    margin = 1e-6
+    low = (margin - float(depths.min()) - origin[1]) / scale[1]
+    high = (setup.wall.distance - margin - float(depths.max()) - origin[1]) / scale[1]
+    if not low < 0.0 < high:
+        # the start itself outside: no bound (its value is infinite)
+        low, high = -np.inf, np.inf
+    return scipy.optimize.Bounds([-np.inf, low, -np.inf], [np.inf, high, np.inf])
