@@ -430,6 +430,33 @@ def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_fa
     np.testing.assert_allclose(held["end"], best_once)
 
 
+def test_stage_4_scans_the_neighbouring_basins_along_x_before_its_local_search() -> None:
+    """The evidence ripples along x with the patch lattice and a trust region stays
+    in its start's basin: started 0.9 of a lattice period off in x, the search
+    alone ends a period from the truth, while with the scan (the start, then
+    four points a side over ± one period, first in the path) it ends within a
+    tenth of a period and is the more likely."""
+    setup = base_setup()
+    y = capture(setup, "letters", TRUE_POSITION, seed=3)
+    period = lattice_step(setup, TRUE_POSITION)[0]
+    start = np.add(TRUE_POSITION, [0.9 * period, 0.0, 0.0])
+    config = EvidenceConfig(
+        steps=(0.002, 0.003, 0.002), max_evaluations=40, refine_misfit=np.inf, refine_move=np.inf
+    )
+    config = dataclasses.replace(config, max_move=np.inf)
+    best, trace, _ = polish_by_evidence(setup, y, start, config=config)
+    scanned = np.array([p for p, _ in trace["path"][:9]])
+    np.testing.assert_allclose(scanned[:, 1:], np.tile(start[1:], (9, 1)))
+    offsets = np.linspace(-period, period, 9)
+    np.testing.assert_allclose(np.sort(scanned[:, 0] - start[0]), offsets, atol=1e-12)
+    assert trace["path"][0][0] == start.tolist()
+    local = dataclasses.replace(config, scan_points=0)
+    best_local, trace_local, _ = polish_by_evidence(setup, y, start, config=local)
+    assert np.linalg.norm(best - np.asarray(TRUE_POSITION)) < 0.1 * period
+    assert np.linalg.norm(best_local - np.asarray(TRUE_POSITION)) > 0.5 * period
+    assert trace["end_value"] < trace_local["end_value"]
+
+
 def test_search_box_without_a_valid_position_is_an_input_error() -> None:
     """A deep box can never stand between the planes at these depths."""
     setup = base_setup(parts=[OccluderPart.box((0.05, 0.1, 0.05))])

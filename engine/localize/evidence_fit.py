@@ -1,6 +1,8 @@
 """Stage 4: maximize the evidence of the occluder's position, the scene integrated out.
 
-A model-based trust-region search (COBYQA) from stage 3's estimate on
+A scan along x over the neighbouring basins of the patch lattice's ripple,
+then a model-based trust-region search (COBYQA) from stage 3's estimate
+(and from the scan's most likely point, where that is not the start) on
 −2 log p(y | p), the scene
 integrated out under a Gaussian smoothness prior
 (:mod:`periscope.engine.inverse.evidence`), on stage 3's full-width wall
@@ -56,7 +58,14 @@ class EvidenceConfig:
     steps, trust_radius, tolerance, max_evaluations :
         The search's units (m in x, y, z: the search runs in p / steps),
         its first trust region's radius in those units, the radius (m) at
-        which it stops and the cap on evaluations (20–40 are used).
+        which it stops and the cap on evaluations of one search (20–40
+        are used).
+    scan_periods, scan_points :
+        Before each run, −2 log p at ``scan_points`` points a side along x
+        over ± ``scan_periods`` periods of the patch lattice
+        (:func:`~periscope.engine.localize.search.lattice_step`); where one
+        is more likely than the start, a second search starts from it.
+        ``scan_points`` 0 turns the scan off.
     refine_misfit, refine_move, refine_columns :
         The second pass runs on ``refine_columns`` times
         the scene columns where the first pass's fit leaves χ²/ν above
@@ -81,6 +90,8 @@ class EvidenceConfig:
     smoothness: float = 0.1
     steps: tuple[float, float, float] = (0.001, 0.0015, 0.001)
     trust_radius: float = 0.5
+    scan_periods: float = 1.0
+    scan_points: int = 4
     tolerance: float = 2e-5
     max_evaluations: int = 150
     refine_misfit: float = 1.5
@@ -133,9 +144,13 @@ def polish_by_evidence(
     on the scene (:class:`periscope.engine.inverse.evidence.SceneEvidence`, its
     α_c = σ_c²/s_c² calibrated at ``start``), on the setup's grids (here
     the full-width wall, ``config.wall_shape``, and the setup's fixed scene
-    grid). COBYQA (scipy's model-based trust-region method) from ``start``
-    in units of ``config.steps`` (m per axis), with a first trust region of
-    ``config.trust_radius`` of them, until the region has shrunk to
+    grid). The evidence ripples along x with the period of one scene
+    patch's shadow and a trust region stays in its start's basin, so each
+    run first evaluates a scan along x over ± ``config.scan_periods``
+    periods. Then COBYQA (scipy's model-based trust-region method) from
+    ``start``, and again from the scan's most likely point where that is
+    not the start, in units of ``config.steps`` (m per axis), with a first
+    trust region of ``config.trust_radius`` of them, until the region has shrunk to
     ``config.tolerance`` (m) or after ``config.max_evaluations``; the start
     is its first point, so the result is never less likely than the start.
     The evidence is smooth in p (exact-area visibility) and, within one
@@ -253,6 +268,7 @@ def _evidence_search(
                 misfits,
                 on_evaluation,
                 known=known if k == 0 else None,
+                scan=_scan_offsets(setup, origin, config),
             )
             for k, origin in enumerate(candidates)
         ]
@@ -286,11 +302,15 @@ def _trust_region_run(
     on_evaluation: Callable[[int], None],
     *,
     known: tuple[float, NDArray] | None = None,
+    scan: NDArray | None = None,
 ) -> tuple[float, NDArray, NDArray, float]:
-    """One COBYQA run of :func:`_evidence_search` from ``origin``.
+    """One run of :func:`_evidence_search` from ``origin``: the scan, then COBYQA.
 
-    In u = (p − origin) / ``config.steps``, bounded in depth to where the
-    occluder lies between the scene and the wall. Appends each evaluation
+    −2 log p at ``origin`` and at ``origin`` + ``scan`` along x, then a
+    COBYQA search from ``origin`` and, where a scanned point is the more
+    likely, another from it. In u = (p − origin) / ``config.steps``,
+    bounded in depth to where the occluder lies between the scene and the
+    wall; a point asked for twice is evaluated once. Appends each evaluation
     to ``path`` and its misfit to ``misfits`` (by point); returns (−2 log p
     at the end, the start, the end, −2 log p at the start). The start is
     the first point evaluated, so the end is never less likely than it;
@@ -298,14 +318,23 @@ def _trust_region_run(
     """
     scale = np.asarray(config.steps, dtype=np.float64)
     first_index = len(path)
-    pending = [known] if known is not None else []
     finite: list[float] = []
+    # what this run returned at each point (u as a tuple): a point asked for
+    # twice (the scan's lowest, the model's start) is evaluated once
+    returned: dict[tuple[float, ...], float] = {}
 
     def value(u: NDArray) -> float:
+        key = tuple(np.asarray(u, dtype=np.float64).tolist())
+        if key in returned:
+            return returned[key]
+        returned[key] = _evaluate(u)
+        return returned[key]
+
+    def _evaluate(u: NDArray) -> float:
         p = origin + u * scale
         misfit = np.full(evidence.data.shape[1], np.inf)
-        if pending and not np.any(u):
-            v, misfit = pending.pop()
+        if known is not None and not np.any(u):
+            v, misfit = known
         elif is_valid(setup, p):
             v, misfit = evidence.value_and_misfit(transport(p))
         else:
@@ -321,19 +350,36 @@ def _trust_region_run(
         finite.append(v)
         return v
 
+    bounds = _depth_bounds(setup, origin, scale)
+
+    def search(u_start: NDArray) -> None:
+        scipy.optimize.minimize(
+            value,
+            u_start,
+            method="COBYQA",
+            bounds=bounds,
+            options={
+                "initial_tr_radius": config.trust_radius,
+                "final_tr_radius": config.tolerance / float(scale.min()),
+                "maxfev": config.max_evaluations,
+            },
+        )
+
+    start = np.zeros(3)
+    # the evidence ripples along x with the patch lattice and a trust region stays
+    # in its start's basin: a scan along x over the neighbouring basins first
+    trials = [(value(start), start)]
+    for dx in scan if scan is not None else ():
+        u = np.array([dx / scale[0], 0.0, 0.0])
+        trials.append((value(u), u))
+    u_lowest = min(trials, key=lambda t: t[0])[1]
+    search(start)
+    if np.any(u_lowest):
+        # a scanned point more likely than the start: its basin may be deeper
+        # (its point is not its basin's lowest, nor the start the start's)
+        search(u_lowest)
     # the end is the run's most likely point, not scipy's: an evaluation cut off by
     # maxfev is not taken into the model, so its result can miss the best
-    scipy.optimize.minimize(
-        value,
-        np.zeros(3),
-        method="COBYQA",
-        bounds=_depth_bounds(setup, origin, scale),
-        options={
-            "initial_tr_radius": config.trust_radius,
-            "final_tr_radius": config.tolerance / float(scale.min()),
-            "maxfev": config.max_evaluations,
-        },
-    )
     run = path[first_index:]
     values = np.array([v for _, v in run], dtype=np.float64)
     first = float(values[0])
@@ -342,6 +388,18 @@ def _trust_region_run(
     k = int(np.nanargmin(values))
     end, last = np.asarray(run[k][0], dtype=np.float64), float(values[k])
     return (last, origin, end, first)
+
+
+def _scan_offsets(setup: Setup, origin: NDArray, config: EvidenceConfig) -> NDArray:
+    """Offsets (m) along x of the scan before a run: ``config.scan_points`` a side over
+    ± ``config.scan_periods`` lattice periods of ``setup``'s grid
+    (:func:`~periscope.engine.localize.search.lattice_step`)."""
+    n = int(config.scan_points)
+    if n <= 0 or config.scan_periods <= 0:
+        return np.zeros(0)
+    reach = config.scan_periods * float(lattice_step(setup, origin)[0])
+    k = np.concatenate([np.arange(-n, 0), np.arange(1, n + 1)])
+    return k * (reach / n)
 
 
 def _depth_bounds(setup: Setup, origin: NDArray, scale: NDArray) -> scipy.optimize.Bounds:
