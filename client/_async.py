@@ -94,6 +94,7 @@ class AsyncClient:
         occluder: Sequence[float] | str | None = None,
         ensemble: bool = False,
         lam: float | None = None,
+        difference_scale: float | None = None,
         meshes: Sequence[FileLike] = (),
         flat_field: Sequence[FileLike] | FileLike | None = None,
     ) -> AsyncJob:
@@ -105,6 +106,7 @@ class AsyncClient:
             occluder=occluder,
             ensemble=ensemble,
             lam=lam,
+            difference_scale=difference_scale,
             meshes=meshes,
             flat_field=flat_field,
         )

@@ -125,6 +125,7 @@ def submit_form(
     occluder: Sequence[float] | str | None = None,
     ensemble: bool = False,
     lam: float | None = None,
+    difference_scale: float | None = None,
     meshes: Sequence[FileLike] = (),
     flat_field: Sequence[FileLike] | FileLike | None = None,
 ) -> tuple[dict[str, str], list[tuple[str, tuple[str, bytes, str]]]]:
@@ -156,6 +157,13 @@ def submit_form(
         if not (math.isfinite(lam) and lam >= 0):
             raise ClientError("option", f"lam must be a non-negative number, got {lam}")
         data["lambda"] = repr(float(lam))
+    if difference_scale is not None:
+        if not (math.isfinite(difference_scale) and difference_scale >= 0):
+            raise ClientError(
+                "option",
+                f"difference_scale must be a non-negative number, got {difference_scale}",
+            )
+        data["difference_scale"] = repr(float(difference_scale))
     return data, files
 
 

@@ -110,6 +110,7 @@ class Client:
         occluder: Sequence[float] | str | None = None,
         ensemble: bool = False,
         lam: float | None = None,
+        difference_scale: float | None = None,
         meshes: Sequence[FileLike] = (),
         flat_field: Sequence[FileLike] | FileLike | None = None,
     ) -> Job:
@@ -130,6 +131,10 @@ class Client:
             The paper's 49-position ensemble.
         lam : float, optional
             TV weight; automatic when omitted.
+        difference_scale : float, optional
+            Smoothing of the reconstruction's vertical difference, in wall
+            rows (0: the paper's difference); from the setup's patch shadow
+            when omitted.
         meshes : sequence of paths
             OBJ files the setup refers to.
         flat_field : path, (name, bytes), or a sequence of them
@@ -143,6 +148,7 @@ class Client:
             occluder=occluder,
             ensemble=ensemble,
             lam=lam,
+            difference_scale=difference_scale,
             meshes=meshes,
             flat_field=flat_field,
         )

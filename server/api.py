@@ -112,6 +112,12 @@ _SUBMIT_BODY = {
                         },
                         "ensemble": {"type": "string", "enum": ["true", "false"]},
                         "lambda": {"type": "string", "description": "TV weight, >= 0"},
+                        "difference_scale": {
+                            "type": "string",
+                            "description": "smoothing of the vertical difference, wall "
+                            "rows, >= 0 (0: the paper's difference; default: from the "
+                            "setup's patch shadow)",
+                        },
                     },
                 }
             }

@@ -45,7 +45,17 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 log = logging.getLogger("periscope.server")
 
 
-FIELDS = ("captures", "flat_field", "setup", "preset", "meshes", "occluder", "ensemble", "lambda")
+FIELDS = (
+    "captures",
+    "flat_field",
+    "setup",
+    "preset",
+    "meshes",
+    "occluder",
+    "ensemble",
+    "lambda",
+    "difference_scale",
+)
 
 
 MAX_MESHES = 16
@@ -147,6 +157,7 @@ def build_job(
             occluder=_text_field(form, "occluder"),
             ensemble=_text_field(form, "ensemble"),
             lam=_text_field(form, "lambda"),
+            difference_scale=_text_field(form, "difference_scale"),
         )
     except InputError as exc:
         raise ApiError(422, "invalid_option", str(exc)) from None

@@ -14,7 +14,8 @@ A job's *spec* (stored with its record) is JSON::
     {"captures": [{"file": "capture-0.npy", "name": "photo.npy"}, …],
      "setup": {"preset": "nature2019"}
               | {"file": "setup.toml", "name": "lab.toml", "meshes": {"chair.obj": "mesh-0.obj"}},
-     "options": {"occluder": [x, y, z] | null, "ensemble": false, "lambda": null}}
+     "options": {"occluder": [x, y, z] | null, "ensemble": false, "lambda": null,
+                 "difference_scale": null}}
 """
 
 from __future__ import annotations
@@ -68,7 +69,13 @@ def mesh_file_name(index: int) -> str:
 # ------------------------------------------------------------------ options
 
 
-def parse_options(*, occluder: str | None, ensemble: str | None, lam: str | None) -> dict[str, Any]:
+def parse_options(
+    *,
+    occluder: str | None,
+    ensemble: str | None,
+    lam: str | None,
+    difference_scale: str | None = None,
+) -> dict[str, Any]:
     """The form's option fields as the spec's ``options``.
 
     Raises
@@ -96,7 +103,23 @@ def parse_options(*, occluder: str | None, ensemble: str | None, lam: str | None
             lam_value = -1.0
         if not (math.isfinite(lam_value) and lam_value >= 0):
             raise InputError(f"lambda: expected a non-negative number, got '{lam[:30]}'")
-    return {"occluder": position, "ensemble": flag in _TRUE, "lambda": lam_value}
+    scale: float | None = None
+    if difference_scale is not None and difference_scale.strip():
+        try:
+            scale = float(difference_scale)
+        except ValueError:
+            scale = -1.0
+        if not (math.isfinite(scale) and scale >= 0):
+            raise InputError(
+                "difference_scale: expected a non-negative number of wall rows, "
+                f"got '{difference_scale[:30]}'"
+            )
+    return {
+        "occluder": position,
+        "ensemble": flag in _TRUE,
+        "lambda": lam_value,
+        "difference_scale": scale,
+    }
 
 
 def job_options(spec: dict[str, Any]) -> JobOptions:
@@ -108,6 +131,7 @@ def job_options(spec: dict[str, Any]) -> JobOptions:
         occluder=tuple(occluder) if occluder is not None else None,
         ensemble=bool(opts.get("ensemble")),
         lam=opts.get("lambda"),
+        difference_scale=opts.get("difference_scale"),
     )
 
 

@@ -22,6 +22,7 @@ from periscope.client import (
     AsyncClient,
     AuthenticationError,
     Client,
+    ClientError,
     ConnectionFailedError,
     InvalidRequestError,
     JobCancelledError,
@@ -214,3 +215,18 @@ def test_flat_field_upload_gives_the_command_lines_result(
             client.submit([job_files.capture], job_files.setup, flat_field=[black])
         assert info.value.code == "invalid_capture" and "flat field" in info.value.message
         assert "black.npy" in info.value.message
+
+
+def test_submit_form_carries_the_options_and_refuses_bad_ones(tmp_path: Path) -> None:
+    """The form's fields as the service reads them; a negative λ or scale is refused
+    before anything is sent."""
+    from periscope.client._http import submit_form
+
+    capture = ("wall.npy", b"\x93NUMPY")
+    data, files = submit_form(capture, "nature2019", lam=0.01, difference_scale=0.0)
+    assert data == {"preset": "nature2019", "lambda": "0.01", "difference_scale": "0.0"}
+    assert [name for name, _ in files] == ["captures"]
+    for bad in ({"lam": -1.0}, {"difference_scale": -0.5}, {"difference_scale": float("nan")}):
+        with pytest.raises(ClientError) as info:
+            submit_form(capture, "nature2019", **bad)
+        assert info.value.code == "option"

@@ -133,6 +133,24 @@ def test_known_occluder_like_periscope_reconstruct(
         _same_as_cli(http, body["id"], job_files.reconstruct_out)
 
 
+def test_difference_scale_field_reaches_the_reconstruction(
+    shared_server: Server, job_files: JobFiles
+) -> None:
+    """``difference_scale=0`` gives the paper's difference (what
+    ``periscope reconstruct --difference-scale 0`` does); without the field the
+    setup's rule holds, as in ``periscope reconstruct``."""
+    expected = json.loads((job_files.reconstruct_out / "result.json").read_text())
+    rule = expected["reconstruction"]["difference_scale"]
+    assert rule > 0
+    with shared_server.client() as http:
+        response = _submit(http, job_files, occluder=OCCLUDER, difference_scale="0")
+        assert response.status_code == 202, response.text
+        body = wait_final(http, response.json()["id"])
+        assert body["state"] == "succeeded", body
+        result = http.get(f"/v1/jobs/{body['id']}/result").json()
+    assert result["reconstruction"]["difference_scale"] == 0.0
+
+
 def test_untrusted_position_warns_in_the_job_and_from_submit(
     shared_server: Server, job_files: JobFiles, tmp_path: Path
 ) -> None:
@@ -348,6 +366,8 @@ def _case_files(case: str, files: JobFiles) -> tuple[dict, list]:
         data["occluder"] = "0.4,1.5,0.2"
     elif case == "negative-lambda":
         data["lambda"] = "-1"
+    elif case == "bad-difference-scale":
+        data["difference_scale"] = "wide"
     elif case == "unknown-field":
         data["colour"] = "blue"
     elif case == "too-many-frames":
@@ -376,6 +396,7 @@ BAD_CASES = {
     "bad-occluder": (422, "invalid_option", ["occluder"]),
     "occluder-through-wall": (422, "invalid_option", ["occluder", "outside"]),
     "negative-lambda": (422, "invalid_option", ["lambda"]),
+    "bad-difference-scale": (422, "invalid_option", ["difference_scale", "wall rows"]),
     "unknown-field": (422, "invalid_request", ["colour"]),
     "too-many-frames": (413, "too_many_frames", ["limit"]),
     "too-many-pixels": (413, "too_many_pixels", ["big.npy"]),

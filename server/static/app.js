@@ -107,6 +107,7 @@ async function submitJob(event) {
   }
   if ($("occluder").value.trim()) form.append("occluder", $("occluder").value.trim());
   if ($("lambda").value.trim()) form.append("lambda", $("lambda").value.trim());
+  if ($("difference-scale").value.trim()) form.append("difference_scale", $("difference-scale").value.trim());
   if ($("ensemble").checked) form.append("ensemble", "true");
   $("submit").disabled = true;
   try {
