@@ -71,7 +71,7 @@ def test_a_single_precision_gram_changes_the_value_by_far_less_than_a_unit() -> 
     """At a million photo-electrons ‖d‖²/σ² is above 10⁹: with a single-precision
     Gram (and B = ΠA projected in single precision where A is the kernel's
     float32) the minimum form used agrees with the double-precision value to 10⁻²
-    (stage 4 tells positions apart at about 0.5), more than a hundred times closer than the
+    (a change of 1 is a likelihood ratio of e^½), more than a hundred times closer than the
     difference form ‖r‖² − (Bᵀr)ᵀH⁻¹Bᵀr from the same Gram (0.06 here; it grows
     with ‖d‖²/σ²)."""
     rng = np.random.default_rng(7)

@@ -58,7 +58,7 @@ from periscope.engine.inverse.noise import estimate_noise_sigma
 
 #: Largest change of −2 log p (dimensionless) that a single-precision Gram may make
 #: at the calibrating position before the evidence falls back to double
-#: precision; stage 4 tells positions apart at about 0.5.
+#: precision (a change of 1 is a likelihood ratio of e^{1/2}).
 SINGLE_PRECISION_TOLERANCE = 0.05
 
 
