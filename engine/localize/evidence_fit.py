@@ -2,7 +2,7 @@
 
 A scan along x over the neighbouring basins of the patch lattice's ripple,
 then a model-based trust-region search (COBYQA) from stage 3's estimate
-(and from the scan's most likely point, where that is not the start) on
+(and from the scan's most likely point, where that lies in another basin) on
 −2 log p(y | p), the scene
 integrated out under a Gaussian smoothness prior
 (:mod:`periscope.engine.inverse.evidence`), on stage 3's full-width wall
@@ -61,10 +61,11 @@ class EvidenceConfig:
         which it stops and the cap on evaluations of one search (20–40
         are used).
     scan_periods, scan_points :
-        Before each run, −2 log p at ``scan_points`` points a side along x
-        over ± ``scan_periods`` periods of the patch lattice
-        (:func:`~periscope.engine.localize.search.lattice_step`); where one
-        is more likely than the start, a second search starts from it.
+        Before the first pass's search, −2 log p at ``scan_points`` points a
+        side along x over ± ``scan_periods`` periods of the patch lattice
+        (:func:`~periscope.engine.localize.search.lattice_step`); where the
+        most likely lies more than half a period from the search's end (in
+        another basin), a second search starts from it.
         ``scan_points`` 0 turns the scan off.
     refine_misfit, refine_move, refine_columns :
         The second pass runs on ``refine_columns`` times
@@ -145,12 +146,13 @@ def polish_by_evidence(
     α_c = σ_c²/s_c² calibrated at ``start``), on the setup's grids (here
     the full-width wall, ``config.wall_shape``, and the setup's fixed scene
     grid). The evidence ripples along x with the period of one scene
-    patch's shadow and a trust region stays in its start's basin, so each
-    run first evaluates a scan along x over ± ``config.scan_periods``
+    patch's shadow and a trust region stays in its start's basin, so the
+    first pass first evaluates a scan along x over ± ``config.scan_periods``
     periods. Then COBYQA (scipy's model-based trust-region method) from
-    ``start``, and again from the scan's most likely point where that is
-    not the start, in units of ``config.steps`` (m per axis), with a first
-    trust region of ``config.trust_radius`` of them, until the region has shrunk to
+    ``start``, and again from the scan's most likely point where that lies
+    over half a period from the first search's end, in units of
+    ``config.steps`` (m per axis), with a first trust region of
+    ``config.trust_radius`` of them, until the region has shrunk to
     ``config.tolerance`` (m) or after ``config.max_evaluations``; the start
     is its first point, so the result is never less likely than the start.
     The evidence is smooth in p (exact-area visibility) and, within one
@@ -200,7 +202,8 @@ def polish_by_evidence(
         finer = setup.with_scene_shape((rows, cols * factor))
         # from the first pass's end and from stage 3's estimate, the more likely
         # end kept: on the finer grid's own lattice ripple (one period 2.6 mm
-        # for nature2019) the first pass's end can lie one period off
+        # for nature2019) the first pass's end can lie one period off; no scan,
+        # as the first pass's scan chose that end's basin
         best, trace["refined"] = _evidence_search(
             finer,
             y,
@@ -208,6 +211,7 @@ def polish_by_evidence(
             config,
             lambda n: report("evidence", 0.6 + 0.39 * min(n / 50.0, 1.0)),
             blas_threads=config.refine_blas_threads,
+            scan=False,
         )
     # a run-away end (unmodelled detail): stage 3's estimate stands
     trace["kept_start"] = too_far(best)
@@ -226,10 +230,12 @@ def _evidence_search(
     on_evaluation: Callable[[int], None],
     *,
     blas_threads: int = 1,
+    scan: bool = True,
 ) -> tuple[NDArray, dict]:
     """Trust-region runs of :func:`polish_by_evidence` on ``setup``'s grids.
 
-    One run from each of ``starts`` (one point (3,) or several), all under
+    One run from each of ``starts`` (one point (3,) or several; each with
+    the scan along x where ``scan``), all under
     the α calibrated at the first, and the most likely end is kept. Returns that
     end and the trace: the winning run's start and end, −2 log p at both,
     α, every evaluation's point and value (``path``, all runs), the scene
@@ -268,7 +274,7 @@ def _evidence_search(
                 misfits,
                 on_evaluation,
                 known=known if k == 0 else None,
-                scan=_scan_offsets(setup, origin, config),
+                scan=_scan_offsets(setup, origin, config) if scan else None,
             )
             for k, origin in enumerate(candidates)
         ]
@@ -307,10 +313,11 @@ def _trust_region_run(
     """One run of :func:`_evidence_search` from ``origin``: the scan, then COBYQA.
 
     −2 log p at ``origin`` and at ``origin`` + ``scan`` along x, then a
-    COBYQA search from ``origin`` and, where a scanned point is the more
-    likely, another from it. In u = (p − origin) / ``config.steps``,
-    bounded in depth to where the occluder lies between the scene and the
-    wall; a point asked for twice is evaluated once. Appends each evaluation
+    COBYQA search from ``origin`` and, where the most likely scanned point
+    lies over half a period from that search's end, another from it. In
+    u = (p − origin) / ``config.steps``, bounded in depth to where the
+    occluder lies between the scene and the wall; a point asked for twice
+    is evaluated once. Appends each evaluation
     to ``path`` and its misfit to ``misfits`` (by point); returns (−2 log p
     at the end, the start, the end, −2 log p at the start). The start is
     the first point evaluated, so the end is never less likely than it;
@@ -373,11 +380,19 @@ def _trust_region_run(
         u = np.array([dx / scale[0], 0.0, 0.0])
         trials.append((value(u), u))
     u_lowest = min(trials, key=lambda t: t[0])[1]
+    searched = len(path)
     search(start)
     if np.any(u_lowest):
-        # a scanned point more likely than the start: its basin may be deeper
-        # (its point is not its basin's lowest, nor the start the start's)
-        search(u_lowest)
+        # the scan's most likely point more than half a period from the search's
+        # end lies in another basin, which may be the deeper (its point is not
+        # its basin's lowest, nor the start the start's): a search from it too
+        half_period = float(np.max(np.abs(scan))) / (2.0 * config.scan_periods)
+        ended = min(
+            [(origin.tolist(), trials[0][0])] + [q for q in path[searched:] if np.isfinite(q[1])],
+            key=lambda q: q[1],
+        )
+        if abs(origin[0] + u_lowest[0] * scale[0] - ended[0][0]) > half_period:
+            search(u_lowest)
     # the end is the run's most likely point, not scipy's: an evaluation cut off by
     # maxfev is not taken into the model, so its result can miss the best
     run = path[first_index:]
