@@ -382,7 +382,7 @@ def _trust_region_run(
     u_lowest = min(trials, key=lambda t: t[0])[1]
     searched = len(path)
     search(start)
-    if np.any(u_lowest):
+    if scan is not None and np.any(u_lowest):
         # the scan's most likely point more than half a period from the search's
         # end lies in another basin, which may be the deeper (its point is not
         # its basin's lowest, nor the start the start's): a search from it too
