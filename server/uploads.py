@@ -95,31 +95,29 @@ def parse_options(
     flag = (ensemble or "").strip().lower()
     if flag not in _TRUE | _FALSE:
         raise InputError(f"ensemble: expected true or false, got '{flag[:20]}'")
-    lam_value: float | None = None
-    if lam is not None and lam.strip():
-        try:
-            lam_value = float(lam)
-        except ValueError:
-            lam_value = -1.0
-        if not (math.isfinite(lam_value) and lam_value >= 0):
-            raise InputError(f"lambda: expected a non-negative number, got '{lam[:30]}'")
-    scale: float | None = None
-    if difference_scale is not None and difference_scale.strip():
-        try:
-            scale = float(difference_scale)
-        except ValueError:
-            scale = -1.0
-        if not (math.isfinite(scale) and scale >= 0):
-            raise InputError(
-                "difference_scale: expected a non-negative number of wall rows, "
-                f"got '{difference_scale[:30]}'"
-            )
+    lam_value = _non_negative(lam, "lambda", "a non-negative number")
+    scale = _non_negative(
+        difference_scale, "difference_scale", "a non-negative number of wall rows"
+    )
     return {
         "occluder": position,
         "ensemble": flag in _TRUE,
         "lambda": lam_value,
         "difference_scale": scale,
     }
+
+
+def _non_negative(text: str | None, field: str, expected: str) -> float | None:
+    """A form field holding a finite number ≥ 0, or None where it is absent or blank."""
+    if text is None or not text.strip():
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (math.isfinite(value) and value >= 0):
+        raise InputError(f"{field}: expected {expected}, got '{text[:30]}'")
+    return value
 
 
 def job_options(spec: dict[str, Any]) -> JobOptions:

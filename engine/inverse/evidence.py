@@ -145,39 +145,26 @@ class SceneEvidence:
         #: precision kept (None until then, and without a single-precision Gram)
         self.at_calibration: tuple[float, NDArray[np.float64]] | None = None
 
-    def _project(self, a: NDArray) -> NDArray[np.float64]:
-        """Π a for a (M, k): a with its room light (:func:`room_light_basis`) removed."""
-        rows, cols = self.wall_shape
-        # in place: for A (6,552 × 2,088 in float64, 109 MB) each fresh array
-        # costs a pass of page faults
-        cube = np.array(a, dtype=np.float64, order="C").reshape(rows, cols, -1)
-        cube -= cube.mean(axis=0, keepdims=True)
-        b = cube.reshape(rows * cols, -1)
-        # bᵀ (Fortran-ordered: no copy, updated in place) −= (bᵀ planes) planesᵀ
-        coefficients = scipy.linalg.blas.dgemm(1.0, b.T, self._planes)
-        updated = scipy.linalg.blas.dgemm(
-            -1.0, coefficients, self._planes.T, beta=1.0, c=b.T, overwrite_c=True
-        )
-        return np.asarray(updated.T)
+    def _project(self, a: NDArray, dtype: type = np.float64) -> NDArray:
+        """Π a for a (M, k): a with its room light (:func:`room_light_basis`) removed.
 
-    def _project_single(self, a: NDArray) -> NDArray[np.float32]:
-        """Π A in single precision, for A (M, N) as the kernel gives it (float32).
-
-        The column means are accumulated in double and the plane
-        coefficients formed in single precision; the result differs from
-        the double-precision Π A by the rounding of a float32 entry, the
-        size of A's own. Half the bytes of :meth:`_project`'s passes, and
-        the single-precision Gram needs no conversion of B.
+        In ``dtype``: float32 for A as the kernel gives it, where the Gram is
+        single precision (half the bytes of every pass, and the Gram needs no
+        conversion); the column means are accumulated in double either way,
+        so a float32 result differs from the double one by the rounding of
+        an entry, the size of A's own.
         """
         rows, cols = self.wall_shape
         cube = np.asarray(a).reshape(rows, cols, -1)
-        means = cube.mean(axis=0, dtype=np.float64, keepdims=True).astype(np.float32)
-        b = np.subtract(cube, means, dtype=np.float32).reshape(rows * cols, -1)
-        planes = self._planes.astype(np.float32)
-        coefficients = scipy.linalg.blas.sgemm(1.0, b.T, planes)
-        updated = scipy.linalg.blas.sgemm(
-            -1.0, coefficients, planes.T, beta=1.0, c=b.T, overwrite_c=True
-        )
+        means = cube.mean(axis=0, dtype=np.float64, keepdims=True).astype(dtype)
+        # one fresh array (for A, 6,552 × 2,088 in float64, 109 MB, each costs a
+        # pass of page faults), then updated in place
+        b = np.subtract(cube, means, dtype=dtype).reshape(rows * cols, -1)
+        planes: NDArray = self._planes.astype(dtype, copy=False)
+        gemm = scipy.linalg.blas.sgemm if dtype == np.float32 else scipy.linalg.blas.dgemm
+        # bᵀ (Fortran-ordered: no copy, updated in place) −= (bᵀ planes) planesᵀ
+        coefficients = gemm(1.0, b.T, planes)
+        updated = gemm(-1.0, coefficients, planes.T, beta=1.0, c=b.T, overwrite_c=True)
         return np.asarray(updated.T)
 
     def _gram(self, b: NDArray) -> NDArray[np.float64]:
@@ -295,7 +282,7 @@ class SceneEvidence:
         if self.alpha is None:
             self.calibrate(a)
         single = self.single_precision_gram and np.asarray(a).dtype == np.float32
-        b = self._project_single(a) if single else self._project(a)
+        b = self._project(a, np.float32 if single else np.float64)
         return self._evaluate_projected(b, self._gram_upper(b))
 
     def _evaluate_projected(self, b: NDArray, upper: NDArray) -> tuple[float, NDArray[np.float64]]:
