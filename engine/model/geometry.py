@@ -18,11 +18,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import LimitError, SetupError
+from periscope.engine.model.coplanar import merge_coplanar_triangles
 
 FloatArray = NDArray[np.float64]
 
@@ -300,8 +302,32 @@ class OccluderPart:
 
     def triangles(self, anchor: tuple[float, float, float] | NDArray) -> FloatArray:
         """Absolute triangles of this part with the occluder's anchor at ``anchor``."""
+        return self._placed(self.local_triangles, anchor)
+
+    @cached_property
+    def shadow_mesh(self) -> tuple[FloatArray, NDArray[np.int8]]:
+        """The part's triangles with each plane's merged, and their facing signs (local).
+
+        :func:`~periscope.engine.model.coplanar.merge_coplanar_triangles` of
+        :attr:`local_triangles` with the signs of
+        :func:`closed_surface_orientation` (0 for an open mesh): the same
+        shadow from every point, from as few triangles as each plane's
+        outline needs. Computed once per part.
+        """
+        return merge_coplanar_triangles(
+            self.local_triangles, closed_surface_orientation(self.local_triangles)
+        )
+
+    def shadow_triangles(self, anchor: tuple[float, float, float] | NDArray) -> FloatArray:
+        """As :meth:`triangles`, the part's own from :attr:`shadow_mesh` (the stand's as there)."""
+        return self._placed(self.shadow_mesh[0], anchor)
+
+    def _placed(
+        self, local: FloatArray, anchor: tuple[float, float, float] | NDArray
+    ) -> FloatArray:
+        """``local`` triangles moved to the anchor, the stand's two appended."""
         origin = np.asarray(anchor, dtype=np.float64) + np.asarray(self.offset, dtype=np.float64)
-        tris = self.local_triangles + origin
+        tris = local + origin
         if self.stand_width > 0.0:
             lo = tris.reshape(-1, 3).min(0)
             hi = tris.reshape(-1, 3).max(0)
@@ -374,6 +400,23 @@ class Occluder:
         for p in self.parts:
             closed = closed_surface_orientation(p.local_triangles)
             signs.append(np.zeros(len(p.local_triangles), np.int8) if closed is None else closed)
+            signs.append(np.zeros(2 if p.stand_width > 0.0 else 0, np.int8))
+        return np.concatenate(signs)
+
+    def shadow_triangles(self, anchor: tuple[float, float, float] | NDArray) -> FloatArray:
+        """All triangles as :meth:`triangles`, each part's planes merged.
+
+        Each part's come from :attr:`OccluderPart.shadow_mesh`: the union of
+        their shadows from every point is that of :meth:`triangles`; what
+        the coverage kernel projects.
+        """
+        return np.concatenate([p.shadow_triangles(anchor) for p in self.parts])
+
+    def shadow_facing_signs(self) -> NDArray[np.int8]:
+        """Per triangle of :meth:`shadow_triangles`: +1 for a closed surface's, 0 for any other."""
+        signs = []
+        for p in self.parts:
+            signs.append(p.shadow_mesh[1])
             signs.append(np.zeros(2 if p.stand_width > 0.0 else 0, np.int8))
         return np.concatenate(signs)
 

@@ -21,8 +21,10 @@ Three kernels evaluate V:
 * ``coverage`` (``kernels/transport_mesh.cl``, any triangle mesh): the
   exact visible fraction of each cell, by a sweep over the z-events of the
   triangles' shadows (the union of the shadows merged exactly on one line
-  per slab between events); its triangles are culled through clusters and
-  groups of nearby triangles (:func:`cluster_triangles`);
+  per slab between events), of the mesh with each plane's triangles merged
+  (:mod:`~periscope.engine.model.coplanar`: the same shadow, fewer
+  triangles); they are culled through clusters and groups of nearby
+  triangles (:func:`cluster_triangles`);
 * ``rays`` (``kernels/transport.cl``, any occluder): V at each cell centre by
   ray casting against the occluder's triangles.
 
@@ -276,13 +278,14 @@ class TransportModel:
             upload(mu_v, np.float32),
         ]
         if visibility == "coverage":
-            tris = setup.occluder.triangles((0.0, 0.5, 0.1))
+            # each plane's triangles merged: the same shadow, fewer primitives
+            tris = setup.occluder.shadow_triangles((0.0, 0.5, 0.1))
             kept = distinct_triangles(tris)
             order, cluster_start, group_start = cluster_triangles(tris[kept])
             self._order = kept[order]
             self._n_prims = len(self._order)  # the distinct triangles, clustered
             self._cluster_start, self._group_start = cluster_start, group_start
-            facing = setup.occluder.facing_signs()[self._order]
+            facing = setup.occluder.shadow_facing_signs()[self._order]
             self._clusters = [
                 upload(cluster_start, np.int32),
                 upload(group_start, np.int32),
@@ -357,7 +360,7 @@ class TransportModel:
         if self.visibility == "area":
             return [stack([rectangle_coefficients(occ.rectangles(p), d) for p in positions])]
         if self.visibility == "coverage":
-            tris = [occ.triangles(p)[self._order] for p in positions]
+            tris = [occ.shadow_triangles(p)[self._order] for p in positions]
             return [
                 stack([projection_coefficients(t, d) for t in tris]),
                 stack(
