@@ -33,6 +33,17 @@
  * (facing != 0) only those of one projected orientation are, since a line
  * through it crosses one of each.
  *
+ * Interior patches of a closed surface.  The union U of one orientation's
+ * projected triangles is bounded by the projections of the silhouette
+ * edges, those between a kept triangle and one that is not (neighbour[],
+ * from the host; -1 where a triangle has no neighbour across an edge, as
+ * in every open mesh, and such an edge counts as silhouette).  A patch is
+ * connected, so when a kept triangle has area in it and no silhouette edge
+ * of its kept triangles meets it, the patch lies inside U: it is dark, with
+ * no sweep.  A neighbour counts as kept only when its projected area has
+ * the kept sign by more than rounding (ROBUST), so a doubtful edge sends the
+ * patch to the sweep, never the other way.
+ *
  * Culling.  The host orders the triangles into clusters of nearby triangles
  * (cluster_start) and the clusters into groups (group_start), and gives each
  * cluster and group its 3-D bounding box as projection coefficients (below).
@@ -67,6 +78,8 @@
  *   facing        [n_tris]           char    +1 / -1: a closed surface's triangle,
  *                                            kept only where its projection has
  *                                            that orientation; 0: always kept
+ *   neighbour     [n_tris][3]        int     the triangle across edge e (vertices
+ *                                            e, e+1) of a closed surface, else -1
  *   unoccluded [M][N]                float   the sum without visibility
  *                                            (transport_unoccluded.cl), which
  *                                            the shadowed part is subtracted from
@@ -260,6 +273,40 @@ static int add_crossing(float *ev, int n, const float xa, const float za, const 
     return add_event(ev, n, za + t * rz, hh);
 }
 
+/* Twice the signed area of triangle p projected from (wx, wz), relative to
+ * the patch centre (cx, cz), in the float arithmetic take_triangle uses; and
+ * in *bound the size of its rounding (the products' magnitudes). */
+static float projected_area2(__global const geom_t *p, const geom_t wx, const geom_t wz,
+                             const geom_t cx, const geom_t cz, float *qx, float *qz, float *bound)
+{
+    for (int v = 0; v < 3; ++v) {
+        qx[v] = (float)(p[3 * v] + p[3 * v + 2] * wx - cx);
+        qz[v] = (float)(p[3 * v + 1] + p[3 * v + 2] * wz - cz);
+    }
+    const float a = (qx[1] - qx[0]) * (qz[2] - qz[0]), b = (qz[1] - qz[0]) * (qx[2] - qx[0]);
+    *bound = fabs(a) + fabs(b);
+    return a - b;
+}
+
+/* 1 unless the segment (x0, z0)-(x1, z1) surely misses the closed patch
+ * [-hw, hw] x [-hh, hh] (apart boxes, or all four corners strictly on one
+ * side of its line). */
+static int segment_meets_patch(const float x0, const float z0, const float x1, const float z1,
+                               const float hw, const float hh)
+{
+    if (fmax(x0, x1) < -hw || fmin(x0, x1) > hw || fmax(z0, z1) < -hh || fmin(z0, z1) > hh)
+        return 0;
+    const float ex = x1 - x0, ez = z1 - z0;
+    const float base = -ex * z0 + ez * x0;
+    const float c0 = base + ex * -hh - ez * -hw, c1 = base + ex * -hh - ez * hw;
+    const float c2 = base + ex * hh - ez * -hw, c3 = base + ex * hh - ez * hw;
+    return !((c0 > 0 && c1 > 0 && c2 > 0 && c3 > 0) || (c0 < 0 && c1 < 0 && c2 < 0 && c3 < 0));
+}
+
+/* A projected area counts as of the kept sign only beyond this multiple of
+ * its rounding bound. */
+#define ROBUST 1e-4f
+
 #define TAKE_NONE 0
 #define TAKE_FULL 1
 #define TAKE_OVER 2
@@ -268,23 +315,19 @@ static int add_crossing(float *ev, int n, const float xa, const float za, const 
  * append it to (vx, vz) when its projection has area in common with the
  * patch.  TAKE_FULL when it contains the patch, TAKE_OVER when TRI_CAP
  * triangles are already kept, else TAKE_NONE. */
-static int take_triangle(__global const geom_t *p, const int facing, const geom_t wx,
-                         const geom_t wz, const geom_t cx, const geom_t cz, const float hw,
-                         const float hh, float (*vx)[3], float (*vz)[3], int *n_t, float *zlo,
-                         float *zhi)
+static int take_triangle(__global const geom_t *p, const int index, const int facing,
+                         const geom_t wx, const geom_t wz, const geom_t cx, const geom_t cz,
+                         const float hw, const float hh, float (*vx)[3], float (*vz)[3],
+                         int *tid, int *n_t, float *zlo, float *zhi)
 {
-    float qx[3], qz[3];
-    for (int v = 0; v < 3; ++v) {
-        qx[v] = (float)(p[3 * v] + p[3 * v + 2] * wx - cx);
-        qz[v] = (float)(p[3 * v + 1] + p[3 * v + 2] * wz - cz);
-    }
+    float qx[3], qz[3], bound;
+    const float area2 = projected_area2(p, wx, wz, cx, cz, qx, qz, &bound);
     const float xmin = fmin(fmin(qx[0], qx[1]), qx[2]);
     const float xmax = fmax(fmax(qx[0], qx[1]), qx[2]);
     const float zmin = fmin(fmin(qz[0], qz[1]), qz[2]);
     const float zmax = fmax(fmax(qz[0], qz[1]), qz[2]);
     if (xmax <= -hw || xmin >= hw || zmax <= -hh || zmin >= hh)
         return TAKE_NONE;
-    const float area2 = (qx[1] - qx[0]) * (qz[2] - qz[0]) - (qz[1] - qz[0]) * (qx[2] - qx[0]);
     if (area2 == 0.0f || facing * area2 < 0)
         return TAKE_NONE; /* edge-on, or a closed surface's other side */
     const int meets = meets_patch(qx, qz, area2 > 0 ? 1.0f : -1.0f, hw, hh);
@@ -298,6 +341,7 @@ static int take_triangle(__global const geom_t *p, const int facing, const geom_
         vx[*n_t][v] = qx[v];
         vz[*n_t][v] = qz[v];
     }
+    tid[*n_t] = index;
     *zlo = fmin(*zlo, zmin);
     *zhi = fmax(*zhi, zmax);
     ++*n_t;
@@ -313,7 +357,7 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
                              __global const float *mu_h, __global const float *mu_v,
                              __global const geom_t *proj, __global const geom_t *boxes,
                              __global const int *cluster_start, __global const int *group_start,
-                             __global const char *facing,
+                             __global const char *facing, __global const int *neighbour,
                              __global const float *unoccluded, __global float *out,
                              __global int *overflow)
 {
@@ -413,14 +457,15 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
         const geom_t cx = patch_x[jc];
         /* the triangles that reach the patch, relative to its centre */
         float vx[TRI_CAP][3], vz[TRI_CAP][3];
+        int tid[TRI_CAP];
         int n_t = 0, full = 0, over = 0;
         float zlo = INFINITY, zhi = -INFINITY;
         if (binned) {
             for (int i = 0; i < n_bin && !full && !over; ++i) {
                 if (bin_hi[i] - cx < -half_w || bin_lo[i] - cx > half_w)
                     continue;
-                const int r = take_triangle(tri + (size_t)bin[i] * 9, facing[bin[i]], wx, wz, cx,
-                                            cz, hw, hh, vx, vz, &n_t, &zlo, &zhi);
+                const int r = take_triangle(tri + (size_t)bin[i] * 9, bin[i], facing[bin[i]], wx,
+                                            wz, cx, cz, hw, hh, vx, vz, tid, &n_t, &zlo, &zhi);
                 full = r == TAKE_FULL;
                 over = r == TAKE_OVER;
             }
@@ -439,8 +484,8 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
                     continue;
             }
             for (int t = cluster_start[k]; t < cluster_start[k + 1] && !full && !over; ++t) {
-                const int r = take_triangle(tri + (size_t)t * 9, facing[t], wx, wz, cx, cz, hw,
-                                            hh, vx, vz, &n_t, &zlo, &zhi);
+                const int r = take_triangle(tri + (size_t)t * 9, t, facing[t], wx, wz, cx, cz,
+                                            hw, hh, vx, vz, tid, &n_t, &zlo, &zhi);
                 full = r == TAKE_FULL;
                 over = r == TAKE_OVER;
             }
@@ -455,6 +500,26 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
         }
         if (n_t == 0)
             continue;
+
+        /* inside a closed surface's shadow: no silhouette edge meets the patch */
+        int rim = 0;
+        for (int t = 0; t < n_t && !rim; ++t)
+            for (int e = 0; e < 3 && !rim; ++e) {
+                const int u = neighbour[3 * tid[t] + e];
+                if (u >= 0) {
+                    float ux[3], uz[3], bound;
+                    const float area2 = projected_area2(tri + (size_t)u * 9, wx, wz, cx, cz, ux,
+                                                        uz, &bound);
+                    if (facing[u] * area2 > ROBUST * bound)
+                        continue; /* a kept neighbour: the edge is inside U */
+                }
+                const int f = (e + 1) % 3;
+                rim = segment_meets_patch(vx[t][e], vz[t][e], vx[t][f], vz[t][f], hw, hh);
+            }
+        if (!rim) {
+            row_out[jc] = 0.0f;
+            continue;
+        }
 
         /* each edge's dx/dz (0 for a horizontal edge, never used) */
         float edge_slope[TRI_CAP][3];

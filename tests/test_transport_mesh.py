@@ -19,7 +19,12 @@ import numpy as np
 import pytest
 from conftest import CHAIR_BOXES, TRUE_POSITION, free_transport, relative_error, small_setup
 from periscope.engine.model import transport as transport_module
-from periscope.engine.model.geometry import OccluderPart, rectangle_xz
+from periscope.engine.model.adjacency import edge_neighbours
+from periscope.engine.model.geometry import (
+    OccluderPart,
+    closed_surface_orientation,
+    rectangle_xz,
+)
 from periscope.engine.model.oracle import oracle_coverage_transport
 from periscope.engine.model.setup import Setup
 from periscope.engine.model.transport import (
@@ -136,12 +141,19 @@ def test_plate_as_a_mesh_equals_the_exact_area_kernel() -> None:
 
 
 def test_patches_inside_the_shadow_are_exactly_dark() -> None:
-    """Patches inside one triangle's shadow, or inside a union of several, are 0."""
+    """Patches inside one triangle's shadow, inside a union of several, inside a closed box: 0.
+
+    The two halves lie in planes 1 mm apart (one plane's would be merged
+    into one rectangle); the box's patches are dark through the kernel's
+    interior test (no silhouette edge meets them), the others through the
+    sweep.
+    """
     big = rectangle_xz(0.0, 1.2, 0.0, 0.1, 0.0)
     split = np.concatenate(
-        [rectangle_xz(0.0, 0.6, 0.0, 0.1, 0.0), rectangle_xz(0.6, 1.2, 0.0, 0.1, 0.0)]
+        [rectangle_xz(0.0, 0.6, 0.0, 0.1, 0.0), rectangle_xz(0.6, 1.2, 0.0, 0.1, 0.001)]
     )
-    for tris in (big, split):
+    box = OccluderPart.box((1.2, 0.05, 0.1)).local_triangles
+    for tris in (big, split, box):
         setup = small_setup(parts=[OccluderPart.mesh(tris)], subsamples=3)
         a = TransportModel(setup, visibility="coverage").matrix((-0.3, 0.5, 0.2))
         o = oracle_coverage_transport(setup, (-0.3, 0.5, 0.2))
@@ -219,6 +231,34 @@ def test_coverage_at_4_cells_beats_rays_at_8_against_rays_at_32() -> None:
     assert relative_error(transport(4, "coverage"), limit) < 0.5 * relative_error(
         transport(8, "rays"), limit
     )
+
+
+def test_edge_neighbours_of_closed_surfaces_only() -> None:
+    rng = np.random.default_rng(1500)
+    box = OccluderPart.box((0.05, 0.04, 0.06)).local_triangles
+    tets = tetrahedra(rng, 2, 0.05) + 1.0  # apart from the box
+    tris = np.concatenate([box, tets])
+    facing = closed_surface_orientation(tris)
+    assert facing is not None
+    nb = edge_neighbours(tris, facing)
+    assert nb.shape == (len(tris), 3) and np.all(nb >= 0)
+    for t in range(len(tris)):
+        for e in range(3):
+            u = nb[t, e]
+            assert t in nb[u] and u != t
+            # the two share the edge's end points
+            edge = {tuple(tris[t, e]), tuple(tris[t, (e + 1) % 3])}
+            assert edge <= {tuple(v) for v in tris[u]}
+            # and stay within one surface: the box's 12, the tetrahedra's 4 each
+            assert (t < 12) == (u < 12) and (t < 12 or (t - 12) // 4 == (u - 12) // 4)
+    # a triangle missing: the three edges it shared lose their neighbour
+    assert np.sum(edge_neighbours(box[:-1], facing[:11]) == -1) == 3
+    # a mesh not declared closed (facing 0): no neighbours
+    assert np.all(edge_neighbours(tris, np.zeros(len(tris), np.int8)) == -1)
+    # a flipped triangle (an orientation that disagrees across its edges) loses them
+    flipped = facing.copy()
+    flipped[0] *= -1
+    assert np.all(edge_neighbours(tris, flipped)[0] == -1)
 
 
 def test_distinct_triangles_and_clusters() -> None:

@@ -51,6 +51,7 @@ from collections.abc import Callable, Iterator, Sequence
 import numpy as np
 import pyopencl as cl
 from numpy.typing import NDArray
+from periscope.engine.model.adjacency import edge_neighbours
 from periscope.engine.model.opencl import build_program, get_state
 from periscope.engine.model.setup import Setup
 
@@ -290,6 +291,7 @@ class TransportModel:
                 upload(cluster_start, np.int32),
                 upload(group_start, np.int32),
                 upload(facing, np.int8),
+                upload(edge_neighbours(tris[self._order], facing), np.int32),
             ]
         elif visibility == "area":
             self._n_prims = len(setup.occluder.rectangles((0.0, 0.5, 0.1)))
