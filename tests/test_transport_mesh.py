@@ -180,9 +180,17 @@ def test_kernel_capacities_and_culling_lists_change_nothing(
     tris = centres + rng.normal(scale=0.008, size=(160, 3, 3))
     tris -= tris.reshape(-1, 3).min(0)
     setup = small_setup(wall=(8, 8), parts=[OccluderPart.mesh(tris)], subsamples=2)
-    reference = TransportModel(setup, visibility="coverage").matrix((0.4, 0.5, 0.2))
+    sized = TransportModel(setup, visibility="coverage")
+    reference = sized.matrix((0.4, 0.5, 0.2))
+    # the row's lists are sized to the mesh: 160 triangles binned, 20 clusters kept
+    assert sized._capacity["BIN_CAP"] == 160 and sized._capacity["ROW_CAP"] == 32
     monkeypatch.setattr(
         transport_module, "COVERAGE_CAPACITY", transport_module.COVERAGE_CAPACITY | capacity
+    )
+    monkeypatch.setattr(
+        transport_module,
+        "LIST_CAP_MAX",
+        {k: min(v, capacity.get(k, v)) for k, v in transport_module.LIST_CAP_MAX.items()},
     )
     model = TransportModel(setup, visibility="coverage")
     a = model.matrix((0.4, 0.5, 0.2))

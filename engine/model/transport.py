@@ -77,6 +77,12 @@ COVERAGE_CAPACITY = {
     "PIECE_CAP": 8,
 }
 
+#: The largest ``BIN_CAP`` and ``ROW_CAP`` sized to a mesh (from the first
+#: values up to these): 256 binned triangles made the closed 336- and
+#: 1,000-triangle spheres' full-size A 1.3× and 1.6× faster than 48, and the
+#: private lists (12 bytes per binned triangle) stay a few kB per work-item.
+LIST_CAP_MAX = {"BIN_CAP": 256, "ROW_CAP": 64}
+
 
 def falloff_tables(setup: Setup) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Emitter fall-off per (wall column, sample column) and (wall row, sample row).
@@ -257,7 +263,6 @@ class TransportModel:
         self._real = np.float64 if state.has_fp64 else np.float32
         s = setup.scene.subsamples
         self._capacity = dict(COVERAGE_CAPACITY)
-        self._kernel = self._build_kernel()
         mu_h, mu_v = falloff_tables(setup)
         ox, oz = setup.scene.subsample_offsets()
         ctx = state.context
@@ -285,6 +290,11 @@ class TransportModel:
             order, cluster_start, group_start = cluster_triangles(tris[kept])
             self._order = kept[order]
             self._n_prims = len(self._order)  # the distinct triangles, clustered
+            # a row's lists sized to the mesh, within the bounds (walking every
+            # cluster per patch past them is the slow path)
+            for name, count in (("BIN_CAP", self._n_prims), ("ROW_CAP", len(cluster_start) - 1)):
+                low, high = self._capacity[name], LIST_CAP_MAX[name]
+                self._capacity[name] = int(min(max(low, count), high))
             self._cluster_start, self._group_start = cluster_start, group_start
             facing = setup.occluder.shadow_facing_signs()[self._order]
             self._clusters = [
@@ -299,6 +309,7 @@ class TransportModel:
             self._n_prims = setup.occluder.triangle_count
         patch_area = setup.scene.patch_width * setup.scene.patch_height
         self._scale = np.float32(setup.wall.distance**2 * patch_area / s**2)
+        self._kernel = self._build_kernel()
         self._unoccluded = self._unoccluded_sums(s)
         # output buffers of finished launches, by size, for the next ones: a
         # fresh allocation per launch costs page faults on every first touch
