@@ -14,7 +14,6 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-from periscope.engine.errors import InputError
 from periscope.engine.model.setup import Setup
 
 
@@ -202,18 +201,8 @@ def oracle_coverage_transport(
     kernel's lines); the weight D²/r⁴·μ is taken at the cell centre, as in
     :func:`oracle_area_transport`. ``progress`` is called as
     ``progress(done, total)`` every 64 wall pixels (rows of A).
-
-    Raises
-    ------
-    InputError
-        When Shapely (the ``oracle`` extra) is not installed.
     """
-    try:
-        import shapely
-    except ImportError as exc:
-        raise InputError(
-            "the mesh coverage oracle needs Shapely: pip install 'periscope[oracle]'"
-        ) from exc
+    import shapely
 
     scene = setup.scene
     tris = setup.occluder.triangles(np.asarray(position, dtype=np.float64))
