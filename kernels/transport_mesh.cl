@@ -505,16 +505,17 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
         int rim = 0;
         for (int t = 0; t < n_t && !rim; ++t)
             for (int e = 0; e < 3 && !rim; ++e) {
+                const int f = (e + 1) % 3;
+                if (!segment_meets_patch(vx[t][e], vz[t][e], vx[t][f], vz[t][f], hw, hh))
+                    continue; /* an edge away from the patch bounds nothing in it */
                 const int u = neighbour[3 * tid[t] + e];
+                rim = 1; /* silhouette, unless a kept neighbour lies across it */
                 if (u >= 0) {
                     float ux[3], uz[3], bound;
                     const float area2 = projected_area2(tri + (size_t)u * 9, wx, wz, cx, cz, ux,
                                                         uz, &bound);
-                    if (facing[u] * area2 > ROBUST * bound)
-                        continue; /* a kept neighbour: the edge is inside U */
+                    rim = !(facing[u] * area2 > ROBUST * bound);
                 }
-                const int f = (e + 1) % 3;
-                rim = segment_meets_patch(vx[t][e], vz[t][e], vx[t][f], vz[t][f], hw, hh);
             }
         if (!rim) {
             row_out[jc] = 0.0f;

@@ -65,8 +65,6 @@ def merge_coplanar_triangles(
         +1 for triangles of closed surfaces (their vertex order carries the
         orientation), 0 for the others.
     """
-    import shapely
-
     tris = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
     sign = np.zeros(len(tris), np.int8) if signs is None else np.asarray(signs, np.int8)
     cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
@@ -97,34 +95,16 @@ def merge_coplanar_triangles(
     out_signs: list[NDArray[np.int8]] = []
     for g in range(int(group.max()) + 1):
         members = np.flatnonzero(group == g)
-        if len(members) == 1:
-            i = members[0]
-            out_tris.append(tris[i : i + 1])
-            out_signs.append(np.array([1 if sign[i] else 0], np.int8))
-            if sign[i] < 0:
-                out_tris[-1] = out_tris[-1][:, ::-1]
-            continue
-        n = normal[members].mean(axis=0)
-        n /= np.linalg.norm(n)
-        helper = np.eye(3)[int(np.argmin(np.abs(n)))]
-        e1 = np.cross(n, helper)
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(n, e1)
-        origin = n * float(offset[members].mean())
-        local = tris[members] - origin
-        uv = np.stack([local @ e1, local @ e2], axis=-1)
-        # corners on a straight run of the outline (to the tolerance) are dropped
-        union = shapely.simplify(shapely.union_all(shapely.polygons(uv)), tolerance * extent)
-        pieces = shapely.get_parts(shapely.constrained_delaunay_triangles(union))
-        if len(pieces) >= len(members):
-            # overlapping triangles: their union's outline has more corners
-            # than they have (each crossing of two edges); keep them
+        pieces = _united_pieces(tris[members], normal[members], offset[members], tolerance * extent)
+        if pieces is None:
+            # one triangle, or overlapping ones (their union's outline has a
+            # corner at every crossing of their edges): kept, oriented
             kept = tris[members].copy()
             kept[sign[members] < 0] = kept[sign[members] < 0][:, ::-1]
             out_tris.append(kept)
             out_signs.append(np.where(sign[members] == 0, 0, 1).astype(np.int8))
             continue
-        corners = np.stack([np.asarray(p.exterior.coords)[:3] for p in pieces])  # (K, 3, 2)
+        corners, origin, e1, e2 = pieces
         # counter-clockwise in (e1, e2) is a normal along +n
         ccw = (corners[:, 1, 0] - corners[:, 0, 0]) * (corners[:, 2, 1] - corners[:, 0, 1]) - (
             corners[:, 1, 1] - corners[:, 0, 1]
@@ -135,3 +115,34 @@ def merge_coplanar_triangles(
         out_tris.append(merged)
         out_signs.append(np.full(len(merged), 1 if side[members[0]] else 0, np.int8))
     return np.concatenate(out_tris), np.concatenate(out_signs)
+
+
+def _united_pieces(
+    tris: NDArray[np.float64], normal: NDArray[np.float64], offset: NDArray[np.float64], tol: float
+) -> tuple[NDArray[np.float64], ...] | None:
+    """One plane's triangles united and re-triangulated, in the plane's (e1, e2) frame.
+
+    Returns the corners (K, 3, 2), the plane's origin and its axes e1, e2
+    (e1 × e2 along the mean normal), or None where that needs as many
+    triangles as there are (one triangle, or overlapping ones).
+    """
+    import shapely
+
+    if len(tris) == 1:
+        return None
+    n = normal.mean(axis=0)
+    n /= np.linalg.norm(n)
+    helper = np.eye(3)[int(np.argmin(np.abs(n)))]
+    e1 = np.cross(n, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    origin = n * float(offset.mean())
+    local = tris - origin
+    uv = np.stack([local @ e1, local @ e2], axis=-1)
+    # corners on a straight run of the outline (to the tolerance) are dropped
+    union = shapely.simplify(shapely.union_all(shapely.polygons(uv)), tol)
+    pieces = shapely.get_parts(shapely.constrained_delaunay_triangles(union))
+    if len(pieces) >= len(tris):
+        return None
+    corners = np.stack([np.asarray(p.exterior.coords)[:3] for p in pieces])
+    return corners, origin, e1, e2

@@ -389,20 +389,6 @@ class Occluder:
             rects.append((xc - half, xc + half, 0.0, top, y))
         return np.asarray(rects, dtype=np.float64)
 
-    def facing_signs(self) -> NDArray[np.int8]:
-        """Per triangle of :meth:`triangles`: ±1 for a closed surface's, 0 for any other.
-
-        A part whose own triangles form closed orientable surfaces gets the
-        orientation signs of :func:`closed_surface_orientation`; open parts
-        and stands get 0 (every triangle counts).
-        """
-        signs = []
-        for p in self.parts:
-            closed = closed_surface_orientation(p.local_triangles)
-            signs.append(np.zeros(len(p.local_triangles), np.int8) if closed is None else closed)
-            signs.append(np.zeros(2 if p.stand_width > 0.0 else 0, np.int8))
-        return np.concatenate(signs)
-
     def shadow_triangles(self, anchor: tuple[float, float, float] | NDArray) -> FloatArray:
         """All triangles as :meth:`triangles`, each part's planes merged.
 
@@ -413,7 +399,13 @@ class Occluder:
         return np.concatenate([p.shadow_triangles(anchor) for p in self.parts])
 
     def shadow_facing_signs(self) -> NDArray[np.int8]:
-        """Per triangle of :meth:`shadow_triangles`: +1 for a closed surface's, 0 for any other."""
+        """Per triangle of :meth:`shadow_triangles`: +1 for a closed surface's, 0 for any other.
+
+        A part whose own triangles form closed orientable surfaces
+        (:func:`closed_surface_orientation`) gets +1 (its merged triangles'
+        vertex order carries the orientation); open parts and stands get 0
+        (every triangle counts).
+        """
         signs = []
         for p in self.parts:
             signs.append(p.shadow_mesh[1])
