@@ -135,18 +135,35 @@ def test_cli_bench_transport_rejects_bad_sizes(extra, capsys):
 def test_cli_bench_meshes_times_closed_spheres_and_their_soups(tmp_path, capsys):
     out, page = tmp_path / "meshes.json", tmp_path / "meshes.md"
     argv = ["bench", "meshes", "--triangles", "12,100", "--walls", "10", "--repeats", "1"]
+    argv += ["--open-up-to", "50"]
     assert main([*argv, "--json", str(out), "--markdown", str(page)]) == 0
     assert "ns/pair" in capsys.readouterr().out
     data = json.loads(out.read_text())
     assert data["benchmark"] == "meshes"
     assert [p["triangles"] for p in data["points"]] == [12, 100]
     for p in data["points"]:
-        assert p["wall_shape"] == [10, 10] and p["kernel_s"] > 0 and p["open_kernel_s"] > 0
+        assert p["wall_shape"] == [10, 10] and p["kernel_s"] > 0
         assert 0.005 < p["shadowed_fraction"] < 0.5  # the sphere casts a shadow
-    assert "mesh transport (coverage)" in page.read_text()
+    small, large = data["points"]
+    # the soup is timed only up to --open-up-to triangles
+    assert small["open_kernel_s"] > 0 and large["open_kernel_s"] is None
+    # the direct evaluation at peak: M*N*L*(5 + 6T) flop at 160 GFLOP/s
+    rays = 100 * small["n"] * small["subsamples"] ** 2
+    assert small["ray_casting_at_peak_s"] == pytest.approx(rays * (5 + 6 * 12) / 160e9)
+    text = page.read_text()
+    assert "mesh transport (coverage)" in text and "ray casting at peak" in text
 
 
 @pytest.mark.parametrize("extra", [["--triangles", "12,x"], ["--walls", "0"]])
 def test_cli_bench_meshes_rejects_bad_lists(extra, capsys):
     assert main(["bench", "meshes", *extra]) == 2
     assert "expected comma-separated positive integers" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [(["--open-up-to", "-1"], "--open-up-to"), (["--peak-gflops", "0"], "--peak-gflops")],
+)
+def test_cli_bench_meshes_rejects_bad_options(extra, message, capsys):
+    assert main(["bench", "meshes", *extra]) == 2
+    assert message in capsys.readouterr().err

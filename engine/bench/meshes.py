@@ -5,7 +5,15 @@ The occluder of each point is a closed sphere of the preset plate's size
 setup's occluder position, so that the shadow is the same at every count
 and only the mesh's resolution changes; each point also times the same
 sphere given as an open triangle soup (its closed-surface culling off), the
-case of a mesh whose triangles do not form closed surfaces.
+case of a mesh whose triangles do not form closed surfaces, up to a
+triangle count (the soup's sweep grows with the mesh, and at thousands of
+triangles it alone would take most of the benchmark's time).
+
+The event sweep has no fixed operation count per ray, so no fraction of the
+device's peak is measured for it; instead each point gives the time that
+the direct evaluation, point-sampled ray casting at (5 + 6T) flop per ray
+(:mod:`periscope.engine.bench.transport`), would need at the device's
+peak rate: the kernel's speed-up over the best ray casting could do.
 """
 
 from __future__ import annotations
@@ -28,6 +36,8 @@ from periscope.engine.model.transport import TransportModel
 #: The sweep of the issue "meshes fast": triangle counts and wall grids.
 MESH_TRIANGLES = (12, 100, 336, 1000, 5000)
 MESH_WALLS = ((63, 63), (126, 126), (252, 252))
+#: The open soup is timed up to this many triangles by default.
+OPEN_SOUP_MAX_TRIANGLES = 1000
 
 
 def sphere_mesh(triangles: int, diameter: float) -> NDArray[np.float64]:
@@ -77,8 +87,9 @@ class MeshPoint:
     subsamples: int
     setup_s: float
     kernel_s: float
-    open_kernel_s: float
+    open_kernel_s: float | None
     shadowed_fraction: float
+    ray_casting_at_peak_s: float
 
 
 @dataclass
@@ -89,6 +100,7 @@ class MeshBench:
     device: str
     position: tuple[float, float, float]
     diameter: float
+    peak_gflops: float
     points: list[MeshPoint] = field(default_factory=list)
     peak_rss_bytes: int = 0
 
@@ -122,6 +134,8 @@ def bench_meshes(
     triangles: Sequence[int] = MESH_TRIANGLES,
     walls: Sequence[tuple[int, int]] = MESH_WALLS,
     repeats: int = 2,
+    open_soup_up_to: int = OPEN_SOUP_MAX_TRIANGLES,
+    peak_gflops: float = 160.0,
     progress: Callable[[int, int], None] | None = None,
 ) -> MeshBench:
     """Time A(p_o) of the coverage kernel for spheres of ``triangles`` on ``walls``.
@@ -129,8 +143,12 @@ def bench_meshes(
     Each point builds its :class:`TransportModel` (``setup_s``: program,
     upload, clustering and the unoccluded sums), runs it once, then takes
     the median of ``repeats`` runs (``kernel_s``), and the same for the
-    sphere as an open soup (``open_kernel_s``). ``shadowed_fraction`` is the
-    fraction of (m, n) entries the sphere darkens by more than 0.1 %.
+    sphere as an open soup (``open_kernel_s``, None above
+    ``open_soup_up_to`` triangles). ``shadowed_fraction`` is the fraction of
+    (m, n) entries the sphere darkens by more than 0.1 %.
+    ``ray_casting_at_peak_s`` is M·N·L·(5 + 6T) / ``peak_gflops``: the
+    direct evaluation's time at the device's peak single-precision rate
+    (GFLOP/s; default 160, two AVX2/FMA cores at about 2.5 GHz).
     """
     if setup.occluder.position is None:
         raise InputError("the setup has no [occluder] position")
@@ -139,7 +157,11 @@ def bench_meshes(
     position = setup.occluder.position
     diameter = float(max(setup.occluder.parts[0].size))
     result = MeshBench(
-        setup=setup.name, device=get_state().describe(), position=position, diameter=diameter
+        setup=setup.name,
+        device=get_state().describe(),
+        position=position,
+        diameter=diameter,
+        peak_gflops=float(peak_gflops),
     )
     total = len(triangles) * len(walls)
     for i, count in enumerate(triangles):
@@ -152,9 +174,12 @@ def bench_meshes(
             grid = setup.with_wall_shape(wall)
 
             build, kernel, a, model = _timed(grid, closed, position, repeats)
-            _, open_kernel, b, _ = _timed(grid, OccluderPart.mesh(soup), position, repeats)
-            if not np.allclose(a, b, rtol=0, atol=1e-5 * float(a.max())):
-                raise AssertionError("closed-surface culling changed the matrix")
+            open_kernel = None
+            if len(tris) <= open_soup_up_to:
+                _, open_kernel, b, _ = _timed(grid, OccluderPart.mesh(soup), position, repeats)
+                if not np.allclose(a, b, rtol=0, atol=1e-5 * float(a.max())):
+                    raise AssertionError("closed-surface culling changed the matrix")
+            rays = grid.wall.size * grid.scene.size * grid.scene.subsamples**2
             free = model.matrix((-10.0, position[1], position[2]))  # far outside the light
             shadowed = float(np.mean(a < free * (1 - 1e-3)))
             result.points.append(
@@ -168,6 +193,7 @@ def bench_meshes(
                     kernel_s=kernel,
                     open_kernel_s=open_kernel,
                     shadowed_fraction=shadowed,
+                    ray_casting_at_peak_s=rays * (5 + 6 * len(tris)) / (1e9 * peak_gflops),
                 )
             )
             if progress is not None:

@@ -7,6 +7,14 @@ from typing import Any
 from periscope.engine.bench.table import Table
 
 
+def _ray_casting(pt: dict[str, Any]) -> str:
+    """The direct evaluation's time at peak and the kernel's speed-up over it."""
+    at_peak = pt.get("ray_casting_at_peak_s")
+    if at_peak is None:
+        return "-"
+    return f"{at_peak:.1f} ({at_peak / pt['kernel_s']:.0f}x)"
+
+
 def mesh_tables(data: dict[str, Any]) -> list[Table]:
     """The table of ``periscope bench meshes``: time against triangles and wall."""
     rows = []
@@ -21,8 +29,9 @@ def mesh_tables(data: dict[str, Any]) -> list[Table]:
                 f"{pt['setup_s']:.2f}",
                 f"{pt['kernel_s']:.3f}",
                 f"{1e9 * pt['kernel_s'] / pairs:.1f}",
-                f"{pt['open_kernel_s']:.3f}",
+                "-" if pt["open_kernel_s"] is None else f"{pt['open_kernel_s']:.3f}",
                 f"{100 * pt['shadowed_fraction']:.1f}",
+                _ray_casting(pt),
             ]
         )
     return [
@@ -38,9 +47,17 @@ def mesh_tables(data: dict[str, Any]) -> list[Table]:
                 "ns/pair",
                 "open soup s",
                 "shadow %",
+                "ray casting at peak s",
             ],
             rows,
             "performance",
-            [f"peak memory {data['peak_rss_bytes'] / 2**20:.0f} MiB (ru_maxrss)"],
+            [
+                "ray casting at peak: M*N*L*(5 + 6T) flop at "
+                f"{data.get('peak_gflops', 160):.0f} GFLOP/s, the direct evaluation's best time, "
+                "and the kernel's speed-up over it (the sweep has no fixed count per ray, so no "
+                "fraction of peak of its own); open soup: the same sphere with no closed "
+                "surface, '-' where not timed",
+                f"peak memory {data['peak_rss_bytes'] / 2**20:.0f} MiB (ru_maxrss)",
+            ],
         )
     ]

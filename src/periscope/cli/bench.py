@@ -458,7 +458,7 @@ def _add_meshes(sub: argparse._SubParsersAction) -> None:
         description="Time one A(p_o) of the exact-coverage mesh kernel for a closed sphere "
         "of the preset plate's size, at the setup's occluder position, with 12, 100, 336, "
         "1000 and 5000 triangles on 63x63, 126x126 and 252x252 walls, and the same sphere as "
-        "an open triangle soup.",
+        "an open triangle soup (up to --open-up-to triangles).",
     )
     p.add_argument("--setup", default="nature2019", metavar="S", help="default: nature2019")
     p.add_argument(
@@ -470,6 +470,20 @@ def _add_meshes(sub: argparse._SubParsersAction) -> None:
         "--walls", default="63,126,252", help="comma-separated wall sizes (default 63,126,252)"
     )
     p.add_argument("--repeats", type=int, default=2, help="timed runs per point (default 2)")
+    p.add_argument(
+        "--open-up-to",
+        type=int,
+        default=1000,
+        metavar="T",
+        help="time the open soup only for spheres of at most T triangles (default 1000)",
+    )
+    p.add_argument(
+        "--peak-gflops",
+        type=float,
+        default=160.0,
+        help="the device's peak single-precision GFLOP/s, for the ray-casting column "
+        "(default 160: two AVX2/FMA cores)",
+    )
     _add_output_options(p)
     add_device_argument(p)
     p.set_defaults(func=run_meshes)

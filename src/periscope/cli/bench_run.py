@@ -455,11 +455,21 @@ def run_meshes(args: argparse.Namespace) -> int:
     walls = [(w, w) for w in _positive_ints(args.walls, "--walls")]
     if args.repeats < 1:
         raise InputError(f"--repeats: expected at least 1, got {args.repeats}")
+    if args.open_up_to < 0:
+        raise InputError(f"--open-up-to: expected at least 0, got {args.open_up_to}")
+    if not args.peak_gflops > 0:
+        raise InputError(f"--peak-gflops: expected a positive rate, got {args.peak_gflops}")
     apply_device(args)
     bar, progress = _count_bar("points")
     try:
         r = bench_meshes(
-            setup, triangles=triangles, walls=walls, repeats=args.repeats, progress=progress
+            setup,
+            triangles=triangles,
+            walls=walls,
+            repeats=args.repeats,
+            open_soup_up_to=args.open_up_to,
+            peak_gflops=args.peak_gflops,
+            progress=progress,
         )
     finally:
         bar.close()
