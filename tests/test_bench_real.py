@@ -84,7 +84,8 @@ def test_known_position_reports_correlation_and_a_misfit_that_sees_model_error(
         v > 3.0 * e
         for v, e in zip(b["model_error_variance"], b["model_error_variance_error"], strict=True)
     )
-    assert a["sigma_cm"] is None and a["trusted"] is None  # the position was given
+    # the position was given: no uncertainty, and no reason for one
+    assert a["sigma_cm"] is None and a["trusted"] is None and a["uncertainty_reason"] is None
     page = md.read_text()
     assert "| clean |" in page and "| albedo |" in page
 
@@ -97,6 +98,8 @@ def test_whole_job_reports_the_estimates_own_uncertainty(folders, tmp_path) -> N
     assert case["error_cm"] is not None and case["error_cm"] < 5.0
     assert len(case["sigma_cm"]) == 3 and all(v > 0 for v in case["sigma_cm"])
     assert isinstance(case["trusted"], bool)
+    # an estimate not trusted says why
+    assert case["trusted"] or case["uncertainty_reason"]
 
 
 def test_compare_with_truth_is_invariant_to_scale_and_sees_a_wrong_image() -> None:

@@ -12,8 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import small_setup
+from periscope.engine.model.closed import closed_surface_orientation
 from periscope.engine.model.coplanar import merge_coplanar_triangles
-from periscope.engine.model.geometry import OccluderPart, closed_surface_orientation
+from periscope.engine.model.geometry import OccluderPart
 from test_transport_mesh import check_coverage, rotation
 
 
@@ -134,7 +135,9 @@ def test_a_voxel_soup_casts_its_shadow_from_far_fewer_triangles() -> None:
     soup = voxel_soup(rng, voxels, size)
     part = OccluderPart.mesh(soup)
     merged, signs = part.shadow_mesh
-    assert closed_surface_orientation(soup) is None and np.all(signs == 0)
+    # not closed as given (the walls between voxels are listed twice), closed
+    # once they are dropped (engine/model/closed.py), then merged per plane
+    assert closed_surface_orientation(soup) is None and np.all(signs == 1)
     assert len(merged) <= len(soup) // 3
     setup = small_setup(wall=(16, 14), scene=(6, 7), subsamples=3, parts=[part])
     check_coverage(setup, (0.44, 0.55, 0.18))

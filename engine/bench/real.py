@@ -18,8 +18,9 @@ For each folder the benchmark runs the job (or, with ``known_position``,
 the reconstruction alone at the manifest's position) and reports:
 
 - the estimate's error against the manifest's position, with the
-  manifest's uncertainty beside it, and the estimate's own σ per axis and
-  whether it is trusted (:mod:`~periscope.engine.localize.uncertainty`);
+  manifest's uncertainty beside it, and the estimate's own σ per axis,
+  whether it is trusted and, where there is no σ or no trust, why
+  (:mod:`~periscope.engine.localize.uncertainty`);
 - the reconstruction's Pearson correlation with the displayed image over
   all pixels and channels together, and per channel, and its PSNR after one
   least-squares gain for all channels (colour ratios kept; clipped to
@@ -103,6 +104,7 @@ class RealCase:
     heldout_chi2: list[float] | None = None
     sigma_cm: Vec3 | None = None
     trusted: bool | None = None
+    uncertainty_reason: str | None = None
     model_error_variance: list[float] | None = None
     model_error_variance_error: list[float] | None = None
     fitted_falloff: dict[str, float] = field(default_factory=dict)
@@ -331,6 +333,7 @@ def bench_real(
             heldout_chi2=model_error.get("heldout_chi2"),
             sigma_cm=sigma_cm,
             trusted=None if uncertainty is None else uncertainty.trusted,
+            uncertainty_reason=None if uncertainty is None else uncertainty.reason,
             model_error_variance=model_error.get("variance"),
             model_error_variance_error=model_error.get("variance_error"),
             fitted_falloff=fitted_falloff(rec.diagnostics.get("calibration")),

@@ -409,7 +409,12 @@ def real_tables(data: dict[str, Any]) -> list[Table]:
             "model explains the photo to its noise); held-out chi2/nu: the same for bands of "
             "wall columns predicted by a fit to the rest (the automatic lambda's "
             "cross-validation); fitted fall-off: the exponents fitted where the setup asks "
-            "(`[emitter] fit_falloff`; v vertical, h horizontal)"
+            "(`[emitter] fit_falloff`; v vertical, h horizontal)",
+            *(
+                f"{c['name']}: σ {c['uncertainty_reason']}"
+                for c in cases
+                if c.get("uncertainty_reason")
+            ),
         ],
     )
     seconds = Table(

@@ -19,7 +19,7 @@ many triangles as the group has (overlapping triangles, whose union's
 outline has a corner at every crossing of their edges), the group is kept.
 
 For a closed orientable surface (signs of
-:func:`~periscope.engine.model.geometry.closed_surface_orientation`), whose
+:func:`~periscope.engine.model.closed.closed_surface_orientation`), whose
 shadow needs one projected orientation only, a group is also split by
 orientation: triangles of opposite orientation in one plane are never
 united, and the merged triangles are ordered to keep their group's

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 from periscope.engine.errors import LimitError, SetupError
+from periscope.engine.model.closed import closed_surface_orientation, drop_interior_faces
 from periscope.engine.model.coplanar import merge_coplanar_triangles
 
 FloatArray = NDArray[np.float64]
@@ -170,60 +171,6 @@ def load_obj(path: Path, *, limits: MeshLimits | None = None) -> FloatArray:
     return v[np.asarray(tris)]
 
 
-def closed_surface_orientation(triangles: FloatArray) -> NDArray[np.int8] | None:
-    """Signs that orient ``triangles`` (T, 3, 3) consistently, when they form closed surfaces.
-
-    Vertices are identified by equal coordinates. The triangles form closed,
-    orientable surfaces when every edge is shared by exactly two triangles
-    and the triangles can be given orientations (+1 keeps a triangle's
-    vertex order, −1 reverses it) such that each shared edge is traversed
-    once in each direction; then a line that crosses the surfaces crosses
-    one triangle of each projected orientation, so the shadow is the union
-    of the projections of the triangles of one orientation alone.
-
-    Returns
-    -------
-    ndarray of int8, shape (T,), or None
-        The signs (one surface's choice of the two is arbitrary), or None
-        when the triangles are not closed orientable surfaces.
-    """
-    _, index = np.unique(triangles.reshape(-1, 3), axis=0, return_inverse=True)
-    tri = index.reshape(-1, 3)
-    n = len(tri)
-    directed = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
-    owner = np.tile(np.arange(n), 3)
-    if np.any(directed[:, 0] == directed[:, 1]):
-        return None
-    undirected = np.sort(directed, axis=1)
-    _, edge, counts = np.unique(undirected, axis=0, return_inverse=True, return_counts=True)
-    if np.any(counts != 2):
-        return None
-    order = np.argsort(edge, kind="stable")  # the two uses of each edge, side by side
-    first, second = order[0::2], order[1::2]
-    # +1 where the two triangles traverse the shared edge in opposite directions
-    opposite = np.where(directed[first, 0] == directed[second, 1], 1, -1)
-    neighbours: list[list[tuple[int, int]]] = [[] for _ in range(n)]
-    for a, b, o in zip(owner[first], owner[second], opposite, strict=True):
-        neighbours[a].append((b, int(o)))
-        neighbours[b].append((a, int(o)))
-    sign = np.zeros(n, dtype=np.int8)
-    for seed in range(n):
-        if sign[seed]:
-            continue
-        sign[seed] = 1
-        stack = [seed]
-        while stack:
-            t = stack.pop()
-            for u, o in neighbours[t]:
-                want = sign[t] * o
-                if sign[u] == 0:
-                    sign[u] = want
-                    stack.append(u)
-                elif sign[u] != want:
-                    return None  # not orientable
-    return sign
-
-
 @dataclass(frozen=True)
 class OccluderPart:
     """One rigid part of the occluder, placed relative to the anchor.
@@ -310,13 +257,21 @@ class OccluderPart:
 
         :func:`~periscope.engine.model.coplanar.merge_coplanar_triangles` of
         :attr:`local_triangles` with the signs of
-        :func:`closed_surface_orientation` (0 for an open mesh): the same
-        shadow from every point, from as few triangles as each plane's
+        :func:`~periscope.engine.model.closed.closed_surface_orientation`
+        (0 for an open mesh); a mesh of solids that touch face to face (a
+        voxel model) is first rid of the walls between them where what
+        remains is closed and encloses them
+        (:func:`~periscope.engine.model.closed.drop_interior_faces`). The
+        same shadow from every point, from as few triangles as each plane's
         outline needs. Computed once per part.
         """
-        return merge_coplanar_triangles(
-            self.local_triangles, closed_surface_orientation(self.local_triangles)
-        )
+        triangles = self.local_triangles
+        signs = closed_surface_orientation(triangles)
+        if signs is None:
+            closed = drop_interior_faces(triangles)
+            if closed is not None:
+                triangles, signs = closed
+        return merge_coplanar_triangles(triangles, signs)
 
     def shadow_triangles(self, anchor: tuple[float, float, float] | NDArray) -> FloatArray:
         """As :meth:`triangles`, the part's own from :attr:`shadow_mesh` (the stand's as there)."""
@@ -401,8 +356,9 @@ class Occluder:
     def shadow_facing_signs(self) -> NDArray[np.int8]:
         """Per triangle of :meth:`shadow_triangles`: +1 for a closed surface's, 0 for any other.
 
-        A part whose own triangles form closed orientable surfaces
-        (:func:`closed_surface_orientation`) gets +1 (its merged triangles'
+        A part whose triangles form closed orientable surfaces, as given or
+        once the walls between its solids are dropped
+        (:attr:`OccluderPart.shadow_mesh`), gets +1 (its merged triangles'
         vertex order carries the orientation); open parts and stands get 0
         (every triangle counts).
         """
