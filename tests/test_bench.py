@@ -160,6 +160,21 @@ def test_cli_bench_meshes_rejects_bad_lists(extra, capsys):
     assert "expected comma-separated positive integers" in capsys.readouterr().err
 
 
+def test_mesh_table_derives_the_ray_casting_column_for_runs_that_lack_it() -> None:
+    from periscope.engine.bench.meshes_table import mesh_tables
+    from periscope.engine.bench.tables import tables_for
+
+    point = {"triangles": 12, "wall_shape": [63, 63], "m": 3969, "n": 1044, "subsamples": 4}
+    point |= {"setup_s": 0.5, "kernel_s": 0.01, "open_kernel_s": 0.2, "shadowed_fraction": 0.1}
+    data = {"device": "cpu", "diameter": 0.077, "peak_rss_bytes": 0, "points": [point]}
+    (table,) = mesh_tables(data)
+    # 3969 * 1044 * 16 rays * 77 flop at 160 GFLOP/s = 0.0319 s, 3.2x the kernel
+    assert table.rows[0][-1] == "0.0319 (3.2x)"
+    # a run's notes (added to its file by hand) go under its tables
+    (table,) = tables_for({**data, "benchmark": "meshes", "notes": ["a slow day"]})
+    assert table.notes[-1] == "a slow day"
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [(["--open-up-to", "-1"], "--open-up-to"), (["--peak-gflops", "0"], "--peak-gflops")],

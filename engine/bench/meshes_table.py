@@ -7,17 +7,23 @@ from typing import Any
 from periscope.engine.bench.table import Table
 
 
-def _ray_casting(pt: dict[str, Any]) -> str:
-    """The direct evaluation's time at peak and the kernel's speed-up over it."""
+def _ray_casting(pt: dict[str, Any], peak_gflops: float) -> str:
+    """The direct evaluation's time at peak and the kernel's speed-up over it.
+
+    Computed from the point's sizes where its run did not record it (the
+    formula of :func:`~periscope.engine.bench.meshes.bench_meshes`).
+    """
     at_peak = pt.get("ray_casting_at_peak_s")
     if at_peak is None:
-        return "-"
-    return f"{at_peak:.1f} ({at_peak / pt['kernel_s']:.0f}x)"
+        rays = pt["m"] * pt["n"] * pt["subsamples"] ** 2
+        at_peak = rays * (5 + 6 * pt["triangles"]) / (1e9 * peak_gflops)
+    return f"{at_peak:#.3g} ({at_peak / pt['kernel_s']:.2g}x)"
 
 
 def mesh_tables(data: dict[str, Any]) -> list[Table]:
     """The table of ``periscope bench meshes``: time against triangles and wall."""
     rows = []
+    peak = float(data.get("peak_gflops", 160.0))
     for pt in data["points"]:
         wr, wc = pt["wall_shape"]
         pairs = pt["m"] * pt["n"]
@@ -31,7 +37,7 @@ def mesh_tables(data: dict[str, Any]) -> list[Table]:
                 f"{1e9 * pt['kernel_s'] / pairs:.1f}",
                 "-" if pt["open_kernel_s"] is None else f"{pt['open_kernel_s']:.3f}",
                 f"{100 * pt['shadowed_fraction']:.1f}",
-                _ray_casting(pt),
+                _ray_casting(pt, peak),
             ]
         )
     return [
@@ -53,7 +59,7 @@ def mesh_tables(data: dict[str, Any]) -> list[Table]:
             "performance",
             [
                 "ray casting at peak: M*N*L*(5 + 6T) flop at "
-                f"{data.get('peak_gflops', 160):.0f} GFLOP/s, the direct evaluation's best time, "
+                f"{peak:.0f} GFLOP/s, the direct evaluation's best time, "
                 "and the kernel's speed-up over it (the sweep has no fixed count per ray, so no "
                 "fraction of peak of its own); open soup: the same sphere with no closed "
                 "surface, '-' where not timed",

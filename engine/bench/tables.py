@@ -458,7 +458,12 @@ def tables_for(data: dict[str, Any]) -> list[Table]:
     kind = data.get("benchmark")
     if kind not in BUILDERS:
         raise ValueError(f"not a periscope benchmark result (benchmark = {kind!r})")
-    return BUILDERS[kind](data)
+    tables = BUILDERS[kind](data)
+    # what a run's reader must know that its figures do not say (its day's
+    # machine, say), added to its file by hand: under every table of it
+    for table in tables:
+        table.notes.extend(str(note) for note in data.get("notes", []))
+    return tables
 
 
 def render_text(tables: Sequence[Table], *, indent: str = "  ") -> str:
