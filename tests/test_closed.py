@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import small_setup
+from periscope.engine.model import closed
 from periscope.engine.model.closed import (
     closed_surface_orientation,
     drop_interior_faces,
@@ -25,7 +26,7 @@ from test_transport_mesh import check_coverage
 SIZE = (0.02, 0.015, 0.015)
 
 
-def test_winding_number_is_one_inside_a_closed_box_and_zero_outside() -> None:
+def test_winding_number_is_one_inside_a_closed_box_and_zero_outside(monkeypatch) -> None:
     rng = np.random.default_rng(31)
     box = OccluderPart.box((0.3, 0.2, 0.1)).local_triangles
     signs = closed_surface_orientation(box)
@@ -38,6 +39,9 @@ def test_winding_number_is_one_inside_a_closed_box_and_zero_outside() -> None:
     assert np.allclose(np.abs(w[inside]), 1.0, atol=1e-9)
     assert np.allclose(w[~inside], 0.0, atol=1e-9)
     assert len(np.unique(np.sign(w[inside]))) == 1
+    # the same in chunks of a few points (the memory bound of large meshes)
+    monkeypatch.setattr(closed, "WINDING_CHUNK", 5 * len(box))
+    assert np.allclose(winding_numbers(box, signs, points), w, atol=1e-12)
 
 
 def test_surface_components_count_separate_solids() -> None:

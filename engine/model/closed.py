@@ -33,6 +33,9 @@ FloatArray = NDArray[np.float64]
 #: triangles are left as they are (the kernel then sweeps them as a soup).
 MAX_WINDING_PAIRS = 50_000_000
 
+#: (point, triangle) pairs per chunk of :func:`winding_numbers` (about 70 MB).
+WINDING_CHUNK = 1_000_000
+
 
 def _vertex_indices(triangles: FloatArray) -> NDArray[np.int64]:
     """(T, 3) indices of the vertices, identified by equal coordinates."""
@@ -123,19 +126,26 @@ def winding_numbers(
     solid angle (Van Oosterom and Strackee). For a closed oriented surface
     w is an integer off the surface: ±1 inside, 0 outside.
     """
-    p = np.asarray(points, dtype=np.float64)[:, None, None, :]
-    rel = np.asarray(triangles, dtype=np.float64)[None, :, :, :] - p  # (P, T, 3, 3)
-    a, b, c = rel[..., 0, :], rel[..., 1, :], rel[..., 2, :]
-    la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
-    num = np.einsum("ptk,ptk->pt", a, np.cross(b, c))
-    den = (
-        la * lb * lc
-        + np.einsum("ptk,ptk->pt", a, b) * lc
-        + np.einsum("ptk,ptk->pt", b, c) * la
-        + np.einsum("ptk,ptk->pt", c, a) * lb
-    )
-    omega = 2.0 * np.arctan2(num, den)
-    return (omega @ np.asarray(signs, dtype=np.float64)) / (4.0 * np.pi)
+    tris = np.asarray(triangles, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    weights = np.asarray(signs, dtype=np.float64) / (4.0 * np.pi)
+    out = np.empty(len(pts))
+    # points in chunks of about WINDING_CHUNK (point, triangle) pairs: the
+    # relative vertices take 72 bytes a pair
+    step = max(1, WINDING_CHUNK // max(len(tris), 1))
+    for start in range(0, len(pts), step):
+        rel = tris[None, :, :, :] - pts[start : start + step, None, None, :]  # (P, T, 3, 3)
+        a, b, c = rel[..., 0, :], rel[..., 1, :], rel[..., 2, :]
+        la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+        num = np.einsum("ptk,ptk->pt", a, np.cross(b, c))
+        den = (
+            la * lb * lc
+            + np.einsum("ptk,ptk->pt", a, b) * lc
+            + np.einsum("ptk,ptk->pt", b, c) * la
+            + np.einsum("ptk,ptk->pt", c, a) * lb
+        )
+        out[start : start + step] = 2.0 * np.arctan2(num, den) @ weights
+    return out
 
 
 def _test_points(triangles: FloatArray) -> FloatArray:
