@@ -99,9 +99,12 @@ def test_a_killed_worker_is_replaced_and_its_job_retried_once(
 def test_a_job_past_its_time_limit_fails_and_finished_jobs_expire(
     server_factory, job_files: JobFiles
 ) -> None:
-    server = server_factory(workers=1, args=("--job-timeout", "1.5", "--retention", "4")).start()
+    # the limit between the fast job (a known position on a fresh worker, under
+    # a second on an idle machine) and the slow one (about 3.8 s), with room
+    # for a loaded machine on both sides
+    server = server_factory(workers=1, args=("--job-timeout", "2.5", "--retention", "4")).start()
     with server.client() as http:
-        slow = _post(http, job_files, **SLOW_JOB)  # longer than the 1.5-s limit
+        slow = _post(http, job_files, **SLOW_JOB)  # longer than the 2.5-s limit
         body = wait_final(http, slow, timeout=60)
         assert body["state"] == "failed" and body["error"]["code"] == "timeout", body
         assert "time limit" in body["error"]["message"]
