@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from periscope.engine.bench.peak import DEFAULT_PEAK_GFLOPS, ray_casting_at_peak_s
 from periscope.engine.bench.transport import peak_rss_bytes
 from periscope.engine.errors import InputError
 from periscope.engine.model.geometry import OccluderPart
@@ -135,7 +136,7 @@ def bench_meshes(
     walls: Sequence[tuple[int, int]] = MESH_WALLS,
     repeats: int = 2,
     open_soup_up_to: int = OPEN_SOUP_MAX_TRIANGLES,
-    peak_gflops: float = 160.0,
+    peak_gflops: float = DEFAULT_PEAK_GFLOPS,
     progress: Callable[[int, int], None] | None = None,
 ) -> MeshBench:
     """Time A(p_o) of the coverage kernel for spheres of ``triangles`` on ``walls``.
@@ -146,9 +147,10 @@ def bench_meshes(
     sphere as an open soup (``open_kernel_s``, None above
     ``open_soup_up_to`` triangles). ``shadowed_fraction`` is the fraction of
     (m, n) entries the sphere darkens by more than 0.1 %.
-    ``ray_casting_at_peak_s`` is M·N·L·(5 + 6T) / ``peak_gflops``: the
-    direct evaluation's time at the device's peak single-precision rate
-    (GFLOP/s; default 160, two AVX2/FMA cores at about 2.5 GHz).
+    ``ray_casting_at_peak_s`` is
+    :func:`~periscope.engine.bench.peak.ray_casting_at_peak_s` of the
+    point's M·N·L rays at ``peak_gflops``, the device's peak
+    single-precision GFLOP/s.
     """
     if setup.occluder.position is None:
         raise InputError("the setup has no [occluder] position")
@@ -179,7 +181,6 @@ def bench_meshes(
                 _, open_kernel, b, _ = _timed(grid, OccluderPart.mesh(soup), position, repeats)
                 if not np.allclose(a, b, rtol=0, atol=1e-5 * float(a.max())):
                     raise AssertionError("closed-surface culling changed the matrix")
-            rays = grid.wall.size * grid.scene.size * grid.scene.subsamples**2
             free = model.matrix((-10.0, position[1], position[2]))  # far outside the light
             shadowed = float(np.mean(a < free * (1 - 1e-3)))
             result.points.append(
@@ -193,7 +194,11 @@ def bench_meshes(
                     kernel_s=kernel,
                     open_kernel_s=open_kernel,
                     shadowed_fraction=shadowed,
-                    ray_casting_at_peak_s=rays * (5 + 6 * len(tris)) / (1e9 * peak_gflops),
+                    ray_casting_at_peak_s=ray_casting_at_peak_s(
+                        grid.wall.size * grid.scene.size * grid.scene.subsamples**2,
+                        len(tris),
+                        peak_gflops,
+                    ),
                 )
             )
             if progress is not None:

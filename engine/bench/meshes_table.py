@@ -4,26 +4,26 @@ from __future__ import annotations
 
 from typing import Any
 
+from periscope.engine.bench.peak import DEFAULT_PEAK_GFLOPS, ray_casting_at_peak_s
 from periscope.engine.bench.table import Table
 
 
 def _ray_casting(pt: dict[str, Any], peak_gflops: float) -> str:
     """The direct evaluation's time at peak and the kernel's speed-up over it.
 
-    Computed from the point's sizes where its run did not record it (the
-    formula of :func:`~periscope.engine.bench.meshes.bench_meshes`).
+    Computed from the point's sizes where its run did not record it.
     """
     at_peak = pt.get("ray_casting_at_peak_s")
     if at_peak is None:
         rays = pt["m"] * pt["n"] * pt["subsamples"] ** 2
-        at_peak = rays * (5 + 6 * pt["triangles"]) / (1e9 * peak_gflops)
+        at_peak = ray_casting_at_peak_s(rays, pt["triangles"], peak_gflops)
     return f"{at_peak:#.3g} ({at_peak / pt['kernel_s']:.2g}x)"
 
 
 def mesh_tables(data: dict[str, Any]) -> list[Table]:
     """The table of ``periscope bench meshes``: time against triangles and wall."""
     rows = []
-    peak = float(data.get("peak_gflops", 160.0))
+    peak = float(data.get("peak_gflops", DEFAULT_PEAK_GFLOPS))
     for pt in data["points"]:
         wr, wc = pt["wall_shape"]
         pairs = pt["m"] * pt["n"]

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from periscope.engine.bench.peak import DEFAULT_PEAK_GFLOPS, ray_casting_flop
 from periscope.engine.model.opencl import get_state
 from periscope.engine.model.oracle import (
     oracle_area_transport,
@@ -160,7 +161,7 @@ class TransportBench:
     rays_per_s: float = 0.0
     flop_per_ray: float | None = 0.0
     gflops: float | None = 0.0
-    peak_gflops: float = 160.0
+    peak_gflops: float = DEFAULT_PEAK_GFLOPS
     peak_fraction: float | None = 0.0
     oracle_s: float | None = None
     ratio: float | None = None
@@ -189,7 +190,7 @@ def bench_transport(
     oracle: bool = True,
     oracle_progress: Callable[[int, int], None] | None = None,
     visibility: str = "auto",
-    peak_gflops: float = 160.0,
+    peak_gflops: float = DEFAULT_PEAK_GFLOPS,
 ) -> TransportBench:
     """Time A(p_o) by the OpenCL kernel and by the NumPy oracle.
 
@@ -274,7 +275,7 @@ def bench_transport(
         if model.visibility == "area":
             flop = 5.0 + 4.0 * len(setup.occluder.rectangles(pos))
         else:
-            flop = 5.0 + 6.0 * setup.occluder.triangle_count
+            flop = ray_casting_flop(setup.occluder.triangle_count)
         result.flop_per_ray = flop
         result.gflops = result.rays_per_s * flop / 1e9
         result.peak_fraction = result.gflops / result.peak_gflops

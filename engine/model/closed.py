@@ -179,11 +179,13 @@ def drop_interior_faces(
     if len(tris) == 0:
         return None
     keys = np.sort(_vertex_indices(tris), axis=1)
-    _, which, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    _, first, which, counts = np.unique(
+        keys, axis=0, return_index=True, return_inverse=True, return_counts=True
+    )
     copies = counts[which.ravel()]
     if np.any(copies > 2) or not np.any(copies == 2):
         return None
-    removed = tris[copies == 2]
+    removed = tris[first[counts == 2]]  # one of each pair: the two are the same triangle
     rest = tris[copies == 1]
     signs = closed_surface_orientation(rest) if len(rest) else None
     if signs is None:

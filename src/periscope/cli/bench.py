@@ -32,6 +32,7 @@ from periscope.cli.bench_run import (
     run_transport,
     run_video,
 )
+from periscope.engine.bench.peak import DEFAULT_PEAK_GFLOPS
 
 
 def _add_output_options(p: argparse.ArgumentParser) -> None:
@@ -42,6 +43,18 @@ def _add_output_options(p: argparse.ArgumentParser) -> None:
         type=Path,
         metavar="OUT",
         help="also write the tables as Markdown (as 'periscope bench markdown' makes them)",
+    )
+
+
+def _add_peak_option(p: argparse.ArgumentParser, purpose: str) -> None:
+    """``--peak-gflops``: the device's peak rate assumed by a benchmark's ``purpose``."""
+    p.add_argument(
+        "--peak-gflops",
+        type=float,
+        default=DEFAULT_PEAK_GFLOPS,
+        metavar="G",
+        help=f"the device's peak single-precision GFLOP/s {purpose} "
+        "(default 160: two AVX2/FMA cores)",
     )
 
 
@@ -162,14 +175,7 @@ def _add_transport(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--no-oracle", action="store_true", help="time the kernel only (no ratio, no comparison)"
     )
-    p.add_argument(
-        "--peak-gflops",
-        type=float,
-        default=160.0,
-        metavar="G",
-        help="the device's peak single-precision GFLOP/s for the fraction of peak "
-        "(default 160: two AVX2/FMA cores)",
-    )
+    _add_peak_option(p, "for the fraction of peak")
     _add_output_options(p)
     add_device_argument(p)
     p.set_defaults(func=run_transport)
@@ -477,13 +483,7 @@ def _add_meshes(sub: argparse._SubParsersAction) -> None:
         metavar="T",
         help="time the open soup only for spheres of at most T triangles (default 1000)",
     )
-    p.add_argument(
-        "--peak-gflops",
-        type=float,
-        default=160.0,
-        help="the device's peak single-precision GFLOP/s, for the ray-casting column "
-        "(default 160: two AVX2/FMA cores)",
-    )
+    _add_peak_option(p, "for the ray-casting column")
     _add_output_options(p)
     add_device_argument(p)
     p.set_defaults(func=run_meshes)

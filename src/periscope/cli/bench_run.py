@@ -166,8 +166,7 @@ def run_transport(args: argparse.Namespace) -> int:
         setup = setup.with_subsamples(args.subsamples)
     if args.repeats < 1:
         raise InputError(f"--repeats: expected at least 1, got {args.repeats}")
-    if not args.peak_gflops > 0:
-        raise InputError(f"--peak-gflops: expected a positive number, got {args.peak_gflops}")
+    _check_peak(args)
     if args.occluder:
         position = parse_xyz(args.occluder)
         setup = setup.with_occluder_position(position)
@@ -447,6 +446,12 @@ def _positive_ints(text: str, option: str) -> list[int]:
     return values
 
 
+def _check_peak(args: argparse.Namespace) -> None:
+    """InputError unless ``--peak-gflops`` is a positive rate."""
+    if not args.peak_gflops > 0:
+        raise InputError(f"--peak-gflops: expected a positive number, got {args.peak_gflops}")
+
+
 def run_meshes(args: argparse.Namespace) -> int:
     from periscope.engine.bench.meshes import bench_meshes
 
@@ -457,8 +462,7 @@ def run_meshes(args: argparse.Namespace) -> int:
         raise InputError(f"--repeats: expected at least 1, got {args.repeats}")
     if args.open_up_to < 0:
         raise InputError(f"--open-up-to: expected at least 0, got {args.open_up_to}")
-    if not args.peak_gflops > 0:
-        raise InputError(f"--peak-gflops: expected a positive rate, got {args.peak_gflops}")
+    _check_peak(args)
     apply_device(args)
     bar, progress = _count_bar("points")
     try:
