@@ -4,8 +4,8 @@
   every accepted job finishes (the running one is run again);
 * ``kill -9`` of a worker mid-job: the worker is replaced and the job run
   again, once; a second death fails it with code ``worker_died``;
-* a job past the time limit fails with code ``timeout``; finished jobs are
-  deleted with their files after the retention time.
+* a job past the time limit fails with code ``timeout``; finished jobs
+  (failed or succeeded) are deleted with their files after the retention time.
 """
 
 from __future__ import annotations
@@ -96,29 +96,38 @@ def test_a_killed_worker_is_replaced_and_its_job_retried_once(
         assert http.get("/healthz").status_code == 200
 
 
-def test_a_job_past_its_time_limit_fails_and_finished_jobs_expire(
-    server_factory, job_files: JobFiles
-) -> None:
-    # the limit between the fast job (a known position on a fresh worker, under
-    # a second on an idle machine) and the slow one (about 3.8 s), with room
-    # for a loaded machine on both sides
-    server = server_factory(workers=1, args=("--job-timeout", "2.5", "--retention", "4")).start()
+def test_a_job_past_its_time_limit_fails_and_expires(server_factory, job_files: JobFiles) -> None:
+    # 0.5 s: the slow job (localization and the ensemble) runs about 3.8 s here
+    # and about 2 s on a faster machine; localization alone is above 0.5 s
+    server = server_factory(workers=1, args=("--job-timeout", "0.5", "--retention", "4")).start()
     with server.client() as http:
-        slow = _post(http, job_files, **SLOW_JOB)  # longer than the 2.5-s limit
+        slow = _post(http, job_files, **SLOW_JOB)
         body = wait_final(http, slow, timeout=60)
         assert body["state"] == "failed" and body["error"]["code"] == "timeout", body
-        assert "time limit" in body["error"]["message"]
+        assert "time limit of 0.5 s" in body["error"]["message"]
         server.wait_until(ready=True, timeout=60)  # the worker was replaced
+        _wait_deleted(http, server, slow)
+
+
+def test_a_finished_job_is_deleted_after_the_retention_time(
+    server_factory, job_files: JobFiles
+) -> None:
+    server = server_factory(workers=1, args=("--retention", "4")).start()
+    with server.client() as http:
         fast = _post(http, job_files, occluder=OCCLUDER)
-        fast_body = wait_final(http, fast, timeout=60)
-        assert fast_body["state"] == "succeeded", (fast_body["error"], fast_body["timings"])
+        body = wait_final(http, fast, timeout=60)
+        assert body["state"] == "succeeded", (body["error"], body["timings"])
         assert (server.data_dir / "jobs" / fast).is_dir()
-        deadline = time.monotonic() + 20
-        while http.get(f"/v1/jobs/{fast}").status_code != 404:
-            assert time.monotonic() < deadline, "the finished job was never deleted"
-            time.sleep(0.3)
-        assert not (server.data_dir / "jobs" / fast).exists()
-        assert http.get(f"/v1/jobs/{slow}").status_code == 404
+        _wait_deleted(http, server, fast)
+
+
+def _wait_deleted(http, server, job_id: str) -> None:
+    """Until the job answers 404 (within 20 s), then check its folder is gone."""
+    deadline = time.monotonic() + 20
+    while http.get(f"/v1/jobs/{job_id}").status_code != 404:
+        assert time.monotonic() < deadline, "the finished job was never deleted"
+        time.sleep(0.3)
+    assert not (server.data_dir / "jobs" / job_id).exists()
 
 
 @pytest.mark.parametrize("source", ["env", "file"])
