@@ -16,34 +16,39 @@
  * is the union of its triangles' central projections (a vertex (x, y, z)
  * projects to s x + (1 - s) W_x, s z + (1 - s) W_z, s = D / (D - y)).
  *
- * Exact area by a sweep in z.  On a horizontal line z = const the union is a
- * union of intervals, one per triangle the line crosses; sorted and merged,
- * their overlap with each cell column is exact.  As a function of z that
- * overlap is linear except at the events: the triangles' vertices, the
- * crossings of two triangles' edges, an edge crossing a cell column's side
- * (x = const), and the cell rows' ends.  The kernel collects the events in
- * the patch, sorts them, and evaluates one line at the middle of each slab
+ * The union by its outline.  Of the triangles a patch meets, those kept
+ * are every triangle of an open mesh or soup (facing 0) and, of a closed
+ * orientable surface (facing != 0), those of one projected orientation
+ * (a line through a closed surface crosses one of each).  Oriented with
+ * their projections counter-clockwise, the kept triangles' boundaries
+ * add up to the outline: the edges with no kept neighbour across them
+ * (neighbour[], from the host; -1 where a triangle has no neighbour, as in
+ * every open mesh), since an edge between two kept triangles is run once
+ * each way.  At a point, the number of kept triangles over it (its depth)
+ * is that over the patch's left side on its line plus, left to right, one
+ * less for every outline edge crossed that runs up (the triangle on its
+ * left) and one more for one that runs down; the union is where the depth
+ * is positive.  A triangle and its neighbour are classified by the same
+ * float arithmetic, so every edge is counted from one side or from none.
+ * Only the outline edges are stored, so the cost in a patch on a fine
+ * mesh's rim follows the outline, not the triangles behind it.
+ *
+ * Exact area by a sweep in z.  As a function of z the union's overlap with
+ * each cell column is linear except at the events: the outline edges' ends,
+ * their crossings, the ends of the kept triangles' sections of the left
+ * side (where an outline edge leaves or enters the patch there), and the
+ * cell rows' ends; an edge crossing a cell column's side is integrated in
+ * closed form (clamped_integral).  The kernel collects the events in the
+ * patch, sorts them, and evaluates one line at the middle of each slab
  * between consecutive events; its overlap times the slab's height is the
  * slab's exact shadowed area in each cell (the midpoint rule is exact for a
  * linear function).  Rounding (float, in coordinates relative to the patch
  * centre) is the only error, and the shadowed area is continuous in the
  * vertices, so A(p_o) is continuous in p_o, where point sampling is
- * piecewise constant.  Front- and back-facing triangles are all projected
- * for open meshes and triangle soups; of a closed orientable surface
- * (facing != 0) only those of one projected orientation are, since a line
- * through it crosses one of each.
- *
- * Interior patches of a closed surface.  The union U of one orientation's
- * projected triangles is bounded by the projections of the silhouette
- * edges, those between a kept triangle and one that is not (neighbour[],
- * from the host; -1 where a triangle has no neighbour across an edge, as
- * in every open mesh, and such an edge counts as silhouette).  A patch is
- * connected, so when a kept triangle has area in it and no silhouette edge
- * of its kept triangles meets it, the patch lies inside U: it is dark, with
- * no sweep.  A neighbour counts as kept only when its projected area has
- * the kept sign by more than rounding (ROBUST), so a doubtful edge sends the
- * patch to the sweep, never the other way.
- *
+ * piecewise constant.  A patch that a kept triangle meets and no outline
+ * edge does lies inside the union (it is connected): it is dark, with no
+ * sweep; so is one that a kept triangle contains.
+
  * Culling.  The host orders the triangles into clusters of nearby triangles
  * (cluster_start) and the clusters into groups (group_start), and gives each
  * cluster and group its 3-D bounding box as projection coefficients (below).
@@ -53,10 +58,11 @@
  * only the triangles of kept clusters that reach it.  Culling decides which
  * triangles are tested, never the result.
  *
- * Capacity.  A patch keeps at most TRI_CAP triangles and EVENT_CAP events,
- * and a line at most PIECE_CAP disjoint shadow pieces; past any the work-item sets
- * that capacity's bit in overflow[0] (OVER_*) and the host recomputes the
- * batch with that capacity doubled (the result is then never used).
+ * Capacity.  A patch keeps at most EDGE_CAP outline edges, LEFT_CAP
+ * sections of its left side and EVENT_CAP events; past any the work-item
+ * raises that capacity's slot of overflow[] (NEED_*) to the count it
+ * needed (for events, an upper bound) and the host recomputes the batch
+ * with the capacity grown to it (the result is then never used).
  *
  * Inputs (__global, read-only):
  *   wall_x  [wall_cols]              geom_t  wall-pixel centre x, metres
@@ -86,8 +92,9 @@
  * Scalars: distance D, half cell extents (half_cw, half_ch), scale = D^2 W H / L.
  * Output:
  *   out      [C][M][N]               float   row-major, M = wall_rows*wall_cols
- *   overflow [1]                     int     OVER_* bits of the capacities exceeded
- * Compile-time: S (cells per axis), ROW_CAP, TRI_CAP, EVENT_CAP, PIECE_CAP,
+ *   overflow [3]                     int     per NEED_* slot, the largest count
+ *                                            needed past its capacity (0: none)
+ * Compile-time: S (cells per axis), ROW_CAP, BIN_CAP, EDGE_CAP, LEFT_CAP, EVENT_CAP,
  *   GEOM_DOUBLE (0/1).
  */
 
@@ -100,10 +107,11 @@ typedef float geom_t;
 
 #define MARGIN ((geom_t)1e-6)
 
-/* bits of overflow[0]: which capacity a work-item ran out of */
-#define OVER_TRIANGLES 1
-#define OVER_EVENTS 2
-#define OVER_PIECES 4
+/* slots of overflow[]: the most outline edges, left-side sections and
+ * events a work-item needed past EDGE_CAP, LEFT_CAP and EVENT_CAP */
+#define NEED_EDGES 0
+#define NEED_LEFT 1
+#define NEED_EVENTS 2
 
 /* Bounding box [lo_x, hi_x] x [lo_z, hi_z] of box b's projection from (wx, wz). */
 static void project_box(__global const geom_t *b, const geom_t wx, const geom_t wz,
@@ -137,60 +145,6 @@ static int meets_patch(const float *vx, const float *vz, const float sgn, const 
     return inside ? 2 : 1;
 }
 
-/* Length of [a0, a1] ∩ [b0, b1] (0 when they are disjoint). */
-inline float overlap(float a0, float a1, float b0, float b1)
-{
-    return fmax(0.0f, fmin(a1, b1) - fmax(a0, b0));
-}
-
-/* Insert [a, b] (ends moving with z at slopes sa, sb) into the sorted
- * disjoint pieces (lo, hi; slopes slo, shi), merging what it touches; a
- * merged piece keeps the slope of the end that bounds it.  Returns the new
- * count, or -1 when PIECE_CAP would be exceeded. */
-static int insert_piece(float *lo, float *hi, float *slo, float *shi, int n, float a, float b,
-                        float sa, float sb)
-{
-    int i = 0;
-    while (i < n && hi[i] < a)
-        ++i;
-    int j = i;
-    while (j < n && lo[j] <= b) {
-        if (lo[j] < a) {
-            a = lo[j];
-            sa = slo[j];
-        }
-        if (hi[j] > b) {
-            b = hi[j];
-            sb = shi[j];
-        }
-        ++j;
-    }
-    /* pieces i .. j-1 merge into [a, b] */
-    const int shift = 1 - (j - i);
-    if (n + shift > PIECE_CAP)
-        return -1;
-    if (shift > 0) {
-        for (int k = n - 1; k >= j; --k) {
-            lo[k + 1] = lo[k];
-            hi[k + 1] = hi[k];
-            slo[k + 1] = slo[k];
-            shi[k + 1] = shi[k];
-        }
-    } else if (shift < 0) {
-        for (int k = j; k < n; ++k) {
-            lo[k + shift] = lo[k];
-            hi[k + shift] = hi[k];
-            slo[k + shift] = slo[k];
-            shi[k + shift] = shi[k];
-        }
-    }
-    lo[i] = a;
-    hi[i] = b;
-    slo[i] = sa;
-    shi[i] = sb;
-    return n + shift;
-}
-
 /* The integral over u in [-h, h] of clamp(f + sf u, c0, c1): c0 where the
  * line is left of the column, c1 where it is right of it, the line between.
  * The integral is even in sf, so sf is taken >= 0. */
@@ -221,11 +175,14 @@ static float slab_overlap(const float a, const float sa, const float b, const fl
 }
 
 /* Insert event z into the sorted events ev (dropped when outside the patch,
- * |z| > hh, or already there); -1 when EVENT_CAP would be exceeded. */
-static int add_event(float *ev, int n, const float z, const float hh)
+ * |z| > hh, or already there).  *seen counts the events inside the patch
+ * (repeats included, an upper bound of what is needed); *lost is set when
+ * one is dropped because EVENT_CAP are already kept. */
+static int add_event(float *ev, int n, const float z, const float hh, int *seen, int *lost)
 {
-    if (n < 0 || z < -hh || z > hh)
+    if (z < -hh || z > hh)
         return n;
+    ++*seen;
     int lo = 0, hi = n; /* the first event >= z */
     while (lo < hi) {
         const int mid = (lo + hi) / 2;
@@ -236,28 +193,21 @@ static int add_event(float *ev, int n, const float z, const float hh)
     }
     if (lo < n && ev[lo] == z)
         return n;
-    if (n == EVENT_CAP)
-        return -1;
+    if (n == EVENT_CAP) {
+        *lost = 1;
+        return n;
+    }
     for (int k = n; k > lo; --k)
         ev[k] = ev[k - 1];
     ev[lo] = z;
     return n + 1;
 }
 
-/* 1 when the bounding boxes of triangles (ax, az) and (bx, bz) overlap. */
-static int boxes_meet(const float *ax, const float *az, const float *bx, const float *bz)
-{
-    return fmax(fmax(ax[0], ax[1]), ax[2]) > fmin(fmin(bx[0], bx[1]), bx[2]) &&
-           fmax(fmax(bx[0], bx[1]), bx[2]) > fmin(fmin(ax[0], ax[1]), ax[2]) &&
-           fmax(fmax(az[0], az[1]), az[2]) > fmin(fmin(bz[0], bz[1]), bz[2]) &&
-           fmax(fmax(bz[0], bz[1]), bz[2]) > fmin(fmin(az[0], az[1]), az[2]);
-}
-
 /* The event where segments (xa, za)-(xb, zb) and (xc, zc)-(xd, zd) cross
  * (at interior points of both), appended by add_event. */
 static int add_crossing(float *ev, int n, const float xa, const float za, const float xb,
                         const float zb, const float xc, const float zc, const float xd,
-                        const float zd, const float hh)
+                        const float zd, const float hh, int *seen, int *lost)
 {
     if (fmax(xa, xb) <= fmin(xc, xd) || fmax(xc, xd) <= fmin(xa, xb) ||
         fmax(za, zb) <= fmin(zc, zd) || fmax(zc, zd) <= fmin(za, zb))
@@ -270,11 +220,11 @@ static int add_crossing(float *ev, int n, const float xa, const float za, const 
     const float u = ((xc - xa) * rz - (zc - za) * rx) / den;
     if (t <= 0 || t >= 1 || u <= 0 || u >= 1)
         return n;
-    return add_event(ev, n, za + t * rz, hh);
+    return add_event(ev, n, za + t * rz, hh, seen, lost);
 }
 
 /* Twice the signed area of triangle p projected from (wx, wz), relative to
- * the patch centre (cx, cz), in the float arithmetic take_triangle uses; and
+ * the patch centre (cx, cz), in the float arithmetic take_outline uses; and
  * in *bound the size of its rounding (the products' magnitudes). */
 static float projected_area2(__global const geom_t *p, const geom_t wx, const geom_t wz,
                              const geom_t cx, const geom_t cz, float *qx, float *qz, float *bound)
@@ -303,49 +253,115 @@ static int segment_meets_patch(const float x0, const float z0, const float x1, c
     return !((c0 > 0 && c1 > 0 && c2 > 0 && c3 > 0) || (c0 < 0 && c1 < 0 && c2 < 0 && c3 < 0));
 }
 
-/* A projected area counts as of the kept sign only beyond this multiple of
- * its rounding bound. */
-#define ROBUST 1e-4f
+/* 1 when a triangle whose projection has twice the signed area a2 is kept:
+ * not edge-on, and of the kept orientation where it belongs to a closed
+ * surface (facing != 0). */
+inline int is_kept(const int facing, const float a2)
+{
+    return a2 != 0.0f && facing * a2 >= 0.0f;
+}
 
 #define TAKE_NONE 0
 #define TAKE_FULL 1
-#define TAKE_OVER 2
+#define TAKE_KEPT 2
 
-/* Project triangle p from (wx, wz) relative to the patch centre (cx, cz) and
- * append it to (vx, vz) when its projection has area in common with the
- * patch.  TAKE_FULL when it contains the patch, TAKE_OVER when TRI_CAP
- * triangles are already kept, else TAKE_NONE. */
-static int take_triangle(__global const geom_t *p, const int index, const int facing,
-                         const geom_t wx, const geom_t wz, const geom_t cx, const geom_t cz,
-                         const float hw, const float hh, float (*vx)[3], float (*vz)[3],
-                         int *tid, int *n_t, float *zlo, float *zhi)
+/* Project triangle t from (wx, wz), relative to the patch centre (cx, cz);
+ * where it is kept and has area in common with the patch, append what it
+ * adds to the outline: its edges that meet the patch and have no kept
+ * neighbour across them (neighbour[]), oriented with the triangle on their
+ * left, to (bx0, bz0)-(bx1, bz1), and its section of the patch's left side
+ * x = -hw, [left_lo, left_hi].  Past EDGE_CAP or LEFT_CAP the counts *n_b
+ * and *n_l still grow, nothing more is stored (the caller reports them).
+ * TAKE_FULL when the triangle contains the patch, TAKE_KEPT when taken,
+ * else TAKE_NONE. */
+static int take_outline(__global const geom_t *tri, const int t, __global const char *facing,
+                        __global const int *neighbour, const geom_t wx, const geom_t wz,
+                        const geom_t cx, const geom_t cz, const float hw, const float hh,
+                        float *bx0, float *bz0, float *bx1, float *bz1, int *n_b,
+                        float *left_lo, float *left_hi, int *n_l)
 {
     float qx[3], qz[3], bound;
-    const float area2 = projected_area2(p, wx, wz, cx, cz, qx, qz, &bound);
+    const float area2 = projected_area2(tri + (size_t)t * 9, wx, wz, cx, cz, qx, qz, &bound);
     const float xmin = fmin(fmin(qx[0], qx[1]), qx[2]);
     const float xmax = fmax(fmax(qx[0], qx[1]), qx[2]);
     const float zmin = fmin(fmin(qz[0], qz[1]), qz[2]);
     const float zmax = fmax(fmax(qz[0], qz[1]), qz[2]);
     if (xmax <= -hw || xmin >= hw || zmax <= -hh || zmin >= hh)
         return TAKE_NONE;
-    if (area2 == 0.0f || facing * area2 < 0)
+    if (!is_kept(facing[t], area2))
         return TAKE_NONE; /* edge-on, or a closed surface's other side */
-    const int meets = meets_patch(qx, qz, area2 > 0 ? 1.0f : -1.0f, hw, hh);
+    const float sgn = area2 > 0 ? 1.0f : -1.0f;
+    const int meets = meets_patch(qx, qz, sgn, hw, hh);
     if (meets == 0)
         return TAKE_NONE;
     if (meets == 2)
         return TAKE_FULL;
-    if (*n_t == TRI_CAP)
-        return TAKE_OVER;
-    for (int v = 0; v < 3; ++v) {
-        vx[*n_t][v] = qx[v];
-        vz[*n_t][v] = qz[v];
+    for (int e = 0; e < 3; ++e) {
+        const int f = (e + 1) % 3;
+        if (!segment_meets_patch(qx[e], qz[e], qx[f], qz[f], hw, hh))
+            continue; /* an edge away from the patch bounds nothing in it */
+        const int u = neighbour[3 * t + e];
+        if (u >= 0) {
+            /* the same arithmetic as u's own projection: u is kept here exactly
+             * when it is taken as a triangle, so the edge is left out from
+             * both sides or kept from one */
+            float ux[3], uz[3], ubound;
+            const float area2_u =
+                projected_area2(tri + (size_t)u * 9, wx, wz, cx, cz, ux, uz, &ubound);
+            if (is_kept(facing[u], area2_u))
+                continue;
+        }
+        if (*n_b < EDGE_CAP) {
+            const int a = sgn > 0 ? e : f, b = sgn > 0 ? f : e;
+            bx0[*n_b] = qx[a];
+            bz0[*n_b] = qz[a];
+            bx1[*n_b] = qx[b];
+            bz1[*n_b] = qz[b];
+        }
+        ++*n_b;
     }
-    tid[*n_t] = index;
-    *zlo = fmin(*zlo, zmin);
-    *zhi = fmax(*zhi, zmax);
-    ++*n_t;
-    return TAKE_NONE;
+    /* the section of the line x = -hw inside the triangle */
+    float lo = INFINITY, hi = -INFINITY;
+    for (int e = 0; e < 3; ++e) {
+        const int f = (e + 1) % 3;
+        const float da = qx[e] + hw, db = qx[f] + hw;
+        if (da == 0 && db == 0) {
+            lo = fmin(lo, fmin(qz[e], qz[f]));
+            hi = fmax(hi, fmax(qz[e], qz[f]));
+        } else if (da * db <= 0) {
+            const float z = qz[e] + (qz[f] - qz[e]) * (da / (da - db));
+            lo = fmin(lo, z);
+            hi = fmax(hi, z);
+        }
+    }
+    if (hi > lo && hi > -hh && lo < hh) {
+        if (*n_l < LEFT_CAP) {
+            left_lo[*n_l] = lo;
+            left_hi[*n_l] = hi;
+        }
+        ++*n_l;
+    }
+    return TAKE_KEPT;
+}
+
+/* The weighted shadow of the piece [a + sa u, b + sb u] of one slab
+ * (u = z - z_mid in [-h, h]) over the cell columns it reaches (cells
+ * [cell_lo, cell_hi], weights weight[]); its area is added to *covered. */
+static float piece_shadow(const float a, const float sa, const float b, const float sb,
+                          const float h, const float hw, const float inv_cw,
+                          const float *cell_lo, const float *cell_hi, const float *weight,
+                          float *covered)
+{
+    const float left = a - fabs(sa) * h, right = b + fabs(sb) * h;
+    const int ix0 = max(0, (int)floor((left + hw) * inv_cw));
+    const int ix1 = min(S - 1, (int)floor((right + hw) * inv_cw));
+    float sum = 0.0f;
+    for (int ix = ix0; ix <= ix1; ++ix) {
+        const float area = slab_overlap(a, sa, b, sb, h, cell_lo[ix], cell_hi[ix]);
+        *covered += area;
+        sum += weight[ix] * area;
+    }
+    return sum;
 }
 
 __kernel void transport_mesh(const int wall_cols, const int scene_cols, const int n_tris,
@@ -455,22 +471,22 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
 
     for (int jc = 0; jc < scene_cols && n_walk > 0; ++jc) {
         const geom_t cx = patch_x[jc];
-        /* the triangles that reach the patch, relative to its centre */
-        float vx[TRI_CAP][3], vz[TRI_CAP][3];
-        int tid[TRI_CAP];
-        int n_t = 0, full = 0, over = 0;
-        float zlo = INFINITY, zhi = -INFINITY;
+        /* the outline of the kept triangles' union in the patch, relative to
+         * its centre */
+        float bx0[EDGE_CAP], bz0[EDGE_CAP], bx1[EDGE_CAP], bz1[EDGE_CAP];
+        float left_lo[LEFT_CAP], left_hi[LEFT_CAP];
+        int n_b = 0, n_l = 0, n_taken = 0, full = 0;
         if (binned) {
-            for (int i = 0; i < n_bin && !full && !over; ++i) {
+            for (int i = 0; i < n_bin && !full; ++i) {
                 if (bin_hi[i] - cx < -half_w || bin_lo[i] - cx > half_w)
                     continue;
-                const int r = take_triangle(tri + (size_t)bin[i] * 9, bin[i], facing[bin[i]], wx,
-                                            wz, cx, cz, hw, hh, vx, vz, tid, &n_t, &zlo, &zhi);
+                const int r = take_outline(tri, bin[i], facing, neighbour, wx, wz, cx, cz, hw,
+                                           hh, bx0, bz0, bx1, bz1, &n_b, left_lo, left_hi, &n_l);
                 full = r == TAKE_FULL;
-                over = r == TAKE_OVER;
+                n_taken += r == TAKE_KEPT;
             }
         }
-        for (int i = 0; i < n_walk && !binned && !full && !over; ++i) {
+        for (int i = 0; i < n_walk && !binned && !full; ++i) {
             int k;
             if (walk_all) {
                 k = i;
@@ -483,86 +499,63 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
                 if (kept_hi[i] - cx < -half_w || kept_lo[i] - cx > half_w)
                     continue;
             }
-            for (int t = cluster_start[k]; t < cluster_start[k + 1] && !full && !over; ++t) {
-                const int r = take_triangle(tri + (size_t)t * 9, t, facing[t], wx, wz, cx, cz,
-                                            hw, hh, vx, vz, tid, &n_t, &zlo, &zhi);
+            for (int t = cluster_start[k]; t < cluster_start[k + 1] && !full; ++t) {
+                const int r = take_outline(tri, t, facing, neighbour, wx, wz, cx, cz, hw, hh,
+                                           bx0, bz0, bx1, bz1, &n_b, left_lo, left_hi, &n_l);
                 full = r == TAKE_FULL;
-                over = r == TAKE_OVER;
+                n_taken += r == TAKE_KEPT;
             }
-        }
-        if (over) {
-            atomic_or(overflow, OVER_TRIANGLES);
-            return;
         }
         if (full) {
             row_out[jc] = 0.0f;
             continue;
         }
-        if (n_t == 0)
+        if (n_taken == 0)
             continue;
-
-        /* inside a closed surface's shadow: no silhouette edge meets the patch */
-        int rim = 0;
-        for (int t = 0; t < n_t && !rim; ++t)
-            for (int e = 0; e < 3 && !rim; ++e) {
-                const int f = (e + 1) % 3;
-                if (!segment_meets_patch(vx[t][e], vz[t][e], vx[t][f], vz[t][f], hw, hh))
-                    continue; /* an edge away from the patch bounds nothing in it */
-                const int u = neighbour[3 * tid[t] + e];
-                rim = 1; /* silhouette, unless a kept neighbour lies across it */
-                if (u >= 0) {
-                    float ux[3], uz[3], bound;
-                    const float area2 = projected_area2(tri + (size_t)u * 9, wx, wz, cx, cz, ux,
-                                                        uz, &bound);
-                    rim = !(facing[u] * area2 > ROBUST * bound);
-                }
-            }
-        if (!rim) {
+        if (n_b > EDGE_CAP || n_l > LEFT_CAP) {
+            if (n_b > EDGE_CAP)
+                atomic_max(overflow + NEED_EDGES, n_b);
+            if (n_l > LEFT_CAP)
+                atomic_max(overflow + NEED_LEFT, n_l);
+            return;
+        }
+        /* no outline edge meets the patch: the union covers it (a kept
+         * triangle has area in it, and the patch is connected) */
+        if (n_b == 0) {
             row_out[jc] = 0.0f;
             continue;
         }
 
-        /* each edge's dx/dz (0 for a horizontal edge, never used) */
-        float edge_slope[TRI_CAP][3];
-        for (int t = 0; t < n_t; ++t)
-            for (int e = 0; e < 3; ++e) {
-                const int f = (e + 1) % 3;
-                const float dz = vz[t][f] - vz[t][e];
-                edge_slope[t][e] = dz == 0.0f ? 0.0f : (vx[t][f] - vx[t][e]) / dz;
-            }
-
-        /* the events: every z inside the patch where the shadow's outline
-         * can change course (vertices, crossings of two triangles' edges) or
-         * a cell row ends */
+        /* the events: every z inside the patch where the union's outline can
+         * change course (its edges' ends and crossings), where an edge
+         * crosses the left side (a left section's end) or a cell row ends */
         float ev[EVENT_CAP];
-        int n_e = 0;
-        for (int i = 0; i <= S && n_e >= 0; ++i)
-            n_e = add_event(ev, n_e, i == S ? hh : -hh + i * (2 * hch), hh);
-        for (int t = 0; t < n_t && n_e >= 0; ++t) {
-            for (int e = 0; e < 3 && n_e >= 0; ++e)
-                n_e = add_event(ev, n_e, vz[t][e], hh);
-            for (int u = t + 1; u < n_t && n_e >= 0; ++u) {
-                if (!boxes_meet(vx[t], vz[t], vx[u], vz[u]))
-                    continue;
-                for (int e = 0; e < 3 && n_e >= 0; ++e) {
-                    const int f = (e + 1) % 3;
-                    for (int g = 0; g < 3 && n_e >= 0; ++g) {
-                        const int h = (g + 1) % 3;
-                        n_e = add_crossing(ev, n_e, vx[t][e], vz[t][e], vx[t][f], vz[t][f],
-                                           vx[u][g], vz[u][g], vx[u][h], vz[u][h], hh);
-                    }
-                }
-            }
+        int n_e = 0, seen = 0, lost = 0;
+        for (int i = 0; i <= S; ++i)
+            n_e = add_event(ev, n_e, i == S ? hh : -hh + i * (2 * hch), hh, &seen, &lost);
+        for (int i = 0; i < n_l; ++i) {
+            n_e = add_event(ev, n_e, left_lo[i], hh, &seen, &lost);
+            n_e = add_event(ev, n_e, left_hi[i], hh, &seen, &lost);
         }
-        if (n_e < 0) {
-            atomic_or(overflow, OVER_EVENTS);
+        for (int i = 0; i < n_b; ++i) {
+            n_e = add_event(ev, n_e, bz0[i], hh, &seen, &lost);
+            n_e = add_event(ev, n_e, bz1[i], hh, &seen, &lost);
+            for (int k = 0; k < i; ++k)
+                n_e = add_crossing(ev, n_e, bx0[i], bz0[i], bx1[i], bz1[i], bx0[k], bz0[k],
+                                   bx1[k], bz1[k], hh, &seen, &lost);
+        }
+        if (lost) {
+            atomic_max(overflow + NEED_EVENTS, seen);
             return;
         }
-        /* Between consecutive events (add_event keeps them sorted) the shadow on a line is a fixed set of
-         * pieces whose ends move linearly with z (each end on one edge):
-         * taken on the slab's middle line with their slopes, their overlap
-         * with each cell column integrates exactly over the slab
-         * (slab_overlap). */
+        /* Between consecutive events the union on a line is a fixed sequence
+         * of pieces whose ends move linearly with z, each on one outline
+         * edge.  On the slab's middle line: the number of kept triangles
+         * over the left side (its sections), then, left to right, the
+         * outline's crossings, each changing that number by one (-1 where
+         * the edge runs up, the triangle on its left); the union is where
+         * it is positive, and each piece's overlap with each cell column
+         * integrates exactly over the slab (slab_overlap). */
         const float dxc = (float)(cx - wx);
         __global const float *mh = mu_h + (size_t)wc * scene_cols * S + jc * S;
         float shadow = 0.0f, covered = 0.0f;
@@ -573,7 +566,32 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
             if (z1 <= z0)
                 continue;
             const float z = 0.5f * (z0 + z1);
-            if (z > zhi || z < zlo)
+            int depth = 0;
+            for (int i = 0; i < n_l; ++i)
+                depth += left_lo[i] < z && z < left_hi[i];
+            /* the outline's crossings right of the left side, sorted by x */
+            float xs[EDGE_CAP], ss[EDGE_CAP];
+            int ds[EDGE_CAP];
+            int n_c = 0;
+            for (int i = 0; i < n_b; ++i) {
+                const float za = bz0[i], zb = bz1[i];
+                if ((za - z) * (zb - z) >= 0)
+                    continue;
+                const float slope = (bx1[i] - bx0[i]) / (zb - za);
+                const float x = bx0[i] + (z - za) * slope;
+                if (x <= -hw)
+                    continue;
+                int k = n_c++;
+                for (; k > 0 && xs[k - 1] > x; --k) {
+                    xs[k] = xs[k - 1];
+                    ss[k] = ss[k - 1];
+                    ds[k] = ds[k - 1];
+                }
+                xs[k] = x;
+                ss[k] = slope;
+                ds[k] = zb > za ? -1 : 1;
+            }
+            if (depth <= 0 && n_c == 0)
                 continue;
             /* the cell row of the slab, and its cells' weights mu_h mu_v / r^4 */
             const int row = clamp((int)((z + hh) / (2 * hch)), 0, S - 1);
@@ -587,48 +605,24 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
                     weight[ix] = mv[iz] * mh[ix] / (r2 * r2);
                 }
             }
-            float lo[PIECE_CAP], hi[PIECE_CAP], slo[PIECE_CAP], shi[PIECE_CAP];
-            int n_p = 0;
-            for (int t = 0; t < n_t && n_p >= 0; ++t) {
-                float a = INFINITY, b = -INFINITY, sa = 0.0f, sb = 0.0f;
-                for (int e = 0; e < 3; ++e) {
-                    const int f = (e + 1) % 3;
-                    const float za = vz[t][e], zb = vz[t][f];
-                    if ((za - z) * (zb - z) > 0 || za == zb)
-                        continue;
-                    const float slope = edge_slope[t][e];
-                    const float x = vx[t][e] + (z - za) * slope;
-                    if (x < a) {
-                        a = x;
-                        sa = slope;
-                    }
-                    if (x > b) {
-                        b = x;
-                        sb = slope;
-                    }
-                }
-                if (b > a)
-                    n_p = insert_piece(lo, hi, slo, shi, n_p, a, b, sa, sb);
-            }
-            if (n_p < 0) {
-                atomic_or(overflow, OVER_PIECES);
-                return;
-            }
-            float row_sum = 0.0f;
             const float h = 0.5f * (z1 - z0);
-            for (int p = 0; p < n_p; ++p) {
-                /* the cell columns the piece reaches within the slab */
-                const float left = lo[p] - fabs(slo[p]) * h, right = hi[p] + fabs(shi[p]) * h;
-                const int ix0 = max(0, (int)floor((left + hw) * inv_cw));
-                const int ix1 = min(S - 1, (int)floor((right + hw) * inv_cw));
-                for (int ix = ix0; ix <= ix1; ++ix) {
-                    const float area = slab_overlap(lo[p], slo[p], hi[p], shi[p], h,
-                                                    cell_lo[ix], cell_hi[ix]);
-                    covered += area;
-                    row_sum += weight[ix] * area;
+            float a = -hw, sa = 0.0f;
+            int inside = depth > 0;
+            for (int k = 0; k < n_c; ++k) {
+                depth += ds[k];
+                if (!inside && depth > 0) {
+                    a = xs[k];
+                    sa = ss[k];
+                    inside = 1;
+                } else if (inside && depth <= 0) {
+                    shadow += piece_shadow(a, sa, xs[k], ss[k], h, hw, inv_cw, cell_lo, cell_hi,
+                                           weight, &covered);
+                    inside = 0;
                 }
             }
-            shadow += row_sum;
+            if (inside)
+                shadow += piece_shadow(a, sa, hw, 0.0f, h, hw, inv_cw, cell_lo, cell_hi, weight,
+                                       &covered);
         }
         /* covered to rounding: the whole patch is dark */
         const int all_covered = covered >= (1 - 1e-6f) * (4 * hw * hh);

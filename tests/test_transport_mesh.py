@@ -166,7 +166,7 @@ def test_patches_inside_the_shadow_are_exactly_dark() -> None:
 @pytest.mark.parametrize(
     "capacity",
     [
-        {"TRI_CAP": 8, "EVENT_CAP": 32, "PIECE_CAP": 2},  # each overflows, redone
+        {"EDGE_CAP": 2, "LEFT_CAP": 1, "EVENT_CAP": 8},  # each overflows, redone
         {"ROW_CAP": 1, "BIN_CAP": 1},  # every row walks the clusters
     ],
     ids=["redo-past-capacity", "walk-past-lists"],
@@ -193,11 +193,17 @@ def test_kernel_capacities_and_culling_lists_change_nothing(
         {k: min(v, capacity.get(k, v)) for k, v in transport_module.LIST_CAP_MAX.items()},
     )
     model = TransportModel(setup, visibility="coverage")
+    builds = []
+    build = model._build_kernel
+    monkeypatch.setattr(model, "_build_kernel", lambda: builds.append(1) or build())
     a = model.matrix((0.4, 0.5, 0.2))
     np.testing.assert_allclose(a, reference, rtol=0, atol=1e-6 * float(reference.max()))
     grown = {k: v for k, v in model._capacity.items() if k in capacity and v > capacity[k]}
-    if "TRI_CAP" in capacity:
-        assert set(grown) == {"TRI_CAP", "EVENT_CAP", "PIECE_CAP"}, model._capacity
+    if "EDGE_CAP" in capacity:
+        assert set(grown) == {"EDGE_CAP", "LEFT_CAP", "EVENT_CAP"}, model._capacity
+        # the kernel reports what it needed: at most one rebuild per capacity
+        # (events are counted once the edges fit), not one per doubling
+        assert 1 <= len(builds) <= 3, (len(builds), model._capacity)
     else:
         assert not grown
     assert relative_error(a, oracle_coverage_transport(setup, (0.4, 0.5, 0.2))) <= TOL

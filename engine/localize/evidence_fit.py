@@ -21,6 +21,7 @@ estimate kept.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -239,10 +240,12 @@ def _evidence_search(
     the α calibrated at the first, and the most likely end is kept. Returns that
     end and the trace: the winning run's start and end, −2 log p at both,
     α, every evaluation's point and value (``path``, all runs), the scene
-    grid and the misfit (χ²/ν per channel,
-    :meth:`SceneEvidence.misfit`) at the end. The matrix that calibrates α
+    grid, the misfit (χ²/ν per channel, :meth:`SceneEvidence.misfit`) at
+    the end and at the first start (``start_misfit``) and the search's
+    ``seconds``. The matrix that calibrates α
     also gives the first start's value (not evaluated again).
     """
+    clock = time.perf_counter()
     evidence = SceneEvidence(y, setup.scene.shape, smoothness=config.smoothness)
     known: tuple[float, NDArray] | None = None
     path: list[tuple[list[float], float]] = []
@@ -292,7 +295,9 @@ def _evidence_search(
         "path": path,
         "scene_shape": list(setup.scene.shape),
         "misfit": misfit,
+        "start_misfit": None if known is None else np.asarray(known[1]).tolist(),
         "single_precision_gram": evidence.single_precision_gram,
+        "seconds": time.perf_counter() - clock,
     }
     return best, trace
 

@@ -66,16 +66,20 @@ CLUSTER_SIZE = 8
 GROUP_SIZE = 16
 
 #: ``coverage``'s first capacities (clusters and triangles kept per patch
-#: row, triangles and events per patch, shadow pieces per line); a launch
-#: that exceeds one of the last three is redone with it doubled (past
-#: ``ROW_CAP`` or ``BIN_CAP`` the kernel walks the clusters instead).
+#: row; outline edges, sections of the left side and events per patch); a
+#: launch that exceeds one of the last three is redone once with it grown
+#: to the count the kernel reports it needed (past ``ROW_CAP`` or
+#: ``BIN_CAP`` the kernel walks the clusters instead).
 COVERAGE_CAPACITY = {
     "ROW_CAP": 32,
     "BIN_CAP": 48,
-    "TRI_CAP": 32,
+    "EDGE_CAP": 64,
+    "LEFT_CAP": 16,
     "EVENT_CAP": 96,
-    "PIECE_CAP": 8,
 }
+
+#: The capacities the kernel reports in its ``overflow`` slots, in order.
+NEEDED_CAPACITIES = ("EDGE_CAP", "LEFT_CAP", "EVENT_CAP")
 
 #: The largest ``BIN_CAP`` and ``ROW_CAP`` sized to a mesh (from the first
 #: values up to these): 256 binned triangles made the closed 336- and
@@ -472,7 +476,7 @@ class TransportModel:
         if self.visibility == "coverage":
             counts += [np.int32(len(self._cluster_start) - 1), np.int32(len(self._group_start) - 1)]
             primitives += self._clusters
-            overflow = np.zeros(1, dtype=np.int32)
+            overflow = np.zeros(len(NEEDED_CAPACITIES), dtype=np.int32)
             tail.append(
                 cl.Buffer(
                     state.context,
@@ -509,11 +513,14 @@ class TransportModel:
 
             def check() -> bool:
                 """True when the launch stayed within its capacities; else redo it."""
-                if not flag[0]:
+                if not flag.any():
                     return True
-                for bit, name in enumerate(("TRI_CAP", "EVENT_CAP", "PIECE_CAP")):
-                    if flag[0] & (1 << bit):
-                        self._capacity[name] *= 2
+                for name, needed in zip(NEEDED_CAPACITIES, flag.tolist(), strict=True):
+                    if needed > self._capacity[name]:
+                        # a power of two at least twice the old, so that the
+                        # capacities (and kernel builds) of a session stay few
+                        grown = max(2 * self._capacity[name], int(needed))
+                        self._capacity[name] = 1 << (grown - 1).bit_length()
                 self._kernel = self._build_kernel()
                 self.enqueue(positions, out=out).result()
                 return False
