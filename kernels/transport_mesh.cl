@@ -1,7 +1,8 @@
 /* transport_mesh.cl - light-transport matrices A(p_o) for triangle-mesh
  * occluders, with the visibility integrated exactly over each cell.
  *
- * One work-item computes one patch row of A[c][m][:]:
+ * One work-item computes one patch row of A[c][m][:]; the work-group is the
+ * scene's patch rows of one (m, c):
  *   gid0 = r  scene patch row (row 0 = top); its patches n = r * scene_cols + j
  *             are row-major over the scene image (column 0 = largest x)
  *   gid1 = m  wall pixel, row-major over the measurement image (row 0 = top,
@@ -16,53 +17,50 @@
  * is the union of its triangles' central projections (a vertex (x, y, z)
  * projects to s x + (1 - s) W_x, s z + (1 - s) W_z, s = D / (D - y)).
  *
- * The union by its outline.  Of the triangles a patch meets, those kept
- * are every triangle of an open mesh or soup (facing 0) and, of a closed
- * orientable surface (facing != 0), those of one projected orientation
- * (a line through a closed surface crosses one of each).  Oriented with
- * their projections counter-clockwise, the kept triangles' boundaries
- * add up to the outline: the edges with no kept neighbour across them
- * (neighbour[], from the host; -1 where a triangle has no neighbour, as in
- * every open mesh), since an edge between two kept triangles is run once
- * each way.  At a point, the number of kept triangles over it (its depth)
- * is that over the patch's left side on its line plus, left to right, one
- * less for every outline edge crossed that runs up (the triangle on its
- * left) and one more for one that runs down; the union is where the depth
- * is positive.  A triangle and its neighbour are classified by the same
- * float arithmetic, so every edge is counted from one side or from none.
- * Only the outline edges are stored, so the cost in a patch on a fine
- * mesh's rim follows the outline, not the triangles behind it.
- *
- * Exact area by a sweep in z.  As a function of z the union's overlap with
- * each cell column is linear except at the events: the outline edges' ends,
- * their crossings, the ends of the kept triangles' sections of the left
- * side (where an outline edge leaves or enters the patch there), and the
- * cell rows' ends; an edge crossing a cell column's side is integrated in
- * closed form (clamped_integral).  The kernel collects the events in the
- * patch, sorts them, and evaluates one line at the middle of each slab
- * between consecutive events; its overlap times the slab's height is the
- * slab's exact shadowed area in each cell (the midpoint rule is exact for a
- * linear function).  Rounding (float, in coordinates relative to the patch
- * centre) is the only error, and the shadowed area is continuous in the
- * vertices, so A(p_o) is continuous in p_o, where point sampling is
- * piecewise constant.  A patch that a kept triangle meets and no outline
- * edge does lies inside the union (it is connected): it is dark, with no
- * sweep; so is one that a kept triangle contains.
+ * The union by its outline.  The kept triangles are every triangle of an
+ * open mesh or soup (facing 0) and, of a closed orientable surface (facing
+ * != 0), those of one projected orientation (a line through a closed
+ * surface crosses one of each).  Oriented with their projections
+ * counter-clockwise, their boundaries add up to the outline; an edge that
+ * two kept triangles run opposite ways (they lie on its two sides) cancels.
+ * For a closed surface the outline is its silhouette from W, for an open
+ * sheet its silhouette folds (twice) and its border, for an isolated
+ * triangle its three edges.  The number of kept triangles over a point
+ * (its depth) is the outline's winding number about it: on a horizontal
+ * line, one more for every outline edge crossed left to right that runs
+ * down, one less for one that runs up, from 0 far to the left; the union
+ * is where the depth is positive.  The work-group first classifies every
+ * edge (edges[], from the host: each edge once, with its triangles) and
+ * lists the outline in local memory, each edge classified once, so the
+ * outline is closed whatever the rounding; each work-item then keeps the
+ * outline edges that reach its row, and each patch those that meet it.
+ * The cost in a patch follows the outline, not the triangles behind it: a
+ * patch that no outline edge meets is dark where its depth is positive and
+ * untouched where it is 0, with no sweep.
 
- * Culling.  The host orders the triangles into clusters of nearby triangles
- * (cluster_start) and the clusters into groups (group_start), and gives each
- * cluster and group its 3-D bounding box as projection coefficients (below).
- * The work-item keeps the clusters whose projected box reaches its patch row
- * (groups first), at most ROW_CAP of them (past that it walks all clusters
- * for every patch instead, with the same result); each patch then projects
- * only the triangles of kept clusters that reach it.  Culling decides which
- * triangles are tested, never the result.
+ * Exact area by a sweep in z.  As a function of z the union's overlap with
+ * each cell column is linear except at the events: the patch's outline
+ * edges' ends, their crossings, where they cross the patch's left side (the
+ * depth there changes) and the cell rows' ends; an edge crossing a cell
+ * column's side is integrated in closed form (clamped_integral).  The
+ * kernel collects the events in the patch, sorts them, and evaluates one
+ * line at the middle of each slab between consecutive events: the depth at
+ * the left side (the row's outline edges crossed to its left), then the
+ * patch's crossings left to right; each piece of positive depth, its ends
+ * moving linearly with z on one edge each, overlaps each cell column by an
+ * integral in closed form over the slab (slab_overlap).  Rounding (float,
+ * in coordinates relative to the patch centre) is the only error, and the
+ * shadowed area is continuous in the vertices, so A(p_o) is continuous in
+ * p_o, where point sampling is piecewise constant.
  *
- * Capacity.  A patch keeps at most EDGE_CAP outline edges, LEFT_CAP
- * sections of its left side and EVENT_CAP events; past any the work-item
- * raises that capacity's slot of overflow[] (NEED_*) to the count it
- * needed (for events, an upper bound) and the host recomputes the batch
- * with the capacity grown to it (the result is then never used).
+ * Capacity.  The work-group lists at most OUTLINE_CAP outline edges (local
+ * memory), a row at most ROW_EDGE_CAP, a patch at most EDGE_CAP edges,
+ * LEFT_CAP edges left of it that end within its height, and EVENT_CAP
+ * events; past any the work-item raises that capacity's slot of
+ * overflow[] (NEED_*) to the count it needed (for events, an upper bound),
+ * goes on to measure the row's other patches, and the host recomputes the
+ * batch with the capacity grown to it (the result is then never used).  A
+ * patch's events are counted once its edges fit.
  *
  * Inputs (__global, read-only):
  *   wall_x  [wall_cols]              geom_t  wall-pixel centre x, metres
@@ -72,30 +70,27 @@
  *   offset_x[S], offset_z[S]         geom_t  cell-centre offsets from the patch centre
  *   mu_h    [wall_cols][scene_cols*S] float  horizontal fall-off per cell column
  *   mu_v    [wall_rows][scene_rows*S] float  vertical fall-off per cell row
- *   proj    [C][n_tris][3][3]        geom_t  (s x, s z, 1 - s) per vertex,
- *                                            triangles in cluster order
- *   boxes   [C][n_clusters + n_groups][10] geom_t  per box (clusters, then
- *            groups): (s0 x0, s0 x1, s0 z0, s0 z1, 1 - s0,
- *                      s1 x0, s1 x1, s1 z0, s1 z1, 1 - s1)
- *            for the box [x0, x1] x [y0, y1] x [z0, z1], s0 = s(y0), s1 = s(y1):
- *            its projection from W lies in the box spanned by these corners
- *   cluster_start [n_clusters + 1]   int     first triangle of each cluster
- *   group_start   [n_groups + 1]     int     first cluster of each group
- *   facing        [n_tris]           char    +1 / -1: a closed surface's triangle,
+ *   proj    [C][n_tris][3][3]        geom_t  (s x, s z, 1 - s) per vertex
+ *   edges   [n_edges][5]             int     (t, e, u, g, same): edge e (vertices
+ *                                            e, e+1) of triangle t, which is edge
+ *                                            g of triangle u across it, run the
+ *                                            same way (same = 1) or not (-1);
+ *                                            u = -1 where the edge has no one
+ *                                            other triangle
+ *   facing  [n_tris]                 char    +1 / -1: a closed surface's triangle,
  *                                            kept only where its projection has
  *                                            that orientation; 0: always kept
- *   neighbour     [n_tris][3]        int     the triangle across edge e (vertices
- *                                            e, e+1) of a closed surface, else -1
  *   unoccluded [M][N]                float   the sum without visibility
  *                                            (transport_unoccluded.cl), which
  *                                            the shadowed part is subtracted from
  * Scalars: distance D, half cell extents (half_cw, half_ch), scale = D^2 W H / L.
  * Output:
  *   out      [C][M][N]               float   row-major, M = wall_rows*wall_cols
- *   overflow [3]                     int     per NEED_* slot, the largest count
+ *   overflow [5]                     int     per NEED_* slot, the largest count
  *                                            needed past its capacity (0: none)
- * Compile-time: S (cells per axis), ROW_CAP, BIN_CAP, EDGE_CAP, LEFT_CAP, EVENT_CAP,
- *   GEOM_DOUBLE (0/1).
+ * Local: the outline, OUTLINE_CAP x 4 geom_t.
+ * Compile-time: S (cells per axis), OUTLINE_CAP, ROW_EDGE_CAP, EDGE_CAP,
+ *   LEFT_CAP, EVENT_CAP, GEOM_DOUBLE (0/1).
  */
 
 #if GEOM_DOUBLE
@@ -107,43 +102,14 @@ typedef float geom_t;
 
 #define MARGIN ((geom_t)1e-6)
 
-/* slots of overflow[]: the most outline edges, left-side sections and
- * events a work-item needed past EDGE_CAP, LEFT_CAP and EVENT_CAP */
-#define NEED_EDGES 0
-#define NEED_LEFT 1
-#define NEED_EVENTS 2
-
-/* Bounding box [lo_x, hi_x] x [lo_z, hi_z] of box b's projection from (wx, wz). */
-static void project_box(__global const geom_t *b, const geom_t wx, const geom_t wz,
-                        geom_t *lo_x, geom_t *hi_x, geom_t *lo_z, geom_t *hi_z)
-{
-    *lo_x = fmin(b[0] + b[4] * wx, b[5] + b[9] * wx);
-    *hi_x = fmax(b[1] + b[4] * wx, b[6] + b[9] * wx);
-    *lo_z = fmin(b[2] + b[4] * wz, b[7] + b[9] * wz);
-    *hi_z = fmax(b[3] + b[4] * wz, b[8] + b[9] * wz);
-}
-
-/* How the triangle (vx, vz) (relative coordinates, orientation sign sgn)
- * meets the patch [-hw, hw] x [-hh, hh]: 2 when it contains the patch, 0
- * when an edge's line separates them (no common area; with the bounding
- * boxes' test this is exact for two convex polygons), else 1. */
-static int meets_patch(const float *vx, const float *vz, const float sgn, const float hw,
-                       const float hh)
-{
-    int inside = 1;
-    for (int e = 0; e < 3; ++e) {
-        const int f = (e + 1) % 3;
-        const float ex = sgn * (vx[f] - vx[e]), ez = sgn * (vz[f] - vz[e]);
-        /* the edge function ex (pz - z_e) - ez (px - x_e) at the four corners */
-        const float base = -ex * vz[e] + ez * vx[e];
-        const float c0 = base + ex * -hh - ez * -hw, c1 = base + ex * -hh - ez * hw;
-        const float c2 = base + ex * hh - ez * -hw, c3 = base + ex * hh - ez * hw;
-        if (c0 <= 0 && c1 <= 0 && c2 <= 0 && c3 <= 0)
-            return 0;
-        inside &= c0 >= 0 && c1 >= 0 && c2 >= 0 && c3 >= 0;
-    }
-    return inside ? 2 : 1;
-}
+/* slots of overflow[]: the most outline edges (work-group, row, patch, left
+ * of a patch) and events a work-item needed past OUTLINE_CAP, ROW_EDGE_CAP,
+ * EDGE_CAP, LEFT_CAP and EVENT_CAP */
+#define NEED_OUTLINE 0
+#define NEED_ROW 1
+#define NEED_EDGES 2
+#define NEED_LEFT 3
+#define NEED_EVENTS 4
 
 /* The integral over u in [-h, h] of clamp(f + sf u, c0, c1): c0 where the
  * line is left of the column, c1 where it is right of it, the line between.
@@ -223,21 +189,6 @@ static int add_crossing(float *ev, int n, const float xa, const float za, const 
     return add_event(ev, n, za + t * rz, hh, seen, lost);
 }
 
-/* Twice the signed area of triangle p projected from (wx, wz), relative to
- * the patch centre (cx, cz), in the float arithmetic take_outline uses; and
- * in *bound the size of its rounding (the products' magnitudes). */
-static float projected_area2(__global const geom_t *p, const geom_t wx, const geom_t wz,
-                             const geom_t cx, const geom_t cz, float *qx, float *qz, float *bound)
-{
-    for (int v = 0; v < 3; ++v) {
-        qx[v] = (float)(p[3 * v] + p[3 * v + 2] * wx - cx);
-        qz[v] = (float)(p[3 * v + 1] + p[3 * v + 2] * wz - cz);
-    }
-    const float a = (qx[1] - qx[0]) * (qz[2] - qz[0]), b = (qz[1] - qz[0]) * (qx[2] - qx[0]);
-    *bound = fabs(a) + fabs(b);
-    return a - b;
-}
-
 /* 1 unless the segment (x0, z0)-(x1, z1) surely misses the closed patch
  * [-hw, hw] x [-hh, hh] (apart boxes, or all four corners strictly on one
  * side of its line). */
@@ -251,97 +202,6 @@ static int segment_meets_patch(const float x0, const float z0, const float x1, c
     const float c0 = base + ex * -hh - ez * -hw, c1 = base + ex * -hh - ez * hw;
     const float c2 = base + ex * hh - ez * -hw, c3 = base + ex * hh - ez * hw;
     return !((c0 > 0 && c1 > 0 && c2 > 0 && c3 > 0) || (c0 < 0 && c1 < 0 && c2 < 0 && c3 < 0));
-}
-
-/* 1 when a triangle whose projection has twice the signed area a2 is kept:
- * not edge-on, and of the kept orientation where it belongs to a closed
- * surface (facing != 0). */
-inline int is_kept(const int facing, const float a2)
-{
-    return a2 != 0.0f && facing * a2 >= 0.0f;
-}
-
-#define TAKE_NONE 0
-#define TAKE_FULL 1
-#define TAKE_KEPT 2
-
-/* Project triangle t from (wx, wz), relative to the patch centre (cx, cz);
- * where it is kept and has area in common with the patch, append what it
- * adds to the outline: its edges that meet the patch and have no kept
- * neighbour across them (neighbour[]), oriented with the triangle on their
- * left, to (bx0, bz0)-(bx1, bz1), and its section of the patch's left side
- * x = -hw, [left_lo, left_hi].  Past EDGE_CAP or LEFT_CAP the counts *n_b
- * and *n_l still grow, nothing more is stored (the caller reports them).
- * TAKE_FULL when the triangle contains the patch, TAKE_KEPT when taken,
- * else TAKE_NONE. */
-static int take_outline(__global const geom_t *tri, const int t, __global const char *facing,
-                        __global const int *neighbour, const geom_t wx, const geom_t wz,
-                        const geom_t cx, const geom_t cz, const float hw, const float hh,
-                        float *bx0, float *bz0, float *bx1, float *bz1, int *n_b,
-                        float *left_lo, float *left_hi, int *n_l)
-{
-    float qx[3], qz[3], bound;
-    const float area2 = projected_area2(tri + (size_t)t * 9, wx, wz, cx, cz, qx, qz, &bound);
-    const float xmin = fmin(fmin(qx[0], qx[1]), qx[2]);
-    const float xmax = fmax(fmax(qx[0], qx[1]), qx[2]);
-    const float zmin = fmin(fmin(qz[0], qz[1]), qz[2]);
-    const float zmax = fmax(fmax(qz[0], qz[1]), qz[2]);
-    if (xmax <= -hw || xmin >= hw || zmax <= -hh || zmin >= hh)
-        return TAKE_NONE;
-    if (!is_kept(facing[t], area2))
-        return TAKE_NONE; /* edge-on, or a closed surface's other side */
-    const float sgn = area2 > 0 ? 1.0f : -1.0f;
-    const int meets = meets_patch(qx, qz, sgn, hw, hh);
-    if (meets == 0)
-        return TAKE_NONE;
-    if (meets == 2)
-        return TAKE_FULL;
-    for (int e = 0; e < 3; ++e) {
-        const int f = (e + 1) % 3;
-        if (!segment_meets_patch(qx[e], qz[e], qx[f], qz[f], hw, hh))
-            continue; /* an edge away from the patch bounds nothing in it */
-        const int u = neighbour[3 * t + e];
-        if (u >= 0) {
-            /* the same arithmetic as u's own projection: u is kept here exactly
-             * when it is taken as a triangle, so the edge is left out from
-             * both sides or kept from one */
-            float ux[3], uz[3], ubound;
-            const float area2_u =
-                projected_area2(tri + (size_t)u * 9, wx, wz, cx, cz, ux, uz, &ubound);
-            if (is_kept(facing[u], area2_u))
-                continue;
-        }
-        if (*n_b < EDGE_CAP) {
-            const int a = sgn > 0 ? e : f, b = sgn > 0 ? f : e;
-            bx0[*n_b] = qx[a];
-            bz0[*n_b] = qz[a];
-            bx1[*n_b] = qx[b];
-            bz1[*n_b] = qz[b];
-        }
-        ++*n_b;
-    }
-    /* the section of the line x = -hw inside the triangle */
-    float lo = INFINITY, hi = -INFINITY;
-    for (int e = 0; e < 3; ++e) {
-        const int f = (e + 1) % 3;
-        const float da = qx[e] + hw, db = qx[f] + hw;
-        if (da == 0 && db == 0) {
-            lo = fmin(lo, fmin(qz[e], qz[f]));
-            hi = fmax(hi, fmax(qz[e], qz[f]));
-        } else if (da * db <= 0) {
-            const float z = qz[e] + (qz[f] - qz[e]) * (da / (da - db));
-            lo = fmin(lo, z);
-            hi = fmax(hi, z);
-        }
-    }
-    if (hi > lo && hi > -hh && lo < hh) {
-        if (*n_l < LEFT_CAP) {
-            left_lo[*n_l] = lo;
-            left_hi[*n_l] = hi;
-        }
-        ++*n_l;
-    }
-    return TAKE_KEPT;
 }
 
 /* The weighted shadow of the piece [a + sa u, b + sb u] of one slab
@@ -364,22 +224,47 @@ static float piece_shadow(const float a, const float sa, const float b, const fl
     return sum;
 }
 
+/* Triangle t projected from (wx, wz): its vertices (qx, qz), absolute, and
+ * whether it is kept (not edge-on, and of the kept orientation where it
+ * belongs to a closed surface); *sgn the sign of its projected area. */
+static int project_kept(__global const geom_t *tri, const int t, __global const char *facing,
+                        const geom_t wx, const geom_t wz, geom_t *qx, geom_t *qz, int *sgn)
+{
+    __global const geom_t *p = tri + (size_t)t * 9;
+    for (int v = 0; v < 3; ++v) {
+        qx[v] = p[3 * v] + p[3 * v + 2] * wx;
+        qz[v] = p[3 * v + 1] + p[3 * v + 2] * wz;
+    }
+    const geom_t a2 = (qx[1] - qx[0]) * (qz[2] - qz[0]) - (qz[1] - qz[0]) * (qx[2] - qx[0]);
+    *sgn = a2 > 0 ? 1 : -1;
+    return a2 != 0 && facing[t] * a2 >= 0;
+}
+
+/* 1 when the half-open span of the segment's z contains z (exactly one end
+ * at or below it), so that a line through a vertex of a chain crosses it
+ * once where the chain passes through and an even number of times where it
+ * turns back. */
+inline int spans(const float za, const float zb, const float z)
+{
+    return (za <= z) != (zb <= z);
+}
+
 __kernel void transport_mesh(const int wall_cols, const int scene_cols, const int n_tris,
-                             const int n_clusters, const int n_groups, const geom_t distance,
-                             const geom_t half_cw, const geom_t half_ch, const float scale,
+                             const int n_edges, const geom_t distance, const geom_t half_cw,
+                             const geom_t half_ch, const float scale,
                              __global const geom_t *wall_x, __global const geom_t *wall_z,
                              __global const geom_t *patch_x, __global const geom_t *patch_z,
                              __global const geom_t *offset_x, __global const geom_t *offset_z,
                              __global const float *mu_h, __global const float *mu_v,
-                             __global const geom_t *proj, __global const geom_t *boxes,
-                             __global const int *cluster_start, __global const int *group_start,
-                             __global const char *facing, __global const int *neighbour,
-                             __global const float *unoccluded, __global float *out,
-                             __global int *overflow)
+                             __global const geom_t *proj, __global const int *edges,
+                             __global const char *facing, __global const float *unoccluded,
+                             __global float *out, __global int *overflow)
 {
     const int jr = get_global_id(0);
     const int m = get_global_id(1);
     const int c = get_global_id(2);
+    const int lid = get_local_id(0);
+    const int group = get_local_size(0);
     const int scene_rows = get_global_size(0);
     const int n_scene = scene_rows * scene_cols;
     const int n_wall = get_global_size(1);
@@ -391,71 +276,66 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
     const size_t first = (size_t)m * n_scene + (size_t)jr * scene_cols;
     __global float *row_out = out + (size_t)c * n_wall * n_scene + first;
     __global const geom_t *tri = proj + (size_t)c * n_tris * 9;
-    __global const geom_t *box = boxes + (size_t)c * (n_clusters + n_groups) * 10;
+
+    /* the outline from W, oriented with its kept triangle on the left */
+    __local geom_t outline[OUTLINE_CAP * 4];
+    __local int n_outline;
+    if (lid == 0)
+        n_outline = 0;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int i = lid; i < n_edges; i += group) {
+        __global const int *edge = edges + 5 * i;
+        const int t = edge[0], u = edge[2];
+        geom_t qx[3], qz[3], ux[3], uz[3];
+        int st, su = 1;
+        const int kt = project_kept(tri, t, facing, wx, wz, qx, qz, &st);
+        const int ku = u >= 0 && project_kept(tri, u, facing, wx, wz, ux, uz, &su);
+        /* two kept triangles that run their edge opposite ways once oriented
+         * lie on opposite sides of it: it cancels */
+        if (kt && ku && st * su * edge[4] < 0)
+            continue;
+        for (int side = 0; side < 2; ++side) {
+            if (!(side ? ku : kt))
+                continue;
+            /* the kept triangle's own edge, in its orientation */
+            const int a = edge[side ? 3 : 1], b = (a + 1) % 3, sgn = side ? su : st;
+            const int from = sgn > 0 ? a : b, to = sgn > 0 ? b : a;
+            const int k = atomic_inc(&n_outline);
+            if (k >= OUTLINE_CAP)
+                continue;
+            outline[4 * k] = side ? ux[from] : qx[from];
+            outline[4 * k + 1] = side ? uz[from] : qz[from];
+            outline[4 * k + 2] = side ? ux[to] : qx[to];
+            outline[4 * k + 3] = side ? uz[to] : qz[to];
+        }
+    }
+    barrier(CLK_LOCAL_MEM_FENCE);
+    const int n_out = n_outline;
+    if (n_out > OUTLINE_CAP) {
+        if (lid == 0)
+            atomic_max(overflow + NEED_OUTLINE, n_out);
+        return;
+    }
 
     for (int j = 0; j < scene_cols; ++j)
         row_out[j] = unoccluded[first + j];
 
-    /* the row's bounding box */
-    const geom_t gx0 = fmin(patch_x[0], patch_x[scene_cols - 1]) - half_w - MARGIN;
-    const geom_t gx1 = fmax(patch_x[0], patch_x[scene_cols - 1]) + half_w + MARGIN;
+    /* the outline edges that reach the row */
     const geom_t gz0 = cz - half_h - MARGIN, gz1 = cz + half_h + MARGIN;
-
-    /* clusters that reach the row, with the x extents of their projections */
-    int kept[ROW_CAP];
-    geom_t kept_lo[ROW_CAP], kept_hi[ROW_CAP];
-    int n_kept = 0, walk_all = 0;
-    for (int g = 0; g < n_groups && !walk_all; ++g) {
-        geom_t x0, x1, z0, z1;
-        project_box(box + (size_t)(n_clusters + g) * 10, wx, wz, &x0, &x1, &z0, &z1);
-        if (x1 < gx0 || x0 > gx1 || z1 < gz0 || z0 > gz1)
+    int row_edge[ROW_EDGE_CAP];
+    int n_r = 0;
+    for (int i = 0; i < n_out; ++i) {
+        const geom_t za = outline[4 * i + 1], zb = outline[4 * i + 3];
+        if (fmax(za, zb) < gz0 || fmin(za, zb) > gz1)
             continue;
-        for (int k = group_start[g]; k < group_start[g + 1]; ++k) {
-            project_box(box + (size_t)k * 10, wx, wz, &x0, &x1, &z0, &z1);
-            if (x1 < gx0 || x0 > gx1 || z1 < gz0 || z0 > gz1)
-                continue;
-            if (n_kept == ROW_CAP) {
-                walk_all = 1;
-                break;
-            }
-            kept[n_kept] = k;
-            kept_lo[n_kept] = x0;
-            kept_hi[n_kept] = x1;
-            ++n_kept;
-        }
+        if (n_r < ROW_EDGE_CAP)
+            row_edge[n_r] = i;
+        ++n_r;
     }
-    /* with no cluster reaching the row the patch loop finds nothing: W stays */
-    const int n_walk = walk_all ? n_clusters : n_kept;
-
-    /* the kept clusters' triangles that reach the row, with the x extents of
-     * their projections, at most BIN_CAP (past that each patch walks the
-     * kept clusters instead) */
-    int bin[BIN_CAP];
-    float bin_lo[BIN_CAP], bin_hi[BIN_CAP];
-    int n_bin = 0, binned = !walk_all;
-    for (int i = 0; i < n_kept && binned; ++i)
-        for (int t = cluster_start[kept[i]]; t < cluster_start[kept[i] + 1]; ++t) {
-            __global const geom_t *p = tri + (size_t)t * 9;
-            geom_t xlo = INFINITY, xhi = -INFINITY, zlo = INFINITY, zhi = -INFINITY;
-            for (int v = 0; v < 3; ++v) {
-                const geom_t qx = p[3 * v] + p[3 * v + 2] * wx;
-                const geom_t qz = p[3 * v + 1] + p[3 * v + 2] * wz;
-                xlo = fmin(xlo, qx);
-                xhi = fmax(xhi, qx);
-                zlo = fmin(zlo, qz);
-                zhi = fmax(zhi, qz);
-            }
-            if (xhi < gx0 || xlo > gx1 || zhi < gz0 || zlo > gz1)
-                continue;
-            if (n_bin == BIN_CAP) {
-                binned = 0;
-                break;
-            }
-            bin[n_bin] = t;
-            bin_lo[n_bin] = (float)xlo - (float)MARGIN;
-            bin_hi[n_bin] = (float)xhi + (float)MARGIN;
-            ++n_bin;
-        }
+    if (n_r > ROW_EDGE_CAP) {
+        atomic_max(overflow + NEED_ROW, n_r);
+        return;
+    }
 
     const float d2 = (float)(distance * distance);
     const float dzc = (float)(cz - wz);
@@ -469,127 +349,135 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
         cell_hi[i] = (float)offset_x[i] + hcw;
     }
 
-    for (int jc = 0; jc < scene_cols && n_walk > 0; ++jc) {
+    /* no outline edge reaches the row: its depth is 0 (as far to the left) */
+    for (int jc = 0; jc < scene_cols && n_r > 0; ++jc) {
         const geom_t cx = patch_x[jc];
-        /* the outline of the kept triangles' union in the patch, relative to
-         * its centre */
+        /* the row's outline edges relative to the patch centre: those that
+         * meet the patch (the sweep's), and of the rest, those left of it
+         * over the patch's height, which count in the depth at its left
+         * side: a constant where they span the height, else listed */
         float bx0[EDGE_CAP], bz0[EDGE_CAP], bx1[EDGE_CAP], bz1[EDGE_CAP];
-        float left_lo[LEFT_CAP], left_hi[LEFT_CAP];
-        int n_b = 0, n_l = 0, n_taken = 0, full = 0;
-        if (binned) {
-            for (int i = 0; i < n_bin && !full; ++i) {
-                if (bin_hi[i] - cx < -half_w || bin_lo[i] - cx > half_w)
-                    continue;
-                const int r = take_outline(tri, bin[i], facing, neighbour, wx, wz, cx, cz, hw,
-                                           hh, bx0, bz0, bx1, bz1, &n_b, left_lo, left_hi, &n_l);
-                full = r == TAKE_FULL;
-                n_taken += r == TAKE_KEPT;
+        float lx0[LEFT_CAP], lz0[LEFT_CAP], lx1[LEFT_CAP], lz1[LEFT_CAP];
+        int n_b = 0, n_l = 0, base = 0;
+        for (int k = 0; k < n_r; ++k) {
+            const int i = row_edge[k];
+            const float x0 = (float)(outline[4 * i] - cx), z0 = (float)(outline[4 * i + 1] - cz);
+            const float x1 = (float)(outline[4 * i + 2] - cx), z1 = (float)(outline[4 * i + 3] - cz);
+            if (segment_meets_patch(x0, z0, x1, z1, hw, hh)) {
+                if (n_b < EDGE_CAP) {
+                    bx0[n_b] = x0;
+                    bz0[n_b] = z0;
+                    bx1[n_b] = x1;
+                    bz1[n_b] = z1;
+                }
+                ++n_b;
+                continue;
             }
-        }
-        for (int i = 0; i < n_walk && !binned && !full; ++i) {
-            int k;
-            if (walk_all) {
-                k = i;
-                geom_t x0, x1, z0, z1;
-                project_box(box + (size_t)k * 10, wx, wz, &x0, &x1, &z0, &z1);
-                if (x1 - cx < -half_w || x0 - cx > half_w || z1 < gz0 || z0 > gz1)
-                    continue;
-            } else {
-                k = kept[i];
-                if (kept_hi[i] - cx < -half_w || kept_lo[i] - cx > half_w)
-                    continue;
+            const float zlo = fmin(z0, z1), zhi = fmax(z0, z1);
+            if (zhi <= -hh || zlo >= hh || zlo == zhi)
+                continue; /* crosses no line of the patch */
+            /* away from the patch, an edge over its height is on one side */
+            const float zc = clamp(0.0f, zlo, zhi);
+            if (x0 + (zc - z0) * ((x1 - x0) / (z1 - z0)) > 0.0f)
+                continue; /* right of the patch */
+            if (zlo <= -hh && zhi >= hh) {
+                base += z1 > z0 ? -1 : 1;
+                continue;
             }
-            for (int t = cluster_start[k]; t < cluster_start[k + 1] && !full; ++t) {
-                const int r = take_outline(tri, t, facing, neighbour, wx, wz, cx, cz, hw, hh,
-                                           bx0, bz0, bx1, bz1, &n_b, left_lo, left_hi, &n_l);
-                full = r == TAKE_FULL;
-                n_taken += r == TAKE_KEPT;
+            if (n_l < LEFT_CAP) {
+                lx0[n_l] = x0;
+                lz0[n_l] = z0;
+                lx1[n_l] = x1;
+                lz1[n_l] = z1;
             }
+            ++n_l;
         }
-        if (full) {
-            row_out[jc] = 0.0f;
-            continue;
-        }
-        if (n_taken == 0)
-            continue;
         if (n_b > EDGE_CAP || n_l > LEFT_CAP) {
+            /* the rest of the row is still measured, so one relaunch suffices */
             if (n_b > EDGE_CAP)
                 atomic_max(overflow + NEED_EDGES, n_b);
             if (n_l > LEFT_CAP)
                 atomic_max(overflow + NEED_LEFT, n_l);
-            return;
+            continue;
         }
-        /* no outline edge meets the patch: the union covers it (a kept
-         * triangle has area in it, and the patch is connected) */
         if (n_b == 0) {
-            row_out[jc] = 0.0f;
+            /* the depth is constant over the patch: dark or untouched */
+            int depth = base;
+            for (int i = 0; i < n_l; ++i)
+                if (spans(lz0[i], lz1[i], 0.0f))
+                    depth += lz1[i] > lz0[i] ? -1 : 1;
+            if (depth > 0)
+                row_out[jc] = 0.0f;
             continue;
         }
 
-        /* the events: every z inside the patch where the union's outline can
-         * change course (its edges' ends and crossings), where an edge
-         * crosses the left side (a left section's end) or a cell row ends */
+        /* the events */
         float ev[EVENT_CAP];
         int n_e = 0, seen = 0, lost = 0;
         for (int i = 0; i <= S; ++i)
             n_e = add_event(ev, n_e, i == S ? hh : -hh + i * (2 * hch), hh, &seen, &lost);
-        for (int i = 0; i < n_l; ++i) {
-            n_e = add_event(ev, n_e, left_lo[i], hh, &seen, &lost);
-            n_e = add_event(ev, n_e, left_hi[i], hh, &seen, &lost);
-        }
         for (int i = 0; i < n_b; ++i) {
             n_e = add_event(ev, n_e, bz0[i], hh, &seen, &lost);
             n_e = add_event(ev, n_e, bz1[i], hh, &seen, &lost);
+            const float da = bx0[i] + hw, db = bx1[i] + hw;
+            if (da * db < 0)
+                n_e = add_event(ev, n_e, bz0[i] + (bz1[i] - bz0[i]) * (da / (da - db)), hh, &seen,
+                                &lost);
             for (int k = 0; k < i; ++k)
                 n_e = add_crossing(ev, n_e, bx0[i], bz0[i], bx1[i], bz1[i], bx0[k], bz0[k],
                                    bx1[k], bz1[k], hh, &seen, &lost);
         }
         if (lost) {
             atomic_max(overflow + NEED_EVENTS, seen);
-            return;
+            continue;
         }
-        /* Between consecutive events the union on a line is a fixed sequence
-         * of pieces whose ends move linearly with z, each on one outline
-         * edge.  On the slab's middle line: the number of kept triangles
-         * over the left side (its sections), then, left to right, the
-         * outline's crossings, each changing that number by one (-1 where
-         * the edge runs up, the triangle on its left); the union is where
-         * it is positive, and each piece's overlap with each cell column
-         * integrates exactly over the slab (slab_overlap). */
         const float dxc = (float)(cx - wx);
         __global const float *mh = mu_h + (size_t)wc * scene_cols * S + jc * S;
         float shadow = 0.0f, covered = 0.0f;
         int iz = -1;
         float weight[S];
+        /* the patch's edges by their crossing's x on the last line, each
+         * line's order sorted from the last one's: between two lines only
+         * the edges that start, end or cross at the events in between move */
+        int order[EDGE_CAP];
+        float slope[EDGE_CAP], key[EDGE_CAP];
+        for (int i = 0; i < n_b; ++i) {
+            order[i] = i;
+            slope[i] = bz1[i] == bz0[i] ? 0.0f : (bx1[i] - bx0[i]) / (bz1[i] - bz0[i]);
+        }
         for (int q = 0; q + 1 < n_e; ++q) {
             const float z0 = ev[q], z1 = ev[q + 1];
             if (z1 <= z0)
                 continue;
             const float z = 0.5f * (z0 + z1);
-            int depth = 0;
+            /* the depth at the left side: the edges crossed left of it, those
+             * away from the patch here, the patch's own below (each edge's
+             * crossing computed once, so it counts on one side) */
+            int depth = base;
             for (int i = 0; i < n_l; ++i)
-                depth += left_lo[i] < z && z < left_hi[i];
-            /* the outline's crossings right of the left side, sorted by x */
-            float xs[EDGE_CAP], ss[EDGE_CAP];
-            int ds[EDGE_CAP];
+                if (spans(lz0[i], lz1[i], z))
+                    depth += lz1[i] > lz0[i] ? -1 : 1;
+            /* the patch's crossings right of the left side, sorted by x (the
+             * others keyed to either end: left of it, counted in the depth;
+             * not on this line) */
             int n_c = 0;
-            for (int i = 0; i < n_b; ++i) {
-                const float za = bz0[i], zb = bz1[i];
-                if ((za - z) * (zb - z) >= 0)
-                    continue;
-                const float slope = (bx1[i] - bx0[i]) / (zb - za);
-                const float x = bx0[i] + (z - za) * slope;
-                if (x <= -hw)
-                    continue;
-                int k = n_c++;
-                for (; k > 0 && xs[k - 1] > x; --k) {
-                    xs[k] = xs[k - 1];
-                    ss[k] = ss[k - 1];
-                    ds[k] = ds[k - 1];
+            for (int p = 0; p < n_b; ++p) {
+                const int i = order[p];
+                float x = INFINITY;
+                if (spans(bz0[i], bz1[i], z)) {
+                    x = bx0[i] + (z - bz0[i]) * slope[i];
+                    if (x <= -hw) {
+                        depth += bz1[i] > bz0[i] ? -1 : 1;
+                        x = -INFINITY;
+                    } else {
+                        ++n_c;
+                    }
                 }
-                xs[k] = x;
-                ss[k] = slope;
-                ds[k] = zb > za ? -1 : 1;
+                key[i] = x;
+                int k = p;
+                for (; k > 0 && key[order[k - 1]] > x; --k)
+                    order[k] = order[k - 1];
+                order[k] = i;
             }
             if (depth <= 0 && n_c == 0)
                 continue;
@@ -608,15 +496,20 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
             const float h = 0.5f * (z1 - z0);
             float a = -hw, sa = 0.0f;
             int inside = depth > 0;
-            for (int k = 0; k < n_c; ++k) {
-                depth += ds[k];
+            for (int p = 0; p < n_b; ++p) {
+                const int i = order[p];
+                if (!(key[i] > -INFINITY))
+                    continue;
+                if (key[i] == INFINITY)
+                    break;
+                depth += bz1[i] > bz0[i] ? -1 : 1;
                 if (!inside && depth > 0) {
-                    a = xs[k];
-                    sa = ss[k];
+                    a = key[i];
+                    sa = slope[i];
                     inside = 1;
                 } else if (inside && depth <= 0) {
-                    shadow += piece_shadow(a, sa, xs[k], ss[k], h, hw, inv_cw, cell_lo, cell_hi,
-                                           weight, &covered);
+                    shadow += piece_shadow(a, sa, key[i], slope[i], h, hw, inv_cw, cell_lo,
+                                           cell_hi, weight, &covered);
                     inside = 0;
                 }
             }

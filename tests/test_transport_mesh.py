@@ -5,10 +5,10 @@ over each cell exactly (a sweep over the z-events of the union of the
 triangles' shadows). It is checked against :func:`oracle_coverage_transport`,
 which unions the projected triangles and intersects them with every cell as
 polygons in float64 (Shapely/GEOS: nothing in common with the kernel's
-sweep), on random soups and closed solids, partly outside the field of view,
-grazing, on meshes that overflow the kernel's capacities and its culling
-lists; against the area kernel on a plate given as a mesh; and for the
-property it exists for: A(p_o) is continuous in the position.
+sweep), on random soups, closed solids and open sheets, partly outside the
+field of view, grazing, on meshes that overflow the kernel's capacities;
+against the area kernel on a plate given as a mesh; and for the property
+it exists for: A(p_o) is continuous in the position.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from conftest import CHAIR_BOXES, TRUE_POSITION, free_transport, relative_error, small_setup
 from periscope.engine.model import transport as transport_module
-from periscope.engine.model.adjacency import edge_neighbours
+from periscope.engine.model.adjacency import edge_list
 from periscope.engine.model.geometry import (
     OccluderPart,
     closed_surface_orientation,
@@ -29,7 +29,6 @@ from periscope.engine.model.oracle import oracle_coverage_transport
 from periscope.engine.model.setup import Setup
 from periscope.engine.model.transport import (
     TransportModel,
-    cluster_triangles,
     distinct_triangles,
 )
 
@@ -82,6 +81,40 @@ def test_rotated_boxes_and_tetrahedra(seed: int) -> None:
     ]
     setup = small_setup(wall=(14, 12), parts=parts, subsamples=int(rng.integers(2, 5)))
     check_coverage(setup, (0.42, rng.uniform(0.4, 0.6), 0.2))
+
+
+def wavy_sheet(rng: np.random.Generator, n: int, size: float) -> np.ndarray:
+    """An open sheet: an n × n grid over x, z, its depth y a random wave deep enough
+    that it folds as seen from the wall (front and back faces, shared edges)."""
+    u = np.linspace(0.0, size, n + 1)
+    x, z = np.meshgrid(u, u, indexing="ij")
+    k = rng.uniform(20, 40, size=2)
+    y = 0.5 * size * np.sin(k[0] * x + rng.uniform(0, 6)) * np.cos(k[1] * z) + size
+    v = np.stack([x, y, z], axis=-1)
+    quads = [
+        (v[i, j], v[i + 1, j], v[i + 1, j + 1], v[i, j + 1]) for i in range(n) for j in range(n)
+    ]
+    return np.asarray([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_open_sheets_folded_and_with_holes(seed: int) -> None:
+    """Shared edges between front- and back-facing triangles of an open surface.
+
+    Its outline is its border and its silhouette folds; a closed box with
+    triangles taken out is an open surface too (holes where they were).
+    """
+    rng = np.random.default_rng(1050 + seed)
+    sheet = wavy_sheet(rng, 6, 0.06)
+    box = OccluderPart.box((0.05, 0.04, 0.06)).local_triangles @ rotation(rng).T
+    holed = np.delete(box, rng.choice(12, size=2, replace=False), axis=0)
+    parts = [
+        OccluderPart.mesh(sheet),
+        OccluderPart.mesh(holed - holed.reshape(-1, 3).min(0), offset=(0.07, 0.0, 0.0)),
+    ]
+    setup = small_setup(wall=(14, 12), parts=parts, subsamples=int(rng.integers(2, 5)))
+    assert not np.any(TransportModel(setup, visibility="coverage")._facing)
+    check_coverage(setup, (0.40, rng.uniform(0.4, 0.6), 0.2))
 
 
 def test_chair_of_boxes_with_a_stand_on_a_non_square_grid() -> None:
@@ -166,31 +199,33 @@ def test_patches_inside_the_shadow_are_exactly_dark() -> None:
 @pytest.mark.parametrize(
     "capacity",
     [
-        {"EDGE_CAP": 2, "LEFT_CAP": 1, "EVENT_CAP": 8},  # each overflows, redone
-        {"ROW_CAP": 1, "BIN_CAP": 1},  # every row walks the clusters
+        {"OUTLINE_CAP": 4},
+        {"ROW_EDGE_CAP": 2},
+        {"EDGE_CAP": 2},
+        {"EVENT_CAP": 8},
+        {"OUTLINE_CAP": 4, "ROW_EDGE_CAP": 2, "EDGE_CAP": 2, "EVENT_CAP": 8},
     ],
-    ids=["redo-past-capacity", "walk-past-lists"],
+    ids=["outline", "row", "patch", "events", "all"],
 )
-def test_kernel_capacities_and_culling_lists_change_nothing(
+def test_kernel_capacities_change_nothing(
     monkeypatch: pytest.MonkeyPatch, capacity: dict[str, int]
 ) -> None:
-    """A mesh of 160 small triangles in two groups, with capacities set too small."""
+    """A soup of 160 small triangles and a closed box, with capacities set too small.
+
+    Each overflowing launch is redone with the capacity grown to the count
+    the kernel reported, so the rebuilds are at most one per capacity and
+    one more for the events of patches whose edges did not fit at first,
+    not one per doubling.
+    """
     rng = np.random.default_rng(1100)
     centres = rng.uniform(0.0, 0.1, size=(160, 1, 3))
     tris = centres + rng.normal(scale=0.008, size=(160, 3, 3))
     tris -= tris.reshape(-1, 3).min(0)
-    setup = small_setup(wall=(8, 8), parts=[OccluderPart.mesh(tris)], subsamples=2)
-    sized = TransportModel(setup, visibility="coverage")
-    reference = sized.matrix((0.4, 0.5, 0.2))
-    # the row's lists are sized to the mesh: 160 triangles binned, 20 clusters kept
-    assert sized._capacity["BIN_CAP"] == 160 and sized._capacity["ROW_CAP"] == 32
+    box = OccluderPart.box((0.05, 0.04, 0.06), offset=(0.1, 0.02, 0.0))
+    setup = small_setup(wall=(8, 8), parts=[OccluderPart.mesh(tris), box], subsamples=2)
+    reference = TransportModel(setup, visibility="coverage").matrix((0.4, 0.5, 0.2))
     monkeypatch.setattr(
         transport_module, "COVERAGE_CAPACITY", transport_module.COVERAGE_CAPACITY | capacity
-    )
-    monkeypatch.setattr(
-        transport_module,
-        "LIST_CAP_MAX",
-        {k: min(v, capacity.get(k, v)) for k, v in transport_module.LIST_CAP_MAX.items()},
     )
     model = TransportModel(setup, visibility="coverage")
     builds = []
@@ -198,14 +233,9 @@ def test_kernel_capacities_and_culling_lists_change_nothing(
     monkeypatch.setattr(model, "_build_kernel", lambda: builds.append(1) or build())
     a = model.matrix((0.4, 0.5, 0.2))
     np.testing.assert_allclose(a, reference, rtol=0, atol=1e-6 * float(reference.max()))
-    grown = {k: v for k, v in model._capacity.items() if k in capacity and v > capacity[k]}
-    if "EDGE_CAP" in capacity:
-        assert set(grown) == {"EDGE_CAP", "LEFT_CAP", "EVENT_CAP"}, model._capacity
-        # the kernel reports what it needed: at most one rebuild per capacity
-        # (events are counted once the edges fit), not one per doubling
-        assert 1 <= len(builds) <= 3, (len(builds), model._capacity)
-    else:
-        assert not grown
+    grown = {k for k, v in model._capacity.items() if k in capacity and v > capacity[k]}
+    assert grown == set(capacity), model._capacity
+    assert 1 <= len(builds) <= len(transport_module.NEEDED_CAPACITIES) + 1, len(builds)
     assert relative_error(a, oracle_coverage_transport(setup, (0.4, 0.5, 0.2))) <= TOL
 
 
@@ -247,53 +277,51 @@ def test_coverage_at_4_cells_beats_rays_at_8_against_rays_at_32() -> None:
     )
 
 
-def test_edge_neighbours_of_closed_surfaces_only() -> None:
+def test_edge_list_pairs_each_edge_used_twice_once() -> None:
     rng = np.random.default_rng(1500)
     box = OccluderPart.box((0.05, 0.04, 0.06)).local_triangles
     tets = tetrahedra(rng, 2, 0.05) + 1.0  # apart from the box
     tris = np.concatenate([box, tets])
+    edges = edge_list(tris)
+    # closed solids: every edge used twice, listed once
+    assert edges.shape == (3 * len(tris) // 2, 5) and np.all(edges[:, 2] >= 0)
+    uses = {(t, e) for t, e, *_ in edges} | {(u, g) for _, _, u, g, _ in edges}
+    assert uses == {(t, e) for t in range(len(tris)) for e in range(3)}
+    for t, e, u, g, same in edges:
+        a, b = tris[t, e], tris[t, (e + 1) % 3]
+        expected = [a, b] if same == 1 else [b, a]
+        np.testing.assert_array_equal([tris[u, g], tris[u, (g + 1) % 3]], expected)
+        # within one surface: the box's 12, the tetrahedra's 4 each
+        assert (t < 12) == (u < 12) and (t < 12 or (t - 12) // 4 == (u - 12) // 4)
+    # oriented as the surface's orientation says, the two run an edge opposite ways
     facing = closed_surface_orientation(tris)
     assert facing is not None
-    nb = edge_neighbours(tris, facing)
-    assert nb.shape == (len(tris), 3) and np.all(nb >= 0)
-    for t in range(len(tris)):
-        for e in range(3):
-            u = nb[t, e]
-            assert t in nb[u] and u != t
-            # the two share the edge's end points
-            edge = {tuple(tris[t, e]), tuple(tris[t, (e + 1) % 3])}
-            assert edge <= {tuple(v) for v in tris[u]}
-            # and stay within one surface: the box's 12, the tetrahedra's 4 each
-            assert (t < 12) == (u < 12) and (t < 12 or (t - 12) // 4 == (u - 12) // 4)
-    # a triangle missing: the three edges it shared lose their neighbour
-    assert np.sum(edge_neighbours(box[:-1], facing[:11]) == -1) == 3
-    # a mesh not declared closed (facing 0): no neighbours
-    assert np.all(edge_neighbours(tris, np.zeros(len(tris), np.int8)) == -1)
-    # a flipped triangle (an orientation that disagrees across its edges) loses them
-    flipped = facing.copy()
-    flipped[0] *= -1
-    assert np.all(edge_neighbours(tris, flipped)[0] == -1)
+    np.testing.assert_array_equal(edges[:, 4], -facing[edges[:, 0]] * facing[edges[:, 2]])
+    # a triangle missing: the three edges it shared are listed alone
+    assert np.sum(edge_list(box[:-1])[:, 2] == -1) == 3
+
+    # a triangle's vertex order reversed: its three edges change direction
+    def direction(mesh: np.ndarray) -> dict:
+        return {
+            frozenset((tuple(mesh[t, e]), tuple(mesh[t, (e + 1) % 3]))): same
+            for t, e, _, _, same in edge_list(mesh)
+        }
+
+    flipped = tris.copy()
+    flipped[0] = flipped[0, ::-1]
+    before, after = direction(tris), direction(flipped)
+    assert sum(before[k] != after[k] for k in before) == 3
+    # an isolated triangle and an edge used three times: each use alone
+    fan = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[1, 0, 0], [0, 0, 0], [0, 0, 1]]])
+    fan = np.concatenate([fan, [[[0, 0, 0], [1, 0, 0], [0, -1, 0]]]]).astype(float)
+    listed = edge_list(fan)
+    assert len(listed) == 9 and np.all(listed[:, 2] == -1)
 
 
-def test_distinct_triangles_and_clusters() -> None:
+def test_distinct_triangles() -> None:
     rng = np.random.default_rng(1400)
     tris = rng.uniform(size=(50, 3, 3))
     flat = np.array([[[0, 0, 0], [1, 1, 1], [2, 2, 2]]], dtype=float)  # no area
     doubled = np.concatenate([tris, tris[:10, ::-1], flat])
     kept = distinct_triangles(doubled)
     np.testing.assert_array_equal(kept, np.arange(50))
-    order, cluster_start, group_start = cluster_triangles(tris, cluster_size=8, group_size=4)
-    np.testing.assert_array_equal(np.sort(order), np.arange(50))
-    assert cluster_start[0] == 0 and cluster_start[-1] == 50 and np.all(np.diff(cluster_start) > 0)
-    assert group_start[-1] == len(cluster_start) - 1 and len(group_start) == 3
-    # clusters are compact: their boxes are smaller than boxes of arbitrary runs
-    centroids = tris[order].mean(1)
-    spans = [
-        np.ptp(centroids[a:b], 0).sum()
-        for a, b in zip(cluster_start[:-1], cluster_start[1:], strict=True)
-    ]
-    shuffled = [
-        np.ptp(tris.mean(1)[a:b], 0).sum()
-        for a, b in zip(cluster_start[:-1], cluster_start[1:], strict=True)
-    ]
-    assert np.mean(spans) < 0.8 * np.mean(shuffled)

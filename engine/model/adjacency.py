@@ -1,10 +1,15 @@
-"""The triangle across each edge of a closed surface, for the coverage kernel's interior test.
+"""Each edge of a mesh once, with the triangles on both sides, for the coverage kernel's outline.
 
-The shadow of a closed surface is the union U of its triangles of one
-projected orientation (``kernels/transport_mesh.cl``), and U is bounded by
-the projections of the silhouette edges, those between a triangle of that
-orientation and one of the other. Knowing each edge's neighbour, the kernel
-finds a patch inside U without its sweep: one that no silhouette edge meets.
+The shadow of a mesh is the union U of its kept triangles' projections
+(every triangle of an open mesh, one projected orientation of a closed
+surface; ``kernels/transport_mesh.cl``). Each kept triangle oriented
+counter-clockwise in projection, their boundaries add up to U's outline,
+about which the number of kept triangles over a point is a winding number.
+An edge shared by two kept triangles on opposite sides of it is run once
+each way and cancels; so for a closed surface the outline is its
+silhouette, and for a connected open sheet its silhouette folds and its
+border: a few edges per wall point, not every triangle's three. The kernel
+finds them per wall point from this list, classifying each edge once.
 """
 
 from __future__ import annotations
@@ -13,33 +18,32 @@ import numpy as np
 from numpy.typing import NDArray
 
 
-def edge_neighbours(triangles: NDArray[np.float64], facing: NDArray[np.int8]) -> NDArray[np.int32]:
-    """Per triangle edge, the triangle across it on the same closed surface, else −1.
+def edge_list(triangles: NDArray[np.float64]) -> NDArray[np.int32]:
+    """Every edge once, with the triangles on both sides: rows (t, e, u, g, same).
 
     Edge e of triangle t joins its vertices e and e + 1 (mod 3); vertices are
-    identified by equal coordinates. An edge gets its neighbour only when
-    exactly two triangles share it, both of a closed surface (``facing``
-    ±1), traversing it in opposite directions once ``facing`` orients them
-    (the surface's orientation agrees across it). What the coverage kernel
-    needs to find a patch inside the shadow without its sweep: a patch
-    that none of the edges to a dropped (or missing) neighbour meets.
+    identified by equal coordinates. Where exactly two triangles use an edge,
+    t's edge e is u's edge g, listed once, and ``same`` is 1 where the two
+    run it in the same direction (their vertex orders), −1 where opposite.
+    An edge used once, or by three triangles or more, is listed for each use
+    with u = g = same = −1. Every edge use appears once, so the kernel's sum
+    of the kept triangles' oriented boundaries is exact whatever the mesh.
 
     Returns
     -------
-    ndarray of int32, shape (T, 3)
+    ndarray of int32, shape (E, 5)
     """
     t = len(triangles)
-    out = np.full((t, 3), -1, dtype=np.int32)
+    rows = np.full((t, 3, 5), -1, dtype=np.int32)
+    rows[:, :, 0] = np.arange(t)[:, None]
+    rows[:, :, 1] = np.arange(3)[None, :]
     if t == 0:
-        return out
+        return rows.reshape(0, 5)
     _, index = np.unique(triangles.reshape(-1, 3), axis=0, return_inverse=True)
     tri = index.reshape(-1, 3)
-    # each edge's endpoints in the orientation facing gives the triangle
-    start = np.where(facing[:, None] < 0, np.roll(tri, -1, axis=1), tri)
-    end = np.where(facing[:, None] < 0, tri, np.roll(tri, -1, axis=1))
+    a, b = tri.ravel(), np.roll(tri, -1, axis=1).ravel()
     owner = np.repeat(np.arange(t), 3)
     slot = np.tile(np.arange(3), t)
-    a, b = start.ravel(), end.ravel()
     key = np.minimum(a, b) * (int(index.max()) + 1) + np.maximum(a, b)
     order = np.argsort(key, kind="stable")
     k = key[order]
@@ -48,8 +52,9 @@ def edge_neighbours(triangles: NDArray[np.float64], facing: NDArray[np.int8]) ->
         (k[:-1] == k[1:]) & np.r_[True, k[1:-1] != k[:-2]] & np.r_[k[2:] != k[1:-1], True]
     )
     i, j = order[first], order[first + 1]
-    good = (facing[owner[i]] != 0) & (facing[owner[j]] != 0) & (a[i] == b[j]) & (b[i] == a[j])
-    i, j = i[good], j[good]
-    out[owner[i], slot[i]] = owner[j]
-    out[owner[j], slot[j]] = owner[i]
-    return out
+    rows[owner[i], slot[i], 2] = owner[j]
+    rows[owner[i], slot[i], 3] = slot[j]
+    rows[owner[i], slot[i], 4] = np.where(a[i] == a[j], 1, -1)
+    keep = np.ones((t, 3), dtype=bool)
+    keep[owner[j], slot[j]] = False  # the pair listed from its first use only
+    return np.ascontiguousarray(rows[keep])

@@ -20,11 +20,11 @@ Three kernels evaluate V:
   overlaps;
 * ``coverage`` (``kernels/transport_mesh.cl``, any triangle mesh): the
   exact visible fraction of each cell, by a sweep over the z-events of the
-  triangles' shadows (the union of the shadows merged exactly on one line
-  per slab between events), of the mesh with each plane's triangles merged
-  (:mod:`~periscope.engine.model.coplanar`: the same shadow, fewer
-  triangles); they are culled through clusters and groups of nearby
-  triangles (:func:`cluster_triangles`);
+  outline of the triangles' shadows (for a closed surface its silhouette,
+  found per wall pixel from each edge's two triangles,
+  :func:`~periscope.engine.model.adjacency.edge_list`), of the mesh with
+  each plane's triangles merged (:mod:`~periscope.engine.model.coplanar`:
+  the same shadow, fewer triangles);
 * ``rays`` (``kernels/transport.cl``, any occluder): V at each cell centre by
   ray casting against the occluder's triangles.
 
@@ -51,7 +51,7 @@ from collections.abc import Callable, Iterator, Sequence
 import numpy as np
 import pyopencl as cl
 from numpy.typing import NDArray
-from periscope.engine.model.adjacency import edge_neighbours
+from periscope.engine.model.adjacency import edge_list
 from periscope.engine.model.opencl import build_program, get_state
 from periscope.engine.model.setup import Setup
 
@@ -61,31 +61,20 @@ MAX_LAUNCH_BYTES = 512 * 1024**2
 #: How visibility is evaluated (see the module docstring).
 VISIBILITY_MODES = ("auto", "rays", "area", "coverage")
 
-#: Triangles per cluster and clusters per group of ``coverage``'s culling.
-CLUSTER_SIZE = 8
-GROUP_SIZE = 16
-
-#: ``coverage``'s first capacities (clusters and triangles kept per patch
-#: row; outline edges, sections of the left side and events per patch); a
-#: launch that exceeds one of the last three is redone once with it grown
-#: to the count the kernel reports it needed (past ``ROW_CAP`` or
-#: ``BIN_CAP`` the kernel walks the clusters instead).
+#: ``coverage``'s first capacities (outline edges per wall pixel, per patch
+#: row, per patch and left of a patch ending within its height; events per
+#: patch); a launch that exceeds one is redone with it grown to the count
+#: the kernel reports it needed.
 COVERAGE_CAPACITY = {
-    "ROW_CAP": 32,
-    "BIN_CAP": 48,
+    "OUTLINE_CAP": 256,
+    "ROW_EDGE_CAP": 128,
     "EDGE_CAP": 64,
-    "LEFT_CAP": 16,
+    "LEFT_CAP": 32,
     "EVENT_CAP": 96,
 }
 
 #: The capacities the kernel reports in its ``overflow`` slots, in order.
-NEEDED_CAPACITIES = ("EDGE_CAP", "LEFT_CAP", "EVENT_CAP")
-
-#: The largest ``BIN_CAP`` and ``ROW_CAP`` sized to a mesh (from the first
-#: values up to these): 256 binned triangles made the closed 336- and
-#: 1,000-triangle spheres' full-size A 1.3× and 1.6× faster than 48, and the
-#: private lists (12 bytes per binned triangle) stay a few kB per work-item.
-LIST_CAP_MAX = {"BIN_CAP": 256, "ROW_CAP": 64}
+NEEDED_CAPACITIES = ("OUTLINE_CAP", "ROW_EDGE_CAP", "EDGE_CAP", "LEFT_CAP", "EVENT_CAP")
 
 
 def falloff_tables(setup: Setup) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -136,17 +125,6 @@ def rectangle_coefficients(rects: NDArray[np.float64], distance: float) -> NDArr
     )
 
 
-def _morton_codes(points: NDArray[np.float64]) -> NDArray[np.int64]:
-    """Z-order codes of ``points`` (P, 3) on a 1024³ grid over their bounding box."""
-    lo, hi = points.min(0), points.max(0)
-    q = ((points - lo) / np.where(hi > lo, hi - lo, 1.0) * 1023).astype(np.int64)
-    code = np.zeros(len(points), dtype=np.int64)
-    for bit in range(10):
-        for axis in range(3):
-            code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
-    return code
-
-
 def distinct_triangles(triangles: NDArray[np.float64]) -> NDArray[np.intp]:
     """Indices of the triangles that can cast a shadow, each shape once.
 
@@ -164,80 +142,6 @@ def distinct_triangles(triangles: NDArray[np.float64]) -> NDArray[np.intp]:
     keep = np.zeros(len(triangles), dtype=bool)
     keep[first] = True
     return np.flatnonzero(keep & (area > 0))
-
-
-def cluster_triangles(
-    triangles: NDArray[np.float64],
-    *,
-    cluster_size: int = CLUSTER_SIZE,
-    group_size: int = GROUP_SIZE,
-) -> tuple[NDArray[np.intp], NDArray[np.int32], NDArray[np.int32]]:
-    """Order triangles into clusters of neighbours and clusters into groups.
-
-    Triangles are sorted along the Z-order curve of their centroids and cut
-    into runs of ``cluster_size``; runs of ``group_size`` clusters form the
-    groups. A translation of the mesh keeps the order, so it is computed
-    once per occluder.
-
-    Returns
-    -------
-    order : ndarray, shape (T,)
-        ``triangles[order]`` is the clustered order.
-    cluster_start : ndarray, shape (K + 1,), int32
-        Cluster k holds clustered triangles ``cluster_start[k]`` to
-        ``cluster_start[k + 1] − 1``.
-    group_start : ndarray, shape (G + 1,), int32
-        Group g holds clusters ``group_start[g]`` to ``group_start[g + 1] − 1``.
-    """
-    n = triangles.shape[0]
-    order = np.argsort(_morton_codes(triangles.mean(axis=1)), kind="stable")
-    cluster_start = np.append(np.arange(0, n, cluster_size), n).astype(np.int32)
-    k = cluster_start.size - 1
-    group_start = np.append(np.arange(0, k, group_size), k).astype(np.int32)
-    return order, cluster_start, group_start
-
-
-def box_coefficients(
-    triangles: NDArray[np.float64],
-    cluster_start: NDArray[np.int32],
-    group_start: NDArray[np.int32],
-    distance: float,
-) -> NDArray[np.float64]:
-    """Projection coefficients of the clusters' and groups' bounding boxes, shape (K + G, 10).
-
-    For the box [x0, x1] × [y0, y1] × [z0, z1] of clustered ``triangles``
-    (T, 3, 3), row (s0·x0, s0·x1, s0·z0, s0·z1, 1 − s0, s1·x0, s1·x1, s1·z0,
-    s1·z1, 1 − s1) with s = D / (D − y) at y0 and y1: a point of the box
-    projects from wall point W to W + s·(p − W), monotone in x (z) and linear
-    in s, so its projection lies within the box spanned by the four corner
-    projections. Clusters first, then groups.
-    """
-    v = triangles.reshape(-1, 9)
-    lo = np.minimum.reduceat(
-        np.minimum(np.minimum(v[:, 0:3], v[:, 3:6]), v[:, 6:9]), cluster_start[:-1]
-    )
-    hi = np.maximum.reduceat(
-        np.maximum(np.maximum(v[:, 0:3], v[:, 3:6]), v[:, 6:9]), cluster_start[:-1]
-    )
-    lo = np.concatenate([lo, np.minimum.reduceat(lo, group_start[:-1])])
-    hi = np.concatenate([hi, np.maximum.reduceat(hi, group_start[:-1])])
-    s0 = distance / (distance - lo[:, 1])
-    s1 = distance / (distance - hi[:, 1])
-    return np.stack(
-        [
-            s0 * lo[:, 0],
-            s0 * hi[:, 0],
-            s0 * lo[:, 2],
-            s0 * hi[:, 2],
-            1.0 - s0,
-            s1 * lo[:, 0],
-            s1 * hi[:, 0],
-            s1 * lo[:, 2],
-            s1 * hi[:, 2],
-            1.0 - s1,
-        ],
-        axis=1,
-    )
 
 
 class TransportModel:
@@ -290,23 +194,13 @@ class TransportModel:
         if visibility == "coverage":
             # each plane's triangles merged: the same shadow, fewer primitives
             tris = setup.occluder.shadow_triangles((0.0, 0.5, 0.1))
-            kept = distinct_triangles(tris)
-            order, cluster_start, group_start = cluster_triangles(tris[kept])
-            self._order = kept[order]
-            self._n_prims = len(self._order)  # the distinct triangles, clustered
-            # a row's lists sized to the mesh, within the bounds (walking every
-            # cluster per patch past them is the slow path)
-            for name, count in (("BIN_CAP", self._n_prims), ("ROW_CAP", len(cluster_start) - 1)):
-                low, high = self._capacity[name], LIST_CAP_MAX[name]
-                self._capacity[name] = int(min(max(low, count), high))
-            self._cluster_start, self._group_start = cluster_start, group_start
+            self._order = distinct_triangles(tris)
+            self._n_prims = len(self._order)
             facing = setup.occluder.shadow_facing_signs()[self._order]
-            self._clusters = [
-                upload(cluster_start, np.int32),
-                upload(group_start, np.int32),
-                upload(facing, np.int8),
-                upload(edge_neighbours(tris[self._order], facing), np.int32),
-            ]
+            edges = edge_list(tris[self._order])
+            self._n_edges = len(edges)
+            self._facing = facing
+            self._edges = [upload(edges, np.int32), upload(facing, np.int8)]
         elif visibility == "area":
             self._n_prims = len(setup.occluder.rectangles((0.0, 0.5, 0.1)))
         else:
@@ -318,6 +212,17 @@ class TransportModel:
         # output buffers of finished launches, by size, for the next ones: a
         # fresh allocation per launch costs page faults on every first touch
         self._spare: dict[int, list[cl.Buffer]] = {}
+
+    def _check_local_memory(self) -> None:
+        """Raise where the outline no longer fits the device's local memory."""
+        edge_bytes = 4 * np.dtype(self._real).itemsize
+        limit = int(self._state.device.local_mem_size) - 1024
+        if self._capacity["OUTLINE_CAP"] * edge_bytes > limit:
+            raise ValueError(
+                f"the occluder's outline needs {self._capacity['OUTLINE_CAP']} edges per wall "
+                f"pixel, more than the OpenCL device's local memory "
+                f"({limit // edge_bytes} edges): use fewer triangles or visibility='rays'"
+            )
 
     def _build_kernel(self) -> cl.Kernel:
         """The visibility kernel, built for this setup's cells (and capacities)."""
@@ -365,8 +270,8 @@ class TransportModel:
         """Per candidate, what the kernel takes of the occluder, as device arrays.
 
         Area kernel: the projected rectangles. Ray kernel: the projected
-        triangles. Coverage kernel: the projected triangles in cluster order
-        and the clusters' and groups' boxes.
+        triangles. Coverage kernel: the projected distinct triangles (its
+        edge list indexes them).
         """
         d = self.setup.wall.distance
         occ = self.setup.occluder
@@ -378,12 +283,7 @@ class TransportModel:
             return [stack([rectangle_coefficients(occ.rectangles(p), d) for p in positions])]
         if self.visibility == "coverage":
             tris = [occ.shadow_triangles(p)[self._order] for p in positions]
-            return [
-                stack([projection_coefficients(t, d) for t in tris]),
-                stack(
-                    [box_coefficients(t, self._cluster_start, self._group_start, d) for t in tris]
-                ),
-            ]
+            return [stack([projection_coefficients(t, d) for t in tris])]
         return [stack([projection_coefficients(occ.triangles(p), d) for p in positions])]
 
     def matrices(
@@ -474,8 +374,8 @@ class TransportModel:
         tail = [self._unoccluded, result]
         overflow = None
         if self.visibility == "coverage":
-            counts += [np.int32(len(self._cluster_start) - 1), np.int32(len(self._group_start) - 1)]
-            primitives += self._clusters
+            counts.append(np.int32(self._n_edges))
+            primitives += self._edges
             overflow = np.zeros(len(NEEDED_CAPACITIES), dtype=np.int32)
             tail.append(
                 cl.Buffer(
@@ -496,11 +396,11 @@ class TransportModel:
             *primitives,
             *tail,
         )
-        # every kernel: a work-item per patch row of A[c][m]. The ray and
-        # coverage kernels cull the triangles for their row, a work-group per
-        # (m, c) (PoCL's own, larger groups crashed a worker thread's stack
-        # with an earlier, larger private bin); the area kernel tests its row
-        # once per rectangle
+        # every kernel: a work-item per patch row of A[c][m]. The ray kernel
+        # culls the triangles for its row and the coverage kernel lists the
+        # outline in local memory, a work-group per (m, c) (PoCL's own, larger
+        # groups crashed a worker thread's stack with an earlier, larger
+        # private bin); the area kernel tests its row once per rectangle
         size = (scene.shape[0], m, c)
         local = None if self.visibility == "area" else (scene.shape[0], 1, 1)
         cl.enqueue_nd_range_kernel(state.queue, self._kernel, size, local)
@@ -521,6 +421,7 @@ class TransportModel:
                         # capacities (and kernel builds) of a session stay few
                         grown = max(2 * self._capacity[name], int(needed))
                         self._capacity[name] = 1 << (grown - 1).bit_length()
+                self._check_local_memory()
                 self._kernel = self._build_kernel()
                 self.enqueue(positions, out=out).result()
                 return False
