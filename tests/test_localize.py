@@ -383,7 +383,7 @@ def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_fa
     rows, cols = setup.scene.shape
 
     calls: list[float] = []
-    always = dataclasses.replace(base, refine_misfit=0.0)
+    always = dataclasses.replace(base, refine_misfit=0.0, refine_gain=None)
     best, trace, n = polish_by_evidence(
         setup, y, start, config=always, progress=lambda s, f: calls.append(f)
     )
@@ -405,7 +405,7 @@ def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_fa
     assert n == len(trace["path"]) + len(refined["path"])
     assert calls == sorted(calls) and calls[-1] == pytest.approx(1.0)
 
-    never = dataclasses.replace(base, refine_misfit=np.inf, refine_move=np.inf)
+    never = dataclasses.replace(base, refine_misfit=np.inf, refine_move=np.inf, refine_gain=None)
     best_once, once, n_once = polish_by_evidence(setup, y, start, config=never)
     assert once["refined"] is None and n_once == len(once["path"])
     np.testing.assert_allclose(best_once, trace["end"])
@@ -428,6 +428,26 @@ def test_stage_4_runs_again_on_a_finer_grid_where_the_fit_is_poor_or_the_move_fa
     assert held["kept_start"] and held["refined"] is None
     np.testing.assert_array_equal(kept, start)
     np.testing.assert_allclose(held["end"], best_once)
+
+    # asked first whether the finer grid explains the data better at the first
+    # pass's end: where it must remove more than all of the excess misfit it
+    # cannot, and that one evaluation ends the pass; on the significance test
+    # alone it runs
+    for gain, runs in ((np.inf, False), (0.0, True)):
+        asked = dataclasses.replace(always, refine_gain=gain)
+        best_asked, gated, n_gated = polish_by_evidence(setup, y, start, config=asked)
+        fine = np.asarray(gated["refined"]["start_misfit"])
+        np.testing.assert_allclose(gated["refined"]["starts"][0], gated["end"])
+        assert gated["refined"]["skipped"] is not runs
+        if not runs:
+            assert len(gated["refined"]["path"]) == 1 and n_gated == len(gated["path"]) + 1
+            np.testing.assert_allclose(best_asked, gated["end"])
+        else:
+            gain_seen = np.asarray(gated["misfit"]) - fine
+            wall_rows, wall_cols = setup.wall.shape
+            dof = wall_rows * wall_cols - wall_cols - 3
+            assert np.any(gain_seen > 3.0 * np.sqrt(2.0 / dof))
+            np.testing.assert_allclose(best_asked, best)
 
 
 def test_stage_4_scans_the_neighbouring_basins_along_x_before_its_local_search() -> None:

@@ -332,5 +332,9 @@ class SceneEvidence:
         prior = np.einsum("ij,ij->j", scenes, self._q_sparse @ scenes)
         s2 = self.noise.astype(np.float64) ** 2
         total = float(np.sum((rr + self.alpha * prior) / s2 + logdets))
-        dof = self.data.shape[0] - self.wall_shape[1] - self._planes.shape[1]
-        return total, rr / s2 / dof
+        return total, rr / s2 / self.misfit_dof
+
+    @property
+    def misfit_dof(self) -> int:
+        """ν of :meth:`misfit`: the wall pixels less the room light's basis."""
+        return int(self.data.shape[0] - self.wall_shape[1] - self._planes.shape[1])

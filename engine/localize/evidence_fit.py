@@ -12,11 +12,12 @@ millimetre apart; the evidence's complexity term is exact. Where the fit at
 its end leaves a misfit χ²/ν above ``refine_misfit`` (the patches cannot
 hold the scene, and the evidence ripples along x with their lattice), or
 where the first pass moved past ``refine_move`` of a lattice period along x
-(past a crest of that ripple), a second pass runs on twice the scene
-columns from that end and from stage 3's estimate and keeps the more likely
-end. An end more than ``max_move`` periods from stage 3's estimate
-(unmodelled detail, such as a wall albedo) is rejected and stage 3's
-estimate kept.
+(past a crest of that ripple), and the finer grid explains the data
+better there (it removes a share of the misfit's excess that noise would
+not), a second pass runs on twice the scene columns from that end and from
+stage 3's estimate and keeps the more likely end. An end more than
+``max_move`` periods from stage 3's estimate (unmodelled detail, such as a
+wall albedo) is rejected and stage 3's estimate kept.
 """
 
 from __future__ import annotations
@@ -41,6 +42,10 @@ from periscope.engine.localize.search import (
 from periscope.engine.model.setup import Setup
 from periscope.engine.model.transport import TransportModel
 from threadpoolctl import threadpool_limits
+
+#: Standard deviations of χ²/ν by which the finer grid's misfit must fall
+#: below the first pass's for the second pass to run.
+REFINE_SIGNIFICANCE = 3.0
 
 
 @dataclass(frozen=True)
@@ -68,14 +73,20 @@ class EvidenceConfig:
         most likely lies more than half a period from the search's end (in
         another basin), a second search starts from it.
         ``scan_points`` 0 turns the scan off.
-    refine_misfit, refine_move, refine_columns :
+    refine_misfit, refine_move, refine_columns, refine_gain :
         The second pass runs on ``refine_columns`` times
         the scene columns where the first pass's fit leaves χ²/ν above
         ``refine_misfit`` in some channel
         (:meth:`~periscope.engine.inverse.evidence.SceneEvidence.misfit`) or
         where it moved along x by more than ``refine_move`` periods of the
-        patch lattice (:func:`~periscope.engine.localize.search.lattice_step`).
-        ∞ turns either trigger off; ``refine_columns`` 1 turns the pass off.
+        patch lattice (:func:`~periscope.engine.localize.search.lattice_step`),
+        and only where the finer grid explains the data better at the first
+        pass's end: in some channel it removes more than ``refine_gain`` of
+        the misfit's excess over 1, and more than
+        :data:`REFINE_SIGNIFICANCE` standard deviations of χ²/ν (√(2/ν)).
+        ∞ turns either trigger off; ``refine_columns`` 1 turns the pass off;
+        ``refine_gain`` 0 keeps only the significance test, None neither
+        (the pass runs on the triggers alone).
     max_move : float
         Where the end lies farther from stage 3's estimate than this many
         lattice periods along x, the evidence's model does not hold there
@@ -99,6 +110,7 @@ class EvidenceConfig:
     refine_misfit: float = 1.5
     refine_move: float = 0.5
     refine_columns: int = 2
+    refine_gain: float | None = 0.45
     max_move: float = 2.0
     refine_blas_threads: int = 2
 
@@ -164,8 +176,12 @@ def polish_by_evidence(
     Where the fit at the end leaves χ²/ν above
     ``config.refine_misfit`` in some channel (:meth:`SceneEvidence.misfit`), or where it moved
     along x by more than ``config.refine_move`` periods of the patch
-    lattice (:func:`lattice_step`), a second pass runs on
-    ``config.refine_columns`` times the scene columns, from the first
+    lattice (:func:`lattice_step`), and where at that end the finer grid's
+    χ²/ν is lower in some channel by more than ``config.refine_gain`` of
+    the excess χ²/ν − 1 and by more than :data:`REFINE_SIGNIFICANCE`
+    standard deviations √(2/ν) (model error that the finer patches cannot
+    hold, as on a real photograph, calls for no finer grid), a second pass
+    runs on ``config.refine_columns`` times the scene columns, from the first
     pass's end and from ``start``, and keeps the more likely end. An end
     more than ``config.max_move`` lattice periods from ``start`` is
     rejected and ``start`` returned (``kept_start`` in the trace). Returns
@@ -205,6 +221,15 @@ def polish_by_evidence(
         # end kept: on the finer grid's own lattice ripple (one period 2.6 mm
         # for nature2019) the first pass's end can lie one period off; no scan,
         # as the first pass's scan chose that end's basin
+        coarse = np.asarray(trace["misfit"], dtype=np.float64)
+
+        def explains_better(fine: NDArray, dof: int) -> bool:
+            """The finer grid's misfit at the first pass's end is that much lower."""
+            assert config.refine_gain is not None
+            gain = coarse - fine
+            floor = REFINE_SIGNIFICANCE * np.sqrt(2.0 / dof)
+            return bool(np.any((gain > config.refine_gain * (coarse - 1.0)) & (gain > floor)))
+
         best, trace["refined"] = _evidence_search(
             finer,
             y,
@@ -213,6 +238,7 @@ def polish_by_evidence(
             lambda n: report("evidence", 0.6 + 0.39 * min(n / 50.0, 1.0)),
             blas_threads=config.refine_blas_threads,
             scan=False,
+            proceed=None if config.refine_gain is None else explains_better,
         )
     # a run-away end (unmodelled detail): stage 3's estimate stands
     trace["kept_start"] = too_far(best)
@@ -232,6 +258,7 @@ def _evidence_search(
     *,
     blas_threads: int = 1,
     scan: bool = True,
+    proceed: Callable[[NDArray, int], bool] | None = None,
 ) -> tuple[NDArray, dict]:
     """Trust-region runs of :func:`polish_by_evidence` on ``setup``'s grids.
 
@@ -241,8 +268,9 @@ def _evidence_search(
     end and the trace: the winning run's start and end, −2 log p at both,
     α, every evaluation's point and value (``path``, all runs), the scene
     grid, the misfit (χ²/ν per channel, :meth:`SceneEvidence.misfit`) at
-    the end and at the first start (``start_misfit``) and the search's
-    ``seconds``. The matrix that calibrates α
+    the end and at the first start (``start_misfit``), the search's
+    ``seconds`` and ``skipped``: where ``proceed(misfit, ν)`` is given and
+    false at the first start, no search runs and that start is the end. The matrix that calibrates α
     also gives the first start's value (not evaluated again).
     """
     clock = time.perf_counter()
@@ -266,21 +294,38 @@ def _evidence_search(
         if is_valid(setup, reference):
             known = evidence.at_calibration or evidence.value_and_misfit(first_matrix)
         del first_matrix
-        runs = [
-            _trust_region_run(
-                evidence,
-                transport,
-                setup,
-                origin,
-                config,
-                path,
-                misfits,
-                on_evaluation,
-                known=known if k == 0 else None,
-                scan=_scan_offsets(setup, origin, config) if scan else None,
-            )
-            for k, origin in enumerate(candidates)
-        ]
+        skipped = (
+            proceed is not None
+            and known is not None
+            and not proceed(np.asarray(known[1]), evidence.misfit_dof)
+        )
+        if skipped:
+            # the finer grid explains the data no better: the first pass's end stands
+            assert known is not None
+            path.append((reference.tolist(), float(known[0])))
+            misfits[tuple(reference.tolist())] = np.asarray(known[1])
+        runs = (
+            []
+            if skipped
+            else [
+                _trust_region_run(
+                    evidence,
+                    transport,
+                    setup,
+                    origin,
+                    config,
+                    path,
+                    misfits,
+                    on_evaluation,
+                    known=known if k == 0 else None,
+                    scan=_scan_offsets(setup, origin, config) if scan else None,
+                )
+                for k, origin in enumerate(candidates)
+            ]
+        )
+        if skipped:
+            assert known is not None
+            runs = [(float(known[0]), reference, reference, float(known[0]))]
         last, origin, best, first = min(runs, key=lambda run: run[0])
         key = tuple(best.tolist())
         misfit = (misfits[key] if key in misfits else evidence.misfit(transport(best))).tolist()
@@ -298,6 +343,7 @@ def _evidence_search(
         "start_misfit": None if known is None else np.asarray(known[1]).tolist(),
         "single_precision_gram": evidence.single_precision_gram,
         "seconds": time.perf_counter() - clock,
+        "skipped": skipped,
     }
     return best, trace
 
