@@ -38,7 +38,7 @@ from periscope.engine.model.transport import TransportModel
 MESH_TRIANGLES = (12, 100, 336, 1000, 5000)
 MESH_WALLS = ((63, 63), (126, 126), (252, 252))
 #: The open soup is timed up to this many triangles by default.
-OPEN_SOUP_MAX_TRIANGLES = 1000
+OPEN_SOUP_MAX_TRIANGLES = 5000
 
 
 def sphere_mesh(triangles: int, diameter: float) -> NDArray[np.float64]:

@@ -479,9 +479,9 @@ def _add_meshes(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--open-up-to",
         type=int,
-        default=1000,
+        default=5000,
         metavar="T",
-        help="time the open soup only for spheres of at most T triangles (default 1000)",
+        help="time the open soup only for spheres of at most T triangles (default 5000)",
     )
     _add_peak_option(p, "for the ray-casting column")
     _add_output_options(p)
