@@ -171,10 +171,19 @@ static int add_event(float *ev, int n, const float z, const float hh, int *seen,
 
 /* The event where segments (xa, za)-(xb, zb) and (xc, zc)-(xd, zd) cross
  * (at interior points of both), appended by add_event. */
-static int add_crossing(float *ev, int n, const float xa, const float za, const float xb,
-                        const float zb, const float xc, const float zc, const float xd,
-                        const float zd, const float hh, int *seen, int *lost)
+static int add_crossing(float *ev, int n, float xa, float za, float xb, float zb, float xc,
+                        float zc, float xd, float zd, const float hh, int *seen, int *lost)
 {
+    /* the two segments in a fixed order, so that the crossing's z rounds the
+     * same whichever comes first (the outline's order is the work-group's,
+     * which a GPU's atomics make vary from run to run) */
+    if (xc < xa || (xc == xa && (zc < za || (zc == za && (xd < xb || (xd == xb && zd < zb)))))) {
+        float t;
+        t = xa, xa = xc, xc = t;
+        t = za, za = zc, zc = t;
+        t = xb, xb = xd, xd = t;
+        t = zb, zb = zd, zd = t;
+    }
     if (fmax(xa, xb) <= fmin(xc, xd) || fmax(xc, xd) <= fmin(xa, xb) ||
         fmax(za, zb) <= fmin(zc, zd) || fmax(zc, zd) <= fmin(za, zb))
         return n; /* the segments' boxes are apart */
@@ -230,6 +239,9 @@ static float piece_shadow(const float a, const float sa, const float b, const fl
 static int project_kept(__global const geom_t *tri, const int t, __global const char *facing,
                         const geom_t wx, const geom_t wz, geom_t *qx, geom_t *qz, int *sgn)
 {
+    /* a triangle's kept test runs once per edge, and the outline closes only
+     * where every run agrees: this one inlined expression, compiled alike at
+     * both call sites (FP_CONTRACT OFF cost 50 % of the kernel, noinline 25 %) */
     __global const geom_t *p = tri + (size_t)t * 9;
     for (int v = 0; v < 3; ++v) {
         qx[v] = p[3 * v] + p[3 * v + 2] * wx;

@@ -18,6 +18,7 @@ import dataclasses
 import numpy as np
 import pytest
 from conftest import CHAIR_BOXES, TRUE_POSITION, free_transport, relative_error, small_setup
+from periscope.engine.errors import InputError
 from periscope.engine.model import transport as transport_module
 from periscope.engine.model.adjacency import edge_list
 from periscope.engine.model.geometry import (
@@ -237,6 +238,23 @@ def test_kernel_capacities_change_nothing(
     assert grown == set(capacity), model._capacity
     assert 1 <= len(builds) <= len(transport_module.NEEDED_CAPACITIES) + 1, len(builds)
     assert relative_error(a, oracle_coverage_transport(setup, (0.4, 0.5, 0.2))) <= TOL
+
+
+def test_a_shadow_past_the_private_arrays_is_a_clear_error(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Capacities grow only to PRIVATE_CAP_MAX; past it the one-line InputError names it."""
+    rng = np.random.default_rng(1100)
+    tris = rng.uniform(0.0, 0.1, size=(60, 1, 3)) + rng.normal(scale=0.01, size=(60, 3, 3))
+    setup = small_setup(wall=(6, 6), parts=[OccluderPart.mesh(tris)], subsamples=2)
+    monkeypatch.setattr(transport_module, "PRIVATE_CAP_MAX", 8)
+    monkeypatch.setattr(
+        transport_module,
+        "COVERAGE_CAPACITY",
+        transport_module.COVERAGE_CAPACITY | {"EDGE_CAP": 4, "EVENT_CAP": 8},
+    )
+    with pytest.raises(InputError, match=r"entries of \w+_CAP .* more than the kernel's private"):
+        TransportModel(setup, visibility="coverage").matrix((0.4, 0.5, 0.2))
 
 
 def test_transport_is_continuous_in_the_position() -> None:

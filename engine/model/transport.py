@@ -51,6 +51,7 @@ from collections.abc import Callable, Iterator, Sequence
 import numpy as np
 import pyopencl as cl
 from numpy.typing import NDArray
+from periscope.engine.errors import InputError
 from periscope.engine.model.adjacency import edge_list
 from periscope.engine.model.opencl import build_program, get_state
 from periscope.engine.model.setup import Setup
@@ -64,7 +65,8 @@ VISIBILITY_MODES = ("auto", "rays", "area", "coverage")
 #: ``coverage``'s first capacities (outline edges per wall pixel, per patch
 #: row, per patch and left of a patch ending within its height; events per
 #: patch); a launch that exceeds one is redone with it grown to the count
-#: the kernel reports it needed.
+#: the kernel reports it needed (within :data:`PRIVATE_CAP_MAX` and the
+#: device's local memory).
 COVERAGE_CAPACITY = {
     "OUTLINE_CAP": 256,
     "ROW_EDGE_CAP": 128,
@@ -72,6 +74,10 @@ COVERAGE_CAPACITY = {
     "LEFT_CAP": 32,
     "EVENT_CAP": 96,
 }
+
+#: The largest capacity of the private arrays (a work-item's stack on
+#: PoCL: 16,384 events are 64 kB).
+PRIVATE_CAP_MAX = 16384
 
 #: The capacities the kernel reports in its ``overflow`` slots, in order.
 NEEDED_CAPACITIES = ("OUTLINE_CAP", "ROW_EDGE_CAP", "EDGE_CAP", "LEFT_CAP", "EVENT_CAP")
@@ -213,16 +219,32 @@ class TransportModel:
         # fresh allocation per launch costs page faults on every first touch
         self._spare: dict[int, list[cl.Buffer]] = {}
 
-    def _check_local_memory(self) -> None:
-        """Raise where the outline no longer fits the device's local memory."""
-        edge_bytes = 4 * np.dtype(self._real).itemsize
-        limit = int(self._state.device.local_mem_size) - 1024
-        if self._capacity["OUTLINE_CAP"] * edge_bytes > limit:
-            raise ValueError(
-                f"the occluder's outline needs {self._capacity['OUTLINE_CAP']} edges per wall "
-                f"pixel, more than the OpenCL device's local memory "
-                f"({limit // edge_bytes} edges): use fewer triangles or visibility='rays'"
+    def _grow_capacity(self, name: str, needed: int) -> None:
+        """Grow a ``coverage`` capacity to at least ``needed`` (a power of two, at least
+        twice the old, so that a session's capacities and kernel builds stay few),
+        within the device's local memory (the outline) or :data:`PRIVATE_CAP_MAX`.
+
+        Raises
+        ------
+        InputError
+            Where ``needed`` itself exceeds that bound (one line: the occluder
+            is the user's).
+        """
+        grown = max(2 * self._capacity[name], needed)
+        grown = 1 << (grown - 1).bit_length()
+        if name == "OUTLINE_CAP":
+            edge_bytes = 4 * np.dtype(self._real).itemsize
+            limit = (int(self._state.device.local_mem_size) - 1024) // edge_bytes
+            where = "the OpenCL device's local memory"
+        else:
+            limit, where = PRIVATE_CAP_MAX, "the kernel's private arrays"
+        if needed > limit:
+            raise InputError(
+                f"the occluder's shadow needs {needed} entries of {name} per patch or wall "
+                f"pixel, more than {where} hold ({limit}): use fewer or less tangled "
+                "triangles, or visibility='rays'"
             )
+        self._capacity[name] = min(grown, limit)
 
     def _build_kernel(self) -> cl.Kernel:
         """The visibility kernel, built for this setup's cells (and capacities)."""
@@ -417,11 +439,7 @@ class TransportModel:
                     return True
                 for name, needed in zip(NEEDED_CAPACITIES, flag.tolist(), strict=True):
                     if needed > self._capacity[name]:
-                        # a power of two at least twice the old, so that the
-                        # capacities (and kernel builds) of a session stay few
-                        grown = max(2 * self._capacity[name], int(needed))
-                        self._capacity[name] = 1 << (grown - 1).bit_length()
-                self._check_local_memory()
+                        self._grow_capacity(name, int(needed))
                 self._kernel = self._build_kernel()
                 self.enqueue(positions, out=out).result()
                 return False
