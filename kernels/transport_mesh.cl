@@ -252,6 +252,14 @@ static int project_kept(__global const geom_t *tri, const int t, __global const 
     return a2 != 0 && facing[t] * a2 >= 0;
 }
 
+/* The change of depth crossing, left to right, an outline edge from z = za to
+ * zb: one less where it runs up (its kept triangle on the left), one more
+ * where it runs down. */
+inline int crossing_sign(const float za, const float zb)
+{
+    return zb > za ? -1 : 1;
+}
+
 /* 1 when the half-open span of the segment's z contains z (exactly one end
  * at or below it), so that a line through a vertex of a chain crosses it
  * once where the chain passes through and an even number of times where it
@@ -259,6 +267,17 @@ static int project_kept(__global const geom_t *tri, const int t, __global const 
 inline int spans(const float za, const float zb, const float z)
 {
     return (za <= z) != (zb <= z);
+}
+
+/* The depth at the patch's left side on the line z from the edges left of
+ * the patch: base (those spanning its height) and the n ending within it
+ * (z from za[i] to zb[i]). */
+static int left_depth(int base, const float *za, const float *zb, const int n, const float z)
+{
+    for (int i = 0; i < n; ++i)
+        if (spans(za[i], zb[i], z))
+            base += crossing_sign(za[i], zb[i]);
+    return base;
 }
 
 __kernel void transport_mesh(const int wall_cols, const int scene_cols, const int n_tris,
@@ -369,7 +388,7 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
          * over the patch's height, which count in the depth at its left
          * side: a constant where they span the height, else listed */
         float bx0[EDGE_CAP], bz0[EDGE_CAP], bx1[EDGE_CAP], bz1[EDGE_CAP];
-        float lx0[LEFT_CAP], lz0[LEFT_CAP], lx1[LEFT_CAP], lz1[LEFT_CAP];
+        float lz0[LEFT_CAP], lz1[LEFT_CAP]; /* only where it spans a line counts */
         int n_b = 0, n_l = 0, base = 0;
         for (int k = 0; k < n_r; ++k) {
             const int i = row_edge[k];
@@ -393,19 +412,17 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
             if (x0 + (zc - z0) * ((x1 - x0) / (z1 - z0)) > 0.0f)
                 continue; /* right of the patch */
             if (zlo <= -hh && zhi >= hh) {
-                base += z1 > z0 ? -1 : 1;
+                base += crossing_sign(z0, z1);
                 continue;
             }
             if (n_l < LEFT_CAP) {
-                lx0[n_l] = x0;
                 lz0[n_l] = z0;
-                lx1[n_l] = x1;
                 lz1[n_l] = z1;
             }
             ++n_l;
         }
         if (n_b > EDGE_CAP || n_l > LEFT_CAP) {
-            /* the rest of the row is still measured, so one relaunch suffices */
+            /* the rest of the row is still measured, for the count it reports */
             if (n_b > EDGE_CAP)
                 atomic_max(overflow + NEED_EDGES, n_b);
             if (n_l > LEFT_CAP)
@@ -414,11 +431,7 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
         }
         if (n_b == 0) {
             /* the depth is constant over the patch: dark or untouched */
-            int depth = base;
-            for (int i = 0; i < n_l; ++i)
-                if (spans(lz0[i], lz1[i], 0.0f))
-                    depth += lz1[i] > lz0[i] ? -1 : 1;
-            if (depth > 0)
+            if (left_depth(base, lz0, lz1, n_l, 0.0f) > 0)
                 row_out[jc] = 0.0f;
             continue;
         }
@@ -465,10 +478,7 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
             /* the depth at the left side: the edges crossed left of it, those
              * away from the patch here, the patch's own below (each edge's
              * crossing computed once, so it counts on one side) */
-            int depth = base;
-            for (int i = 0; i < n_l; ++i)
-                if (spans(lz0[i], lz1[i], z))
-                    depth += lz1[i] > lz0[i] ? -1 : 1;
+            int depth = left_depth(base, lz0, lz1, n_l, z);
             /* the patch's crossings right of the left side, sorted by x (the
              * others keyed to either end: left of it, counted in the depth;
              * not on this line) */
@@ -479,7 +489,7 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
                 if (spans(bz0[i], bz1[i], z)) {
                     x = bx0[i] + (z - bz0[i]) * slope[i];
                     if (x <= -hw) {
-                        depth += bz1[i] > bz0[i] ? -1 : 1;
+                        depth += crossing_sign(bz0[i], bz1[i]);
                         x = -INFINITY;
                     } else {
                         ++n_c;
@@ -514,7 +524,7 @@ __kernel void transport_mesh(const int wall_cols, const int scene_cols, const in
                     continue;
                 if (key[i] == INFINITY)
                     break;
-                depth += bz1[i] > bz0[i] ? -1 : 1;
+                depth += crossing_sign(bz0[i], bz1[i]);
                 if (!inside && depth > 0) {
                     a = key[i];
                     sa = slope[i];

@@ -114,7 +114,7 @@ def test_open_sheets_folded_and_with_holes(seed: int) -> None:
         OccluderPart.mesh(holed - holed.reshape(-1, 3).min(0), offset=(0.07, 0.0, 0.0)),
     ]
     setup = small_setup(wall=(14, 12), parts=parts, subsamples=int(rng.integers(2, 5)))
-    assert not np.any(TransportModel(setup, visibility="coverage")._facing)
+    assert not np.any(setup.occluder.shadow_facing_signs())
     check_coverage(setup, (0.40, rng.uniform(0.4, 0.6), 0.2))
 
 

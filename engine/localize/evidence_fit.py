@@ -270,8 +270,9 @@ def _evidence_search(
     grid, the misfit (χ²/ν per channel, :meth:`SceneEvidence.misfit`) at
     the end and at the first start (``start_misfit``), the search's
     ``seconds`` and ``skipped``: where ``proceed(misfit, ν)`` is given and
-    false at the first start, no search runs and that start is the end. The matrix that calibrates α
-    also gives the first start's value (not evaluated again).
+    false at the first start, no search runs and that start is the end. The
+    matrix that calibrates α also gives the first start's value (not
+    evaluated again).
     """
     clock = time.perf_counter()
     evidence = SceneEvidence(y, setup.scene.shape, smoothness=config.smoothness)
@@ -304,10 +305,9 @@ def _evidence_search(
             assert known is not None
             path.append((reference.tolist(), float(known[0])))
             misfits[tuple(reference.tolist())] = np.asarray(known[1])
-        runs = (
-            []
-            if skipped
-            else [
+            runs = [(float(known[0]), reference, reference, float(known[0]))]
+        else:
+            runs = [
                 _trust_region_run(
                     evidence,
                     transport,
@@ -322,10 +322,6 @@ def _evidence_search(
                 )
                 for k, origin in enumerate(candidates)
             ]
-        )
-        if skipped:
-            assert known is not None
-            runs = [(float(known[0]), reference, reference, float(known[0]))]
         last, origin, best, first = min(runs, key=lambda run: run[0])
         key = tuple(best.tolist())
         misfit = (misfits[key] if key in misfits else evidence.misfit(transport(best))).tolist()

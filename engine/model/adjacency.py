@@ -18,6 +18,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 
+def vertex_indices(triangles: NDArray[np.float64]) -> NDArray[np.int64]:
+    """(T, 3) indices of the vertices of ``triangles`` (T, 3, 3), identified by equal
+    coordinates."""
+    _, index = np.unique(triangles.reshape(-1, 3), axis=0, return_inverse=True)
+    return index.reshape(-1, 3)
+
+
 def edge_list(triangles: NDArray[np.float64]) -> NDArray[np.int32]:
     """Every edge once, with the triangles on both sides: rows (t, e, u, g, same).
 
@@ -39,12 +46,11 @@ def edge_list(triangles: NDArray[np.float64]) -> NDArray[np.int32]:
     rows[:, :, 1] = np.arange(3)[None, :]
     if t == 0:
         return rows.reshape(0, 5)
-    _, index = np.unique(triangles.reshape(-1, 3), axis=0, return_inverse=True)
-    tri = index.reshape(-1, 3)
+    tri = vertex_indices(triangles)
     a, b = tri.ravel(), np.roll(tri, -1, axis=1).ravel()
     owner = np.repeat(np.arange(t), 3)
     slot = np.tile(np.arange(3), t)
-    key = np.minimum(a, b) * (int(index.max()) + 1) + np.maximum(a, b)
+    key = np.minimum(a, b) * (int(tri.max()) + 1) + np.maximum(a, b)
     order = np.argsort(key, kind="stable")
     k = key[order]
     # runs of exactly two uses of an edge

@@ -26,6 +26,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 from numpy.typing import NDArray
+from periscope.engine.model.adjacency import vertex_indices
 
 FloatArray = NDArray[np.float64]
 
@@ -35,12 +36,6 @@ MAX_WINDING_PAIRS = 50_000_000
 
 #: (point, triangle) pairs per chunk of :func:`winding_numbers` (about 70 MB).
 WINDING_CHUNK = 1_000_000
-
-
-def _vertex_indices(triangles: FloatArray) -> NDArray[np.int64]:
-    """(T, 3) indices of the vertices, identified by equal coordinates."""
-    _, index = np.unique(triangles.reshape(-1, 3), axis=0, return_inverse=True)
-    return index.reshape(-1, 3)
 
 
 def closed_surface_orientation(triangles: FloatArray) -> NDArray[np.int8] | None:
@@ -60,7 +55,7 @@ def closed_surface_orientation(triangles: FloatArray) -> NDArray[np.int8] | None
         The signs (one surface's choice of the two is arbitrary), or None
         when the triangles are not closed orientable surfaces.
     """
-    tri = _vertex_indices(triangles)
+    tri = vertex_indices(triangles)
     n = len(tri)
     directed = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
     owner = np.tile(np.arange(n), 3)
@@ -98,7 +93,7 @@ def closed_surface_orientation(triangles: FloatArray) -> NDArray[np.int8] | None
 
 def surface_components(triangles: FloatArray) -> NDArray[np.int64]:
     """Per triangle, the index of its connected surface (triangles joined by shared edges)."""
-    tri = _vertex_indices(triangles)
+    tri = vertex_indices(triangles)
     n = len(tri)
     edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
     _, edge = np.unique(edges, axis=0, return_inverse=True)
@@ -178,7 +173,7 @@ def drop_interior_faces(
     tris = np.asarray(triangles, dtype=np.float64)
     if len(tris) == 0:
         return None
-    keys = np.sort(_vertex_indices(tris), axis=1)
+    keys = np.sort(vertex_indices(tris), axis=1)
     _, first, which, counts = np.unique(
         keys, axis=0, return_index=True, return_inverse=True, return_counts=True
     )

@@ -205,7 +205,6 @@ class TransportModel:
             facing = setup.occluder.shadow_facing_signs()[self._order]
             edges = edge_list(tris[self._order])
             self._n_edges = len(edges)
-            self._facing = facing
             self._edges = [upload(edges, np.int32), upload(facing, np.int8)]
         elif visibility == "area":
             self._n_prims = len(setup.occluder.rectangles((0.0, 0.5, 0.1)))
